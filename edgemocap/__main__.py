@@ -1,0 +1,5 @@
+import sys
+
+from edgemocap.cli import main
+
+sys.exit(main())

@@ -1,0 +1,100 @@
+"""Plain data passed between pipeline stages.
+
+Conventions (see README "Conventions"):
+- Camera frame: OpenCV, x right, y down, z forward, metres.
+- World frame: right-handed, Y up, metres; the floor at y = 0 when a floor was found.
+- Depth: metres along the optical axis (z, not ray length), float32, 0.0 = no measurement.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# The 15 body parts; label k (1..15) in label images is BODY_PARTS[k - 1]. Left/right are the
+# performer's. Order fixed by interfaces.md.
+BODY_PARTS = (
+    "head", "neck", "l_shoulder", "r_shoulder", "l_upper_arm", "r_upper_arm",
+    "l_lower_arm", "r_lower_arm", "torso", "l_waist", "r_waist", "l_upper_leg",
+    "r_upper_leg", "l_lower_leg", "r_lower_leg",
+)
+N_PARTS = len(BODY_PARTS)
+PART_INDEX = {name: i for i, name in enumerate(BODY_PARTS)}
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole camera without distortion. Pixel (u, v) of point (x, y, z): u = fx x/z + cx."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @staticmethod
+    def kinect_default() -> "CameraIntrinsics":
+        return CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
+
+    def as_array(self) -> np.ndarray:
+        """(fx, fy, cx, cy) as float64, the form kernels take."""
+        return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """One depth image from any source.
+
+    depth: (height, width) float32 metres along the optical axis, 0.0 = missing.
+    index: frame number from the source, counted from 0.
+    timestamp_s: source time in seconds (monotonic within a stream).
+    labels: optional (height, width) uint8 ground-truth part labels (synthetic recordings only).
+    truth: optional dict with the truth.jsonl record of this frame (synthetic only).
+    """
+
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    index: int
+    timestamp_s: float
+    labels: np.ndarray | None = None
+    truth: dict | None = None
+
+
+@dataclass(frozen=True)
+class Markers:
+    """The 15 sparse 3D virtual markers of one frame, camera frame.
+
+    positions: (15, 3) float64 metres; rows of missing parts are NaN.
+    present: (15,) bool, False = part not seen this frame.
+    confidence: (15,) float64 >= 0, the mode's weight (0 when missing).
+    """
+
+    positions: np.ndarray
+    present: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """The tracker's output for one input frame. Sinks turn it into JSONL, BVH, VMC, ...
+
+    ok: False when no pose could be produced; pose/joints are then None.
+    pose: (36,) float64, the pose vector of `edgemocap.skeleton.pose` (metres, radians).
+    joints: {name: (3,) camera-frame metres} per interfaces.md (`root` and bone END points).
+    angles_deg: {cmu bone name: [values in ASF dof order]} in degrees.
+    world_from_camera: (4, 4) rigid transform, camera frame -> world frame (Y up).
+    timings_ms: per-stage milliseconds: segment, forest, markers, knn, prior, solve, total.
+    """
+
+    frame: int
+    t: float
+    ok: bool
+    pose: np.ndarray | None = None
+    joints: dict | None = None
+    angles_deg: dict | None = None
+    markers: Markers | None = None
+    world_from_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+    timings_ms: dict = field(default_factory=dict)
+    state: str = "ok"  # ok | lost | init | no_person
