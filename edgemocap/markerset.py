@@ -1,0 +1,71 @@
+"""The 15 body parts: which bones make each part, and each part's virtual-marker anchor.
+
+A part's marker is the 3D centre of that body region, a point fixed in one bone's frame: the
+forward kinematics of these anchors, f(q; s, v) in the method, is what the solver fits to the
+mean-shift markers. `anchor_fraction` places the anchor along the bone (0 = start, 1 = end), so
+it scales with the performer's bone lengths; calibration may add per-part offsets v.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from edgemocap.frames import BODY_PARTS
+from edgemocap.skeleton.kinematics import PointSet
+from edgemocap.skeleton.skeleton import Skeleton
+
+# part -> (anchor bone, fraction along that bone). Lower arm and lower leg include hand and foot.
+PART_ANCHORS: dict[str, tuple[str, float]] = {
+    "head": ("head", 0.2),
+    "neck": ("lowerneck", 0.9),
+    "l_shoulder": ("lclavicle", 0.85),
+    "r_shoulder": ("rclavicle", 0.85),
+    "l_upper_arm": ("lhumerus", 0.5),
+    "r_upper_arm": ("rhumerus", 0.5),
+    "l_lower_arm": ("lradius", 0.6),
+    "r_lower_arm": ("rradius", 0.6),
+    "torso": ("upperback", 0.6),
+    "l_waist": ("lhipjoint", 0.7),
+    "r_waist": ("rhipjoint", 0.7),
+    "l_upper_leg": ("lfemur", 0.5),
+    "r_upper_leg": ("rfemur", 0.5),
+    "l_lower_leg": ("ltibia", 0.6),
+    "r_lower_leg": ("rtibia", 0.6),
+}
+assert tuple(PART_ANCHORS) == BODY_PARTS
+
+# part -> the CMU bones whose surface carries that part's label (the body model uses this).
+PART_BONES: dict[str, tuple[str, ...]] = {
+    "head": ("upperneck", "head"),
+    "neck": ("lowerneck",),
+    "l_shoulder": ("lclavicle",),
+    "r_shoulder": ("rclavicle",),
+    "l_upper_arm": ("lhumerus",),
+    "r_upper_arm": ("rhumerus",),
+    "l_lower_arm": ("lradius", "lwrist", "lhand", "lfingers", "lthumb"),
+    "r_lower_arm": ("rradius", "rwrist", "rhand", "rfingers", "rthumb"),
+    "torso": ("lowerback", "upperback", "thorax"),
+    "l_waist": ("lhipjoint",),
+    "r_waist": ("rhipjoint",),
+    "l_upper_leg": ("lfemur",),
+    "r_upper_leg": ("rfemur",),
+    "l_lower_leg": ("ltibia", "lfoot", "ltoes"),
+    "r_lower_leg": ("rtibia", "rfoot", "rtoes"),
+}
+
+
+def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None) -> PointSet:
+    """The 15 marker anchors as a PointSet for `PointKinematics`.
+
+    marker_offsets: optional (15, 3) metres added in the anchor bone's rest frame (calibration v).
+    """
+    bones = np.empty(len(BODY_PARTS), dtype=np.int32)
+    offsets = np.empty((len(BODY_PARTS), 3))
+    for i, part in enumerate(BODY_PARTS):
+        bone, fraction = PART_ANCHORS[part]
+        b = skeleton.index(bone)
+        bones[i] = b
+        offsets[i] = fraction * skeleton.lengths[b] * skeleton.directions[b]
+    if marker_offsets is not None:
+        offsets = offsets + np.asarray(marker_offsets, dtype=np.float64).reshape(-1, 3)
+    return PointSet(bones, offsets)

@@ -1,0 +1,265 @@
+"""Forward kinematics of the 36-DoF pose and its analytic Jacobian, as Numba kernels.
+
+Frames and units follow the glossary in `edgemocap.skeleton.skeleton`. Kernels work in float64
+(a 36-unknown solve needs it) on batches of poses; `parallel=True` over the batch.
+
+Jacobian of a point p carried by bone b (p = start_b + W_b offset): for a rotation dof of an
+ancestor-or-self bone a about its local axis k, dp/dtheta = w x (p - start_a), where w is the
+world direction of that axis at the moment it is applied: with L_a = C Rz Ry Rx C^T,
+w_x = W_par C Rz Ry e_x, w_y = W_par C Rz e_y, w_z = W_par C e_z. Root translation: identity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit, pjit, prange
+from edgemocap.skeleton.pose import N_DOF, dof_table
+from edgemocap.skeleton.skeleton import Skeleton
+
+
+@dataclass(frozen=True)
+class KinematicModel:
+    """The arrays the kernels take, built once per skeleton (`KinematicModel.of(skeleton)`)."""
+
+    parents: np.ndarray  # (B,) int32
+    offsets: np.ndarray  # (B, 3) float64 rest bone vectors, metres
+    axis_rotations: np.ndarray  # (B, 3, 3) float64
+    dof_index: np.ndarray  # (B, 3) int32 index into q for rx/ry/rz, -1 = fixed
+
+    @staticmethod
+    def of(skeleton: Skeleton) -> "KinematicModel":
+        return KinematicModel(
+            np.ascontiguousarray(skeleton.parents, dtype=np.int32),
+            np.ascontiguousarray(skeleton.offsets(), dtype=np.float64),
+            np.ascontiguousarray(skeleton.axis_rotations, dtype=np.float64),
+            dof_table(skeleton),
+        )
+
+
+@dataclass(frozen=True)
+class FKResult:
+    """bone_start, bone_end: (N, B, 3) metres; bone_rotation: (N, B, 3, 3) world rotations."""
+
+    bone_start: np.ndarray
+    bone_end: np.ndarray
+    bone_rotation: np.ndarray
+
+
+@jit
+def _rot(axis, angle):
+    c = np.cos(angle)
+    s = np.sin(angle)
+    r = np.eye(3)
+    if axis == 0:
+        r[1, 1] = c; r[1, 2] = -s; r[2, 1] = s; r[2, 2] = c  # noqa: E702
+    elif axis == 1:
+        r[0, 0] = c; r[0, 2] = s; r[2, 0] = -s; r[2, 2] = c  # noqa: E702
+    else:
+        r[0, 0] = c; r[0, 1] = -s; r[1, 0] = s; r[1, 1] = c  # noqa: E702
+    return r
+
+
+@jit
+def _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world):
+    """FK of one pose. Fills rot (B,3,3), start/end (B,3), and axis_world (B,3,3): row k is the
+    world direction of bone b's rotation axis k (only meaningful where dof_index >= 0)."""
+    n_bones = parents.shape[0]
+    for b in range(n_bones):
+        p = parents[b]
+        if p < 0:
+            parent_rot = np.eye(3)
+            for k in range(3):
+                start[b, k] = q[k]
+        else:
+            parent_rot = rot[p]
+            for k in range(3):
+                start[b, k] = end[p, k]
+        c = axes[b]
+        # Build W_par C Rz Ry Rx step by step, recording the axis directions on the way.
+        acc = parent_rot @ c
+        for k in range(3):
+            axis_world[b, 2, k] = acc[k, 2]
+        i = dof_index[b, 2]
+        if i >= 0:
+            acc = acc @ _rot(2, q[i])
+        for k in range(3):
+            axis_world[b, 1, k] = acc[k, 1]
+        i = dof_index[b, 1]
+        if i >= 0:
+            acc = acc @ _rot(1, q[i])
+        for k in range(3):
+            axis_world[b, 0, k] = acc[k, 0]
+        i = dof_index[b, 0]
+        if i >= 0:
+            acc = acc @ _rot(0, q[i])
+        rot[b] = acc @ c.T
+        for k in range(3):
+            end[b, k] = start[b, k] + (
+                rot[b, k, 0] * offsets[b, 0] + rot[b, k, 1] * offsets[b, 1]
+                + rot[b, k, 2] * offsets[b, 2]
+            )
+
+
+@pjit
+def _forward_kinematics(poses, parents, offsets, axes, dof_index, rot, start, end):
+    n_bones = parents.shape[0]
+    for n in prange(poses.shape[0]):
+        axis_world = np.empty((n_bones, 3, 3))
+        _pose_one(poses[n], parents, offsets, axes, dof_index, rot[n], start[n], end[n],
+                  axis_world)
+
+
+@jit
+def _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
+                points, jac, want_jac, rot, start, end, axis_world):
+    """Marker points of one pose (M,3) and, if want_jac, their Jacobian (M,3,36)."""
+    _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world)
+    n_points = point_bone.shape[0]
+    n_bones = parents.shape[0]
+    for m in range(n_points):
+        b = point_bone[m]
+        for k in range(3):
+            points[m, k] = start[b, k] + (
+                rot[b, k, 0] * point_offset[m, 0] + rot[b, k, 1] * point_offset[m, 1]
+                + rot[b, k, 2] * point_offset[m, 2]
+            )
+        if not want_jac:
+            continue
+        for k in range(3):
+            for j in range(jac.shape[2]):
+                jac[m, k, j] = 0.0
+            jac[m, k, k] = 1.0  # root translation
+        for a in range(n_bones):
+            if not ancestors[b, a]:
+                continue
+            d0 = points[m, 0] - start[a, 0]
+            d1 = points[m, 1] - start[a, 1]
+            d2 = points[m, 2] - start[a, 2]
+            for ax in range(3):
+                i = dof_index[a, ax]
+                if i < 0:
+                    continue
+                w0 = axis_world[a, ax, 0]
+                w1 = axis_world[a, ax, 1]
+                w2 = axis_world[a, ax, 2]
+                jac[m, 0, i] += w1 * d2 - w2 * d1
+                jac[m, 1, i] += w2 * d0 - w0 * d2
+                jac[m, 2, i] += w0 * d1 - w1 * d0
+
+
+@pjit
+def _marker_points(poses, parents, offsets, axes, dof_index, point_bone, point_offset,
+                   ancestors, points, jac, want_jac):
+    n_bones = parents.shape[0]
+    for n in prange(poses.shape[0]):
+        rot = np.empty((n_bones, 3, 3))
+        start = np.empty((n_bones, 3))
+        end = np.empty((n_bones, 3))
+        axis_world = np.empty((n_bones, 3, 3))
+        _points_one(poses[n], parents, offsets, axes, dof_index, point_bone, point_offset,
+                    ancestors, points[n], jac[n], want_jac, rot, start, end, axis_world)
+
+
+def _as_poses(poses) -> tuple[np.ndarray, bool]:
+    poses = np.asarray(poses, dtype=np.float64)
+    single = poses.ndim == 1
+    poses = np.ascontiguousarray(np.atleast_2d(poses))
+    if poses.shape[1] != N_DOF:
+        raise ValueError(f"poses must have {N_DOF} columns, got shape {poses.shape}")
+    return poses, single
+
+
+def forward_kinematics(skeleton: Skeleton | KinematicModel, poses) -> FKResult:
+    """Bone starts, ends and world rotations for (N, 36) or (36,) poses (leading axis kept)."""
+    model = skeleton if isinstance(skeleton, KinematicModel) else KinematicModel.of(skeleton)
+    poses, single = _as_poses(poses)
+    n, b = poses.shape[0], model.parents.shape[0]
+    rot = np.empty((n, b, 3, 3))
+    start = np.empty((n, b, 3))
+    end = np.empty((n, b, 3))
+    _forward_kinematics(poses, model.parents, model.offsets, model.axis_rotations,
+                        model.dof_index, rot, start, end)
+    if single:
+        return FKResult(start[0], end[0], rot[0])
+    return FKResult(start, end, rot)
+
+
+def ancestor_table(parents: np.ndarray) -> np.ndarray:
+    """(B, B) bool: ancestors[b, a] is True when bone a is b or an ancestor of b."""
+    n = parents.shape[0]
+    table = np.zeros((n, n), dtype=np.bool_)
+    for b in range(n):
+        a = b
+        while a >= 0:
+            table[b, a] = True
+            a = parents[a]
+    return table
+
+
+@dataclass(frozen=True)
+class PointSet:
+    """Points fixed in bone frames: point m = start of bone[m] + W_bone offset[m] (rest frame)."""
+
+    bone: np.ndarray  # (M,) int32
+    offset: np.ndarray  # (M, 3) float64 metres, in the bone's rest (world-aligned) frame
+
+
+class PointKinematics:
+    """FK and Jacobian of a fixed set of marker points on a skeleton (built once, reused)."""
+
+    def __init__(self, skeleton: Skeleton, points: PointSet):
+        self.model = KinematicModel.of(skeleton)
+        self.points = PointSet(np.ascontiguousarray(points.bone, dtype=np.int32),
+                               np.ascontiguousarray(points.offset, dtype=np.float64))
+        self.ancestors = ancestor_table(self.model.parents)
+        self._empty_jac = np.empty((1, 1, 3, N_DOF))
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.bone.shape[0])
+
+    def positions(self, poses) -> np.ndarray:
+        """(N, M, 3) or (M, 3) world positions of the points."""
+        poses, single = _as_poses(poses)
+        out = np.empty((poses.shape[0], self.n_points, 3))
+        jac = np.empty((poses.shape[0], 1, 3, N_DOF))
+        self._run(poses, out, jac, False)
+        return out[0] if single else out
+
+    def positions_and_jacobian(self, poses):
+        """Positions (N, M, 3) and Jacobians (N, M, 3, 36) (leading axis dropped for one pose)."""
+        poses, single = _as_poses(poses)
+        out = np.empty((poses.shape[0], self.n_points, 3))
+        jac = np.empty((poses.shape[0], self.n_points, 3, N_DOF))
+        self._run(poses, out, jac, True)
+        if single:
+            return out[0], jac[0]
+        return out, jac
+
+    def _run(self, poses, out, jac, want_jac):
+        m = self.model
+        _marker_points(poses, m.parents, m.offsets, m.axis_rotations, m.dof_index,
+                       self.points.bone, self.points.offset, self.ancestors, out, jac, want_jac)
+
+
+def rest_bone_ends(skeleton: Skeleton) -> np.ndarray:
+    """(B, 3) bone end positions at the zero pose (root at the origin)."""
+    return forward_kinematics(skeleton, np.zeros(N_DOF)).bone_end
+
+
+def warmup() -> None:
+    """Compile the kernels on a two-bone toy skeleton."""
+    parents = np.array([-1, 0], dtype=np.int32)
+    offsets = np.array([[0.0, 0, 0], [0, 1.0, 0]])
+    axes = np.ascontiguousarray(np.broadcast_to(np.eye(3), (2, 3, 3)))
+    dofs = np.array([[3, 4, 5], [6, 7, 8]], dtype=np.int32)
+    poses = np.zeros((2, N_DOF))
+    rot = np.empty((2, 2, 3, 3)); start = np.empty((2, 2, 3)); end = np.empty((2, 2, 3))  # noqa: E702
+    _forward_kinematics(poses, parents, offsets, axes, dofs, rot, start, end)
+    anc = ancestor_table(parents)
+    pts = np.empty((2, 1, 3)); jac = np.empty((2, 1, 3, N_DOF))  # noqa: E702
+    _marker_points(poses, parents, offsets, axes, dofs, np.array([1], dtype=np.int32),
+                   np.zeros((1, 3)), anc, pts, jac, True)

@@ -1,0 +1,194 @@
+"""The 36-DoF pose vector of the method, and its mapping from and to AMC frames.
+
+q (36,) float64: root translation in metres (world, Y up), then joint angles in radians, in the
+order of `POSE_DOFS`. The other CMU dofs are held at their rest value (0), except that the spine
+(lowerback, upperback, thorax) is folded into `upperback` and the neck (lowerneck, upperneck,
+head) into `lowerneck` rx/rz + `head` ry, so the chest and head keep their orientation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from edgemocap.skeleton.asf import AmcMotion
+from edgemocap.skeleton.skeleton import Skeleton
+
+POSE_DOFS: tuple[tuple[str, str], ...] = (
+    ("root", "tx"), ("root", "ty"), ("root", "tz"),
+    ("root", "rx"), ("root", "ry"), ("root", "rz"),
+    ("upperback", "rx"), ("upperback", "ry"), ("upperback", "rz"),
+    ("lclavicle", "ry"), ("lclavicle", "rz"),
+    ("rclavicle", "ry"), ("rclavicle", "rz"),
+    ("lhumerus", "rx"), ("lhumerus", "ry"), ("lhumerus", "rz"),
+    ("rhumerus", "rx"), ("rhumerus", "ry"), ("rhumerus", "rz"),
+    ("lradius", "rx"), ("rradius", "rx"),
+    ("lowerneck", "rx"), ("lowerneck", "rz"),
+    ("head", "ry"),
+    ("lfemur", "rx"), ("lfemur", "ry"), ("lfemur", "rz"),
+    ("rfemur", "rx"), ("rfemur", "ry"), ("rfemur", "rz"),
+    ("ltibia", "rx"), ("rtibia", "rx"),
+    ("lfoot", "rx"), ("lfoot", "rz"),
+    ("rfoot", "rx"), ("rfoot", "rz"),
+)
+N_DOF = len(POSE_DOFS)
+assert N_DOF == 36
+ROOT_TRANSLATION = slice(0, 3)
+ROOT_ROTATION = slice(3, 6)
+BODY_ANGLES = slice(6, 36)  # joint angles that do not depend on where the performer stands
+POSE_BONES = tuple(dict.fromkeys(bone for bone, _ in POSE_DOFS))
+# The bones whose AMC rotations are folded into one pose bone (chain order).
+FOLDED_CHAINS = {
+    "upperback": ("lowerback", "upperback", "thorax"),
+    "lowerneck": ("lowerneck", "upperneck", "head"),
+}
+_AXIS = {"rx": 0, "ry": 1, "rz": 2}
+
+
+def dof_index(bone: str, dof: str) -> int:
+    return POSE_DOFS.index((bone, dof))
+
+
+def dof_table(skeleton: Skeleton) -> np.ndarray:
+    """(B, 3) int32: for each bone and rotation axis x/y/z, the index into q, or -1."""
+    table = -np.ones((skeleton.n_bones, 3), dtype=np.int32)
+    for i, (bone, dof) in enumerate(POSE_DOFS):
+        if dof in _AXIS:
+            table[skeleton.index(bone), _AXIS[dof]] = i
+    return table
+
+
+def pose_limits(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds (36,) in pose units from the ASF limits (inf where none).
+
+    A folded dof gets the sum of its chain's limits, since the chain's rotations add up.
+    """
+    lower = np.full(N_DOF, -np.inf)
+    upper = np.full(N_DOF, np.inf)
+    for i, (bone, dof) in enumerate(POSE_DOFS):
+        if bone == "root":
+            continue
+        chain = FOLDED_CHAINS.get(bone, (bone,))
+        if bone == "head":
+            chain = ("head",)
+        lo = hi = 0.0
+        for name in chain:
+            if name not in skeleton.names:
+                continue
+            b = skeleton.index(name)
+            if dof in skeleton.dofs[b]:
+                a, z = skeleton.limits_deg[b][skeleton.dofs[b].index(dof)]
+                lo, hi = lo + a, hi + z
+        if lo < hi:
+            lower[i], upper[i] = np.radians(lo), np.radians(hi)
+    return lower, upper
+
+
+def _local_rotations(amc: AmcMotion, skeleton: Skeleton, bone: str) -> np.ndarray:
+    """(F, 3, 3) local rotations C M C^T of one bone over a motion (identity if absent)."""
+    n = amc.n_frames
+    if bone not in amc.channels or bone not in skeleton.names:
+        return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    b = skeleton.index(bone)
+    values = np.radians(amc.channels[bone])
+    angles = np.zeros((n, 3))
+    for j, dof in enumerate(skeleton.dofs[b]):
+        if dof in _AXIS:
+            angles[:, _AXIS[dof]] = values[:, j]
+    m = Rotation.from_euler("xyz", angles).as_matrix()  # extrinsic x, y, z: Rz Ry Rx
+    c = skeleton.axis_rotations[b]
+    return c @ m @ c.T
+
+
+def _angles_in_frame(local: np.ndarray, skeleton: Skeleton, bone: str) -> np.ndarray:
+    """Inverse of the above: (F, 3) rx, ry, rz of a local rotation in `bone`'s axis frame."""
+    c = skeleton.axis_rotations[skeleton.index(bone)]
+    m = c.T @ local @ c
+    return Rotation.from_matrix(m).as_euler("xyz")
+
+
+def pose_from_amc(amc: AmcMotion, skeleton: Skeleton) -> np.ndarray:
+    """(F, 36) pose vectors from an AMC motion of a skeleton with the CMU bone set."""
+    n = amc.n_frames
+    q = np.zeros((n, N_DOF))
+    root = amc.channels.get("root")
+    if root is None:
+        raise ValueError(f"{amc.path}: no root channel")
+    root_dofs = skeleton.dofs[0]
+    metres = _metres_per_unit(skeleton)
+    for j, dof in enumerate(root_dofs):
+        if dof in ("tx", "ty", "tz"):
+            q[:, "xyz".index(dof[1])] = root[:, j] * metres
+        elif dof in _AXIS:
+            q[:, 3 + _AXIS[dof]] = np.radians(root[:, j])
+    for bone in POSE_BONES[1:]:
+        if bone == "head":  # filled from the folded neck chain
+            continue
+        chain = FOLDED_CHAINS.get(bone)
+        if chain is None:
+            angles = np.zeros((n, 3))
+            if bone in amc.channels:
+                b = skeleton.index(bone)
+                for j, dof in enumerate(skeleton.dofs[b]):
+                    if dof in _AXIS:
+                        angles[:, _AXIS[dof]] = np.radians(amc.channels[bone][:, j])
+        else:
+            local = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+            for name in chain:
+                local = local @ _local_rotations(amc, skeleton, name)
+            angles = _angles_in_frame(local, skeleton, bone)
+            if bone == "lowerneck":  # the neck chain's twist goes to the head's single dof
+                q[:, dof_index("head", "ry")] = angles[:, 1]
+        for i, (b_name, dof) in enumerate(POSE_DOFS):
+            if b_name == bone:
+                q[:, i] += angles[:, _AXIS[dof]]
+    return q
+
+
+# AMC files are in ASF length units; the Skeleton knows metres only. CMU files use 0.45.
+CMU_METRES_PER_UNIT = (1.0 / 0.45) * 0.0254
+
+
+def _metres_per_unit(skeleton: Skeleton) -> float:
+    return CMU_METRES_PER_UNIT
+
+
+def angles_by_bone(q: np.ndarray, skeleton: Skeleton) -> dict[str, list[float]]:
+    """{bone: values in degrees in that bone's ASF dof order} for one pose (JSONL `angles`).
+
+    Every bone of the pose vector with rotation dofs is listed; a dof of the ASF that the pose
+    vector holds fixed is 0. The root lists its rotation only (translation is in `joints`).
+    """
+    out: dict[str, list[float]] = {}
+    by_bone: dict[str, dict[str, float]] = {}
+    for i, (bone, dof) in enumerate(POSE_DOFS):
+        if dof in _AXIS:
+            by_bone.setdefault(bone, {})[dof] = float(np.degrees(q[i]))
+    for bone, values in by_bone.items():
+        dofs = skeleton.dofs[skeleton.index(bone)]
+        out[bone] = [values.get(d, 0.0) for d in dofs if d in _AXIS]
+    return out
+
+
+def amc_frame_from_pose(q: np.ndarray, skeleton: Skeleton) -> dict[str, list[float]]:
+    """One AMC frame {bone: values in ASF dof order, degrees / ASF units} from a pose.
+
+    Bones the pose vector does not drive get their rest value 0.
+    """
+    frame: dict[str, list[float]] = {}
+    per_bone = angles_by_bone(q, skeleton)
+    for b, bone in enumerate(skeleton.names):
+        dofs = skeleton.dofs[b]
+        if not dofs:
+            continue
+        if bone == "root":
+            values = []
+            for dof in dofs:
+                if dof in ("tx", "ty", "tz"):
+                    values.append(float(q["xyz".index(dof[1])] / CMU_METRES_PER_UNIT))
+                else:
+                    values.append(float(np.degrees(q[3 + _AXIS[dof]])))
+            frame[bone] = values
+        else:
+            frame[bone] = per_bone.get(bone, [0.0] * len(dofs))
+    return frame
