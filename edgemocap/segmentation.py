@@ -1,0 +1,611 @@
+"""Person segmentation from a raw depth frame (no SDK user mask).
+
+Steps, all in the camera frame (OpenCV: x right, y down, z forward, metres):
+
+1. Floor: RANSAC plane through 3 back-projected points from a sparse grid over the lower part
+   of the image, kept only if its normal is within `floor_max_tilt_deg` of camera up (-y) and
+   the camera is above it; refit by least squares on its inliers. The previous frame's plane is
+   re-used (refit only) while it still has most of its inliers, which is the common case and
+   costs one pass over the grid.
+2. Candidates, on a 2x downsampled grid: valid depth, nearer than `max_depth_m`, and more than
+   `floor_margin_m` above the floor.
+3. Connected components with depth-aware 8-connectivity (neighbours join only if
+   |dz| < `connect_dz_m` + `connect_dz_per_m` * z), so a second person further back or a wall
+   behind the performer stays separate. Each component's extent is measured in the world frame
+   (height, width across, depth along); person-sized components near the image's centre line
+   are scored by pixel count, with a bonus for overlap with the previous frame's mask.
+4. The winning component is brought back to full resolution (each pixel checked against its
+   grid cell's depth).
+
+World frame (`world_from_camera`): Y = floor normal (up), X = camera x projected onto the floor,
+Z = X x Y (horizontal, towards the camera), origin = the camera centre's foot on the floor.
+Without a floor: Y = camera up (-y), X = camera x, Z = -z, origin at the camera.
+
+All kernels here are serial: each pass is well under a millisecond, and on a 2-core box shared
+with the camera thread a parallel region waits for a descheduled worker (measured: 1.3 ms serial
+vs 16 ms with 2 OpenMP threads while another process kept one core busy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.errors import ConfigError
+from edgemocap.frames import CameraIntrinsics
+
+# a full-resolution pixel may join through its own grid cell or one of its 4 neighbours
+_NEIGHBOUR_DI = np.array([0, 0, 1, 0, -1], dtype=np.int64)
+_NEIGHBOUR_DJ = np.array([0, 1, 0, -1, 0], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    """Tunable values of `segment_person`. Distances in metres, angles in degrees."""
+
+    max_depth_m: float = 5.0  # background cut: farther pixels are never the person
+    floor_search_from: float = 0.35  # fraction of the image height where the floor search starts
+    floor_grid_step_px: int = 8  # spacing of the floor-search sample grid
+    floor_max_tilt_deg: float = 35.0  # plane normal vs camera up
+    floor_inlier_m: float = 0.03
+    floor_min_points: int = 120  # inliers needed to accept a floor
+    floor_ransac_iterations: int = 80
+    floor_reuse_fraction: float = 0.7  # reuse previous plane if it keeps this share of inliers
+    floor_margin_m: float = 0.05  # points closer to the floor than this are floor
+    connect_dz_m: float = 0.05  # depth step that still connects neighbouring grid cells ...
+    connect_dz_per_m: float = 0.01  # ... plus this much per metre of depth (slanted surfaces)
+    min_height_m: float = 0.8  # person-like vertical extent
+    max_height_m: float = 2.3
+    max_width_m: float = 2.0  # across the view; 2.0 rather than 1.5 so a T-pose still passes
+    max_depth_extent_m: float = 1.5  # along the view (rejects side walls)
+    min_cells: int = 60  # components smaller than this (on the 2x grid) are ignored
+    max_center_offset: float = 0.85  # |column centroid - cx| / (width / 2)
+    max_fill: float = 0.8  # components covering more of their image bounding box are boxes
+    previous_bonus: float = 4.0  # score multiplier for full overlap with the previous mask
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not np.isfinite(value) or value < 0:
+                raise ConfigError(f"segmentation.{f.name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= self.floor_search_from < 1.0:
+            raise ConfigError("segmentation.floor_search_from must be in [0, 1)")
+        if self.floor_grid_step_px < 1 or self.floor_ransac_iterations < 1:
+            raise ConfigError("segmentation.floor_grid_step_px and floor_ransac_iterations must be >= 1")
+        if not 0.0 < self.floor_max_tilt_deg < 90.0:
+            raise ConfigError("segmentation.floor_max_tilt_deg must be in (0, 90)")
+        if self.min_height_m >= self.max_height_m:
+            raise ConfigError("segmentation.min_height_m must be below max_height_m")
+        if self.max_depth_m <= 0:
+            raise ConfigError("segmentation.max_depth_m must be > 0")
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The person mask of one frame and the floor found on the way.
+
+    mask: (H, W) bool, True = the tracked person.
+    floor_plane: (4,) float64 (nx, ny, nz, d), n . p + d = 0 for camera-frame points p (metres),
+        n unit, pointing up (towards the camera's side, d > 0 = camera height); None if no floor.
+    world_from_camera: (4, 4) float64 rigid transform camera frame -> world frame (module doc).
+    n_pixels: number of True pixels in mask.
+    bbox: (top, left, bottom, right) int, full-resolution pixels, bottom/right exclusive;
+        (0, 0, 0, 0) when the mask is empty.
+    floor_inliers: number of floor-grid samples on the plane (0 when no floor); lets the next
+        frame decide whether the plane still fits.
+    """
+
+    mask: np.ndarray
+    floor_plane: np.ndarray | None
+    world_from_camera: np.ndarray
+    n_pixels: int
+    bbox: tuple
+    floor_inliers: int = 0
+
+    @property
+    def camera_height_m(self) -> float | None:
+        return None if self.floor_plane is None else float(self.floor_plane[3])
+
+
+# --------------------------------------------------------------------------------------------
+# kernels
+# --------------------------------------------------------------------------------------------
+
+
+@jit
+def _floor_samples(depth, fx, fy, cx, cy, row0, step, max_depth):
+    """Back-project a sparse grid of the image's lower part: (n, 3) float64."""
+    h, w = depth.shape
+    nr = (h - row0 + step - 1) // step
+    nc = (w + step - 1) // step
+    out = np.empty((nr * nc, 3))
+    n = 0
+    off = step // 2
+    for r in range(row0 + off, h, step):
+        for c in range(off, w, step):
+            z = depth[r, c]
+            if z > 0.0 and z < max_depth:
+                out[n, 0] = (c - cx) * z / fx
+                out[n, 1] = (r - cy) * z / fy
+                out[n, 2] = z
+                n += 1
+    return out[:n]
+
+
+@jit
+def _count_inliers(pts, plane, tol):
+    n = 0
+    for i in range(pts.shape[0]):
+        dist = plane[0] * pts[i, 0] + plane[1] * pts[i, 1] + plane[2] * pts[i, 2] + plane[3]
+        if abs(dist) < tol:
+            n += 1
+    return n
+
+
+@jit
+def _ransac_plane(pts, iterations, tol, cos_tilt, seed):
+    """Best plane (4,) by inlier count among 3-point hypotheses whose normal is within the tilt
+    of camera up (0, -1, 0) and which pass below the camera (d > 0). count 0 = none found."""
+    n = pts.shape[0]
+    best = np.zeros(4)
+    best_count = 0
+    if n < 3:
+        return best, 0
+    state = np.uint64(seed * 2654435761 + 88172645463325252)
+    for _ in range(iterations):
+        idx = np.empty(3, np.int64)
+        for k in range(3):
+            # xorshift64
+            state ^= state << np.uint64(13)
+            state ^= state >> np.uint64(7)
+            state ^= state << np.uint64(17)
+            idx[k] = np.int64(state % np.uint64(n))
+        if idx[0] == idx[1] or idx[1] == idx[2] or idx[0] == idx[2]:
+            continue
+        a = pts[idx[0]]
+        b = pts[idx[1]]
+        c = pts[idx[2]]
+        e1 = b - a
+        e2 = c - a
+        nx = e1[1] * e2[2] - e1[2] * e2[1]
+        ny = e1[2] * e2[0] - e1[0] * e2[2]
+        nz = e1[0] * e2[1] - e1[1] * e2[0]
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm < 1e-9:
+            continue
+        if ny > 0.0:  # point up = towards -y
+            norm = -norm
+        nx /= norm
+        ny /= norm
+        nz /= norm
+        if -ny < cos_tilt:
+            continue
+        d = -(nx * a[0] + ny * a[1] + nz * a[2])
+        if d <= 0.05:
+            continue
+        count = 0
+        for i in range(n):
+            if abs(nx * pts[i, 0] + ny * pts[i, 1] + nz * pts[i, 2] + d) < tol:
+                count += 1
+        if count > best_count:
+            best_count = count
+            best[0] = nx
+            best[1] = ny
+            best[2] = nz
+            best[3] = d
+    return best, best_count
+
+
+@jit
+def _grid_candidates(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid):
+    """zgrid[i, j] = depth of pixel (2i, 2j) if it is a candidate, else 0."""
+    h2, w2 = zgrid.shape
+    for i in range(h2):
+        r = 2 * i
+        by = (r - cy) / fy
+        for j in range(w2):
+            c = 2 * j
+            z = depth[r, c]
+            ok = z > 0.0 and z < max_depth
+            if ok and has_floor:
+                bx = (c - cx) / fx
+                height = z * (plane[0] * bx + plane[1] * by + plane[2]) + plane[3]
+                ok = height > margin
+            zgrid[i, j] = z if ok else 0.0
+
+
+@jit
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@jit
+def _union(parent, a, b):
+    """Join the sets of provisional labels a and b; the smaller label becomes the root."""
+    ra = _find(parent, a)
+    rb = _find(parent, b)
+    if ra < rb:
+        parent[rb] = ra
+    elif rb < ra:
+        parent[ra] = rb
+    return min(ra, rb)
+
+
+@jit
+def _connected(a, b, dz0, dz1):
+    if b <= 0.0:
+        return False
+    return abs(a - b) < dz0 + dz1 * a
+
+
+@jit
+def _components(zgrid, dz0, dz1, eight, parent, comp):
+    """Label depth-connected components of zgrid > 0 (one raster scan with provisional labels
+    and union-find over the labels, then a relabelling pass). comp[i, j] = component id, or -1.
+    Returns the number of components; ids are in raster order of their first cell."""
+    h2, w2 = zgrid.shape
+    n_prov = 0
+    for i in range(h2):
+        for j in range(w2):
+            z = zgrid[i, j]
+            if z <= 0.0:
+                comp[i, j] = -1
+                continue
+            lab = -1
+            if j > 0 and _connected(z, zgrid[i, j - 1], dz0, dz1):
+                lab = comp[i, j - 1]
+            if i > 0:
+                for dj in range(-1 if eight else 0, 2 if eight else 1):
+                    jj = j + dj
+                    if jj < 0 or jj >= w2:
+                        continue
+                    if _connected(z, zgrid[i - 1, jj], dz0, dz1):
+                        other = comp[i - 1, jj]
+                        if lab < 0:
+                            lab = other
+                        elif other != lab:
+                            lab = _union(parent, lab, other)
+            if lab < 0:
+                lab = n_prov
+                parent[lab] = lab
+                n_prov += 1
+            comp[i, j] = lab
+    # parents always point to smaller labels: one increasing pass resolves every root
+    n = 0
+    for k in range(n_prov):
+        if parent[k] == k:
+            parent[k] = -(n + 1)  # final id n, encoded negative to mark roots
+            n += 1
+        else:
+            root = parent[k]
+            while root >= 0:
+                root = parent[root]
+            parent[k] = root
+    for i in range(h2):
+        for j in range(w2):
+            lab = comp[i, j]
+            if lab >= 0:
+                comp[i, j] = -parent[lab] - 1
+    return n
+
+
+@jit
+def _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask, has_prev):
+    """Per component: 0 count, 1 column sum, 2 rmin, 3 rmax, 4 cmin, 5 cmax, 6/7 world x min/max,
+    8/9 world y min/max, 10/11 world z min/max, 12 cells inside the previous mask.
+    Only every second grid row is visited (extents are within one cell, 2 image rows; counts
+    and sums are of the visited cells): this pass is the costliest after the labelling."""
+    stats = np.empty((n_comp, 13))
+    for k in range(n_comp):
+        for q in range(1, 13, 2):
+            stats[k, q - 1] = -1e9
+            stats[k, q] = -1e9
+        stats[k, 0] = 0.0
+        stats[k, 1] = 0.0
+        stats[k, 12] = 0.0
+    # minima are stored negated so every update is a max
+    h2, w2 = zgrid.shape
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    for i in range(0, h2, 2):
+        by = (2 * i - cy) / fy
+        for j in range(w2):
+            k = comp[i, j]
+            if k < 0:
+                continue
+            z = np.float64(zgrid[i, j])
+            px = (2 * j - cx) / fx * z
+            py = by * z
+            wx = r00 * px + r01 * py + r02 * z + trans[0]
+            wy = r10 * px + r11 * py + r12 * z + trans[1]
+            wz = r20 * px + r21 * py + r22 * z + trans[2]
+            stats[k, 0] += 1.0
+            stats[k, 1] += j
+            stats[k, 2] = max(stats[k, 2], -i)
+            stats[k, 3] = max(stats[k, 3], i)
+            stats[k, 4] = max(stats[k, 4], -j)
+            stats[k, 5] = max(stats[k, 5], j)
+            stats[k, 6] = max(stats[k, 6], -wx)
+            stats[k, 7] = max(stats[k, 7], wx)
+            stats[k, 8] = max(stats[k, 8], -wy)
+            stats[k, 9] = max(stats[k, 9], wy)
+            stats[k, 10] = max(stats[k, 10], -wz)
+            stats[k, 11] = max(stats[k, 11], wz)
+            if has_prev and prev_mask[2 * i, 2 * j]:
+                stats[k, 12] += 1.0
+    for k in range(n_comp):
+        for q in range(2, 12, 2):
+            stats[k, q] = -stats[k, q]
+    return stats
+
+
+@jit
+def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp, label,
+               dz0, dz1, r0, r1, c0, c1, mask):
+    """Full-resolution mask inside rows r0:r1, cols c0:c1: a pixel joins when its own grid cell
+    or a 4-neighbour cell belongs to `label` at a connected depth.
+    Returns (n_pixels, top, left, bottom, right) with bottom/right exclusive."""
+    h2, w2 = zgrid.shape
+    n = 0
+    top, left, bottom, right = r1, c1, r0, c0
+    for r in range(r0, r1):
+        by = (r - cy) / fy
+        i = r // 2
+        for c in range(c0, c1):
+            z = depth[r, c]
+            if not (z > 0.0 and z < max_depth):
+                continue
+            j = c // 2
+            ok = comp[i, j] == label and _connected(z, zgrid[i, j], dz0, dz1)
+            q = 1
+            while not ok and q < 5:
+                ii = i + _NEIGHBOUR_DI[q]
+                jj = j + _NEIGHBOUR_DJ[q]
+                q += 1
+                if ii < 0 or jj < 0 or ii >= h2 or jj >= w2:
+                    continue
+                ok = comp[ii, jj] == label and _connected(z, zgrid[ii, jj], dz0, dz1)
+            if not ok:
+                continue
+            if has_floor:
+                bx = (c - cx) / fx
+                if z * (plane[0] * bx + plane[1] * by + plane[2]) + plane[3] <= margin:
+                    continue
+            mask[r, c] = True
+            n += 1
+            top = min(top, r)
+            bottom = max(bottom, r + 1)
+            left = min(left, c)
+            right = max(right, c + 1)
+    if n == 0:
+        return 0, 0, 0, 0, 0
+    return n, top, left, bottom, right
+
+
+@jit
+def _choose_component(stats, width, cx, limits):
+    """Index of the best person-like component, or -1. limits: min_cells, min/max height,
+    max width, max depth extent, max centre offset, max fill, previous bonus."""
+    best = -1
+    best_score = -1.0
+    for k in range(stats.shape[0]):
+        s = stats[k]
+        count = 2.0 * s[0]  # stats visit every second grid row
+        if count < limits[0]:
+            continue
+        height = s[9] - s[8]
+        if height < limits[1] or height > limits[2]:
+            continue
+        if s[7] - s[6] > limits[3] or s[11] - s[10] > limits[4]:
+            continue
+        offset = abs(2.0 * s[1] / s[0] - cx) / (0.5 * width)
+        if offset > limits[5]:
+            continue
+        # share of the image-space bounding box covered: a person (head narrower than the
+        # shoulders, a gap between the legs) covers well under a box or cabinet front
+        fill = count / ((s[3] - s[2] + 1.0) * (s[5] - s[4] + 1.0))
+        if fill > limits[6]:
+            continue
+        score = count * (1.0 - 0.5 * offset) * (1.0 + limits[7] * s[12] / s[0])
+        if score > best_score:
+            best_score = score
+            best = k
+    return best
+
+
+@jit
+def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has_prev, margin,
+             max_depth, dz0, dz1, limits, zgrid, comp, parent, mask):
+    """Grid candidates -> components -> choice -> full-resolution mask, in one call.
+    Returns (n_pixels, top, left, bottom, right)."""
+    h, w = depth.shape
+    _grid_candidates(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid)
+    n_comp = _components(zgrid, dz0, dz1, True, parent, comp)
+    stats = _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask, has_prev)
+    label = _choose_component(stats, w, cx, limits)
+    if label < 0:
+        return 0, 0, 0, 0, 0
+    s = stats[label]
+    r0 = max(0, int(s[2]) * 2 - 4)
+    r1 = min(h, int(s[3]) * 2 + 6)
+    c0 = max(0, int(s[4]) * 2 - 2)
+    c1 = min(w, int(s[5]) * 2 + 4)
+    return _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp,
+                      label, dz0, dz1, r0, r1, c0, c1, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+# --------------------------------------------------------------------------------------------
+
+
+@jit
+def _fit_plane_lsq(pts, plane, tol):
+    """Total least-squares refit of `plane` on its inliers among pts (float64 3x3 eigen solve);
+    keeps the normal pointing up (-y). Returns (plane, inlier count of the new plane)."""
+    n = pts.shape[0]
+    sel = np.empty(n, np.bool_)
+    m = 0
+    cen = np.zeros(3)
+    for i in range(n):
+        dist = plane[0] * pts[i, 0] + plane[1] * pts[i, 1] + plane[2] * pts[i, 2] + plane[3]
+        sel[i] = abs(dist) < tol
+        if sel[i]:
+            m += 1
+            cen += pts[i]
+    if m < 3:
+        return plane.copy(), m
+    cen /= m
+    cov = np.zeros((3, 3))
+    for i in range(n):
+        if sel[i]:
+            e = pts[i] - cen
+            for a in range(3):
+                for b in range(3):
+                    cov[a, b] += e[a] * e[b]
+    _, vecs = np.linalg.eigh(cov)
+    nrm = vecs[:, 0].copy()
+    if nrm[1] > 0:
+        nrm = -nrm
+    nrm /= np.sqrt(nrm[0] ** 2 + nrm[1] ** 2 + nrm[2] ** 2)
+    out = np.empty(4)
+    out[:3] = nrm
+    out[3] = -(nrm[0] * cen[0] + nrm[1] * cen[1] + nrm[2] * cen[2])
+    return out, _count_inliers(pts, out, tol)
+
+
+def world_from_camera_transform(floor_plane: np.ndarray | None) -> np.ndarray:
+    """The (4, 4) camera -> world transform of the module convention for a floor plane (or None)."""
+    t = np.eye(4)
+    if floor_plane is None:
+        t[1, 1] = -1.0
+        t[2, 2] = -1.0
+        return t
+    n = np.asarray(floor_plane[:3], dtype=np.float64)
+    d = float(floor_plane[3])
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    x /= np.linalg.norm(x)
+    z = np.cross(x, n)
+    rot = np.stack([x, n, z])
+    foot = -d * n  # the camera centre's foot on the floor, camera frame
+    t[:3, :3] = rot
+    t[:3, 3] = -rot @ foot
+    return t
+
+
+def find_floor(depth: np.ndarray, intrinsics: CameraIntrinsics, previous: Segmentation | None = None,
+               params: SegmentationParams = SegmentationParams()):
+    """The floor plane (4,) or None, and its inlier count on the search grid."""
+    depth = _check_depth(depth, intrinsics)
+    return _find_floor(depth, intrinsics, previous, params)
+
+
+def _find_floor(depth, intr, previous, p):
+    row0 = int(p.floor_search_from * intr.height)
+    pts = _floor_samples(depth, intr.fx, intr.fy, intr.cx, intr.cy, row0, int(p.floor_grid_step_px),
+                         float(p.max_depth_m + 1.5))
+    tol = p.floor_inlier_m
+    if previous is not None and previous.floor_plane is not None:
+        count = _count_inliers(pts, previous.floor_plane, tol)
+        if count >= max(p.floor_min_points, p.floor_reuse_fraction * previous.floor_inliers):
+            plane, count = _fit_plane_lsq(pts, np.asarray(previous.floor_plane, np.float64), tol)
+            if _plausible_floor(plane, p) and count >= p.floor_min_points:
+                return plane, count
+    cos_tilt = float(np.cos(np.radians(p.floor_max_tilt_deg)))
+    plane, count = _ransac_plane(pts, int(p.floor_ransac_iterations), tol, cos_tilt, 12345)
+    if count < p.floor_min_points:
+        return None, 0
+    for _ in range(2):
+        plane, count = _fit_plane_lsq(pts, plane, tol)
+    if not _plausible_floor(plane, p) or count < p.floor_min_points:
+        return None, 0
+    return plane, count
+
+
+def _plausible_floor(plane, p):
+    return plane[3] > 0.05 and -plane[1] >= np.cos(np.radians(p.floor_max_tilt_deg))
+
+
+def _check_depth(depth, intrinsics: CameraIntrinsics) -> np.ndarray:
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(
+            f"depth must be ({intrinsics.height}, {intrinsics.width}) like the intrinsics, "
+            f"got shape {depth.shape}")
+    if depth.dtype != np.float32 or not depth.flags.c_contiguous:
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+    return depth
+
+
+class _Buffers:
+    """Scratch arrays of one image size, reused between frames (the caller keeps none)."""
+
+    def __init__(self, h2, w2):
+        self.zgrid = np.zeros((h2, w2), np.float32)
+        self.comp = np.zeros((h2, w2), np.int32)
+        self.parent = np.zeros(h2 * w2, np.int64)
+
+
+_buffers: dict = {}
+
+
+def _get_buffers(h2, w2):
+    buf = _buffers.get((h2, w2))
+    if buf is None:
+        buf = _buffers[(h2, w2)] = _Buffers(h2, w2)
+    return buf
+
+
+def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
+                   previous: Segmentation | None = None,
+                   params: SegmentationParams = SegmentationParams()) -> Segmentation:
+    """Segment the tracked person in a depth frame.
+
+    depth: (H, W) float32 metres along the optical axis, 0 = missing (other dtypes converted).
+    previous: the last frame's result; its floor is re-used when it still fits and its mask
+        breaks ties between person-like components (keeps tracking the same person).
+    Returns a Segmentation; its mask is empty (n_pixels 0) when nothing person-like is seen.
+    Not thread-safe (module-level scratch buffers); call from one worker thread.
+    """
+    depth = _check_depth(depth, intrinsics)
+    p = params
+    intr = intrinsics
+    h, w = depth.shape
+    plane, floor_count = _find_floor(depth, intr, previous, p)
+    has_floor = plane is not None
+    plane_arr = plane if has_floor else np.zeros(4)
+    world = world_from_camera_transform(plane)
+
+    buf = _get_buffers((h + 1) // 2, (w + 1) // 2)
+    has_prev = previous is not None and previous.n_pixels > 0 and previous.mask.shape == depth.shape
+    prev_mask = previous.mask if has_prev else _NO_MASK
+    limits = np.array([p.min_cells, p.min_height_m, p.max_height_m, p.max_width_m,
+                       p.max_depth_extent_m, p.max_center_offset, p.max_fill, p.previous_bonus])
+    mask = np.zeros((h, w), np.bool_)
+    n_pixels, top, left, bottom, right = _segment(
+        depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, world[:3, :3].copy(),
+        world[:3, 3].copy(), prev_mask, has_prev, p.floor_margin_m, p.max_depth_m,
+        p.connect_dz_m, p.connect_dz_per_m, limits, buf.zgrid, buf.comp, buf.parent, mask)
+    return Segmentation(mask, plane, world, int(n_pixels), (int(top), int(left), int(bottom),
+                        int(right)), floor_count)
+
+
+_NO_MASK = np.zeros((1, 1), np.bool_)
+
+
+def warmup() -> None:
+    """Compile every kernel of this module on a tiny synthetic frame."""
+    intr = CameraIntrinsics(32, 24, 26.0, 26.0, 15.5, 11.5)
+    rows = np.arange(24, dtype=np.float32)[:, None]
+    depth = np.where(rows > 12, 1.2 * 26.0 / np.maximum(rows - 11.5, 0.5), 2.0)
+    depth = np.ascontiguousarray(np.broadcast_to(depth, (24, 32)), dtype=np.float32)
+    seg = segment_person(depth, intr, params=SegmentationParams(floor_min_points=3, min_cells=1,
+                                                                min_height_m=0.0 + 1e-3))
+    segment_person(depth, intr, previous=seg,
+                   params=SegmentationParams(floor_min_points=3, min_cells=1, min_height_m=1e-3))
