@@ -114,8 +114,7 @@ class BvhLayout:
         if world_transform is not None:
             world_transform = np.asarray(world_transform, dtype=np.float64)
             root = root @ world_transform[:3, :3].T + world_transform[:3, 3]
-            rot = rot.copy()
-            rot[:, 0] = world_transform[:3, :3] @ rot[:, 0]
+            rot = world_transform[:3, :3] @ rot  # every bone turns with the body
         local = local_from_world(self.skeleton, rot)
         values = self.values_from_local(root, local)
         return values[0] if pose.ndim == 1 else values

@@ -56,6 +56,7 @@ class SegmentationParams:
     floor_margin_m: float = 0.05  # points closer to the floor than this are floor
     connect_dz_m: float = 0.05  # depth step that still connects neighbouring grid cells ...
     connect_dz_per_m: float = 0.01  # ... plus this much per metre of depth (slanted surfaces)
+    eight_connected: bool = False  # 4-connectivity is ~1.5x cheaper; limbs are cells wide
     min_height_m: float = 0.8  # person-like vertical extent
     max_height_m: float = 2.3
     max_width_m: float = 2.0  # across the view; 2.0 rather than 1.5 so a T-pose still passes
@@ -346,43 +347,56 @@ def _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask,
 
 
 @jit
+def _pixel_joins(z, i, j, label, zgrid, comp, dz0, dz1):
+    h2, w2 = zgrid.shape
+    for q in range(5):
+        ii = i + _NEIGHBOUR_DI[q]
+        jj = j + _NEIGHBOUR_DJ[q]
+        if ii < 0 or jj < 0 or ii >= h2 or jj >= w2:
+            continue
+        if comp[ii, jj] == label and _connected(z, zgrid[ii, jj], dz0, dz1):
+            return True
+    return False
+
+
+@jit
 def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp, label,
-               dz0, dz1, r0, r1, c0, c1, mask):
-    """Full-resolution mask inside rows r0:r1, cols c0:c1: a pixel joins when its own grid cell
-    or a 4-neighbour cell belongs to `label` at a connected depth.
+               dz0, dz1, i0, i1, j0, j1, mask):
+    """Full-resolution mask for grid cells i0:i1, j0:j1: a pixel joins when its own grid cell
+    or a 4-neighbour cell belongs to `label` at a connected depth (and it is off the floor).
+    Cells with no `label` among themselves and their neighbours are skipped whole.
     Returns (n_pixels, top, left, bottom, right) with bottom/right exclusive."""
+    h, w = depth.shape
     h2, w2 = zgrid.shape
     n = 0
-    top, left, bottom, right = r1, c1, r0, c0
-    for r in range(r0, r1):
-        by = (r - cy) / fy
-        i = r // 2
-        for c in range(c0, c1):
-            z = depth[r, c]
-            if not (z > 0.0 and z < max_depth):
+    top, left, bottom, right = h, w, 0, 0
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            near = comp[i, j] == label
+            if not near:
+                near = ((i > 0 and comp[i - 1, j] == label) or (i + 1 < h2 and comp[i + 1, j] == label)
+                        or (j > 0 and comp[i, j - 1] == label)
+                        or (j + 1 < w2 and comp[i, j + 1] == label))
+            if not near:
                 continue
-            j = c // 2
-            ok = comp[i, j] == label and _connected(z, zgrid[i, j], dz0, dz1)
-            q = 1
-            while not ok and q < 5:
-                ii = i + _NEIGHBOUR_DI[q]
-                jj = j + _NEIGHBOUR_DJ[q]
-                q += 1
-                if ii < 0 or jj < 0 or ii >= h2 or jj >= w2:
-                    continue
-                ok = comp[ii, jj] == label and _connected(z, zgrid[ii, jj], dz0, dz1)
-            if not ok:
-                continue
-            if has_floor:
-                bx = (c - cx) / fx
-                if z * (plane[0] * bx + plane[1] * by + plane[2]) + plane[3] <= margin:
-                    continue
-            mask[r, c] = True
-            n += 1
-            top = min(top, r)
-            bottom = max(bottom, r + 1)
-            left = min(left, c)
-            right = max(right, c + 1)
+            for r in range(2 * i, min(2 * i + 2, h)):
+                by = (r - cy) / fy
+                for c in range(2 * j, min(2 * j + 2, w)):
+                    z = depth[r, c]
+                    if not (z > 0.0 and z < max_depth):
+                        continue
+                    if not _pixel_joins(z, i, j, label, zgrid, comp, dz0, dz1):
+                        continue
+                    if has_floor:
+                        bx = (c - cx) / fx
+                        if z * (plane[0] * bx + plane[1] * by + plane[2]) + plane[3] <= margin:
+                            continue
+                    mask[r, c] = True
+                    n += 1
+                    top = min(top, r)
+                    bottom = max(bottom, r + 1)
+                    left = min(left, c)
+                    right = max(right, c + 1)
     if n == 0:
         return 0, 0, 0, 0, 0
     return n, top, left, bottom, right
@@ -421,23 +435,25 @@ def _choose_component(stats, width, cx, limits):
 
 @jit
 def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has_prev, margin,
-             max_depth, dz0, dz1, limits, zgrid, comp, parent, mask):
+             max_depth, dz0, dz1, eight, limits, zgrid, comp, parent, mask):
     """Grid candidates -> components -> choice -> full-resolution mask, in one call.
     Returns (n_pixels, top, left, bottom, right)."""
     h, w = depth.shape
     _grid_candidates(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid)
-    n_comp = _components(zgrid, dz0, dz1, True, parent, comp)
+    n_comp = _components(zgrid, dz0, dz1, eight, parent, comp)
     stats = _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask, has_prev)
     label = _choose_component(stats, w, cx, limits)
     if label < 0:
         return 0, 0, 0, 0, 0
     s = stats[label]
-    r0 = max(0, int(s[2]) * 2 - 4)
-    r1 = min(h, int(s[3]) * 2 + 6)
-    c0 = max(0, int(s[4]) * 2 - 2)
-    c1 = min(w, int(s[5]) * 2 + 4)
+    h2, w2 = zgrid.shape
+    # stats visited every second grid row: widen the row range by 2 cells
+    i0 = max(0, int(s[2]) - 2)
+    i1 = min(h2, int(s[3]) + 3)
+    j0 = max(0, int(s[4]) - 1)
+    j1 = min(w2, int(s[5]) + 2)
     return _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp,
-                      label, dz0, dz1, r0, r1, c0, c1, mask)
+                      label, dz0, dz1, i0, i1, j0, j1, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -591,7 +607,7 @@ def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
     n_pixels, top, left, bottom, right = _segment(
         depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, world[:3, :3].copy(),
         world[:3, 3].copy(), prev_mask, has_prev, p.floor_margin_m, p.max_depth_m,
-        p.connect_dz_m, p.connect_dz_per_m, limits, buf.zgrid, buf.comp, buf.parent, mask)
+        p.connect_dz_m, p.connect_dz_per_m, p.eight_connected, limits, buf.zgrid, buf.comp, buf.parent, mask)
     return Segmentation(mask, plane, world, int(n_pixels), (int(top), int(left), int(bottom),
                         int(right)), floor_count)
 

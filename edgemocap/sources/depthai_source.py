@@ -53,6 +53,8 @@ def intrinsics_from_matrix(matrix, width: int, height: int) -> CameraIntrinsics 
 def _frame_intrinsics(msg, width: int, height: int) -> CameraIntrinsics | None:
     try:
         transformation = msg.getTransformation()
+        if hasattr(transformation, "isValid") and not transformation.isValid():
+            return None  # a frame made without setTransformation: identity K, size (0, 0)
         matrix = transformation.getIntrinsicMatrix()
         size = transformation.getSize()
     except (AttributeError, RuntimeError):
@@ -60,7 +62,9 @@ def _frame_intrinsics(msg, width: int, height: int) -> CameraIntrinsics | None:
     intr = intrinsics_from_matrix(matrix, width, height)
     if intr is None:
         return None
-    if size and tuple(size) != (width, height) and size[0] > 0 and size[1] > 0:
+    if not size or size[0] <= 0 or size[1] <= 0:
+        return None
+    if tuple(size) != (width, height):
         sx, sy = width / size[0], height / size[1]
         intr = CameraIntrinsics(width, height, intr.fx * sx, intr.fy * sy,
                                 intr.cx * sx, intr.cy * sy)

@@ -1,0 +1,1 @@
+"""Synthetic bodies: a primitive body model, a depth + part-label renderer, a sensor model."""

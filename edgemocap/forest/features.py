@@ -1,0 +1,155 @@
+"""Depth-difference features of Shotton et al. (CVPR 2011).
+
+    f(x) = d(x + u / d(x)) - d(x + v / d(x))
+
+x: a foreground pixel; d: depth in metres; u, v: offsets in pixel*metres (column, row), divided by
+the depth at x so a feature covers the same body extent at any distance (an offset of u px*m is
+u / fx metres sideways). Probes are rounded to the nearest pixel; a probe outside the image or on
+background (mask False or depth 0) reads BACKGROUND_DEPTH_M. The difference is clipped to
++-FEATURE_CLIP_M, so "probe on background" is one value whatever the depth at x.
+A unary feature has v = 0: f = d(x + u / d) - d(x).
+
+Kernels read a "probe image": depth where the mask is set, BACKGROUND_DEPTH_M elsewhere
+(`probe_image`), so each probe is one load.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit, pjit, prange
+
+BACKGROUND_DEPTH_M = 10.0
+FEATURE_CLIP_M = 2.0
+
+
+@dataclass(frozen=True)
+class FeatureTable:
+    """Candidate features: offsets u, v (n, 2) float32 pixel*metres, (column, row) order."""
+
+    u: np.ndarray
+    v: np.ndarray
+
+    def __post_init__(self):
+        for name in ("u", "v"):
+            a = getattr(self, name)
+            if a.ndim != 2 or a.shape[1] != 2 or a.dtype != np.float32:
+                raise ValueError(f"FeatureTable.{name} must be (n, 2) float32, got {a.shape} {a.dtype}")
+        if self.u.shape != self.v.shape:
+            raise ValueError("FeatureTable.u and .v must have the same shape")
+
+    def __len__(self) -> int:
+        return self.u.shape[0]
+
+
+def make_feature_table(n_features: int, max_offset_px_m: float = 250.0, seed: int = 0,
+                       unary_fraction: float = 0.25) -> FeatureTable:
+    """Random offsets, uniform in [-max, max]^2 pixel*metres; `unary_fraction` of them with
+    v = 0 (depth relative to the pixel itself). Same seed, same table."""
+    if n_features < 1:
+        raise ValueError("n_features must be >= 1")
+    if not max_offset_px_m > 0:
+        raise ValueError("max_offset_px_m must be > 0")
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-max_offset_px_m, max_offset_px_m, (n_features, 2))
+    v = rng.uniform(-max_offset_px_m, max_offset_px_m, (n_features, 2))
+    n_unary = int(round(unary_fraction * n_features))
+    v[rng.permutation(n_features)[:n_unary]] = 0.0
+    return FeatureTable(u.astype(np.float32), v.astype(np.float32))
+
+
+@pjit
+def _probe_image(depth, mask, background, out):
+    h, w = depth.shape
+    for r in prange(h):
+        for c in range(w):
+            z = depth[r, c]
+            out[r, c] = z if (mask[r, c] and z > 0.0) else background
+
+
+def probe_image(depth: np.ndarray, mask: np.ndarray | None = None, out: np.ndarray | None = None,
+                background: float = BACKGROUND_DEPTH_M) -> np.ndarray:
+    """(H, W) float32: depth where mask (default: depth > 0) is set, `background` elsewhere."""
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be 2-D, got shape {depth.shape}")
+    mask = depth > 0 if mask is None else np.ascontiguousarray(mask, dtype=np.bool_)
+    if mask.shape != depth.shape:
+        raise ValueError(f"mask shape {mask.shape} differs from depth shape {depth.shape}")
+    if out is None:
+        out = np.empty(depth.shape, np.float32)
+    elif out.shape != depth.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError("out must be a C-contiguous float32 array of the depth's shape")
+    _probe_image(depth, mask, np.float32(background), out)
+    return out
+
+
+@jit
+def _probe(img, r, c, z, ox, oy, background):
+    """Depth at pixel (r, c) + offset (ox, oy) px*m / z, rounded; background outside."""
+    cc = int(np.floor(c + ox / z + np.float32(0.5)))
+    rr = int(np.floor(r + oy / z + np.float32(0.5)))
+    h, w = img.shape
+    if rr < 0 or cc < 0 or rr >= h or cc >= w:
+        return background
+    return img[rr, cc]
+
+
+@jit
+def _feature(img, r, c, z, ux, uy, vx, vy, background, clip):
+    a = _probe(img, r, c, z, ux, uy, background)
+    if vx == 0.0 and vy == 0.0:
+        b = z
+    else:
+        b = _probe(img, r, c, z, vx, vy, background)
+    f = a - b
+    if f > clip:
+        f = clip
+    elif f < -clip:
+        f = -clip
+    return f
+
+
+@pjit
+def _feature_matrix(img, rows, cols, u, v, background, clip, out):
+    n_feat = u.shape[0]
+    for i in prange(rows.shape[0]):
+        r = rows[i]
+        c = cols[i]
+        z = img[r, c]
+        for f in range(n_feat):
+            out[i, f] = _feature(img, r, c, z, u[f, 0], u[f, 1], v[f, 0], v[f, 1], background, clip)
+
+
+def feature_matrix(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, table: FeatureTable,
+                   background: float = BACKGROUND_DEPTH_M, clip: float = FEATURE_CLIP_M,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """Features of pixels (rows[i], cols[i]) of a probe image: (n_pixels, n_features) float32.
+
+    probe: from `probe_image`; every listed pixel must be foreground (depth < background).
+    """
+    probe = np.ascontiguousarray(probe, dtype=np.float32)
+    rows = np.ascontiguousarray(rows, dtype=np.int32)
+    cols = np.ascontiguousarray(cols, dtype=np.int32)
+    if probe.ndim != 2 or rows.ndim != 1 or rows.shape != cols.shape:
+        raise ValueError("probe must be 2-D, rows and cols 1-D of equal length")
+    h, w = probe.shape
+    if rows.size and (rows.min() < 0 or rows.max() >= h or cols.min() < 0 or cols.max() >= w):
+        raise ValueError("pixel coordinates outside the image")
+    if rows.size and not np.all(probe[rows, cols] < background):
+        raise ValueError("feature pixels must be foreground (probe depth < background)")
+    if out is None:
+        out = np.empty((rows.size, len(table)), np.float32)
+    elif out.shape != (rows.size, len(table)) or out.dtype != np.float32:
+        raise ValueError("out must be (n_pixels, n_features) float32")
+    _feature_matrix(probe, rows, cols, table.u, table.v, np.float32(background), np.float32(clip), out)
+    return out
+
+
+def warmup() -> None:
+    depth = np.full((8, 8), 2.0, np.float32)
+    img = probe_image(depth)
+    rows = np.array([3, 4], np.int32)
+    feature_matrix(img, rows, rows, make_feature_table(3, 10.0, 0))

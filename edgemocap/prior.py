@@ -1,0 +1,311 @@
+"""Step 6: the local linear pose model q = q_mean + P_B phi from the K nearest neighbours.
+
+Units. A pose mixes metres (root translation) and radians. The model works in scaled coordinates
+z = scale * q with scale = 1 / translation_scale_m for the root translation and 1 for angles:
+with translation_scale_m = 0.5 m, 1 rad of joint rotation weighs as much as 0.5 m of root
+travel, about the marker displacement a 1 rad rotation causes at a typical limb lever arm. The
+same scaling is used by the prior and smoothness terms of the solver (`prior_matrix`).
+
+Root rotation. The neighbours must be expressed in one frame before they are averaged: the
+caller (`PoseEstimator`) puts them in a local frame whose heading is that of the best match, so
+their root yaw is small and the root's Euler angles (C Rz Ry Rx C^T, ry the yaw, the middle
+angle) stay far from the gimbal lock at ry = +-90 deg and from the +-pi wrap.
+`transform_root` applies a rotation about world +Y (and a translation) to poses by composing
+rotation matrices and re-extracting the Euler angles, never by adding angles.
+
+Model selection. K (from a grid of nested neighbour sets: the K nearest, K in `k_grid`) and B
+(1..b_max) minimise the mean leave-one-out reconstruction error
+    e_k(K, B) = || (I - P_B^(-k) P_B^(-k)T) (z_k - mean^(-k)) ||^2
+where mean^(-k), P_B^(-k) are refitted without sample k. No refits are made: with the scatter
+S = V diag(lambda) V^T of the K samples, removing sample k is the rank-one downdate
+S - gamma d d^T (d = z_k - mean, gamma = K / (K - 1)), and z_k - mean^(-k) = gamma d. In the
+eigenbasis (u = V^T d) the downdated eigenvalues mu are the roots of the secular equation
+1 = gamma sum_i u_i^2 / (lambda_i - mu) (one in each interval between consecutive lambda_i,
+found by bisection), each eigenvector is (diag(lambda) - mu)^-1 u, so the squared projection of
+d on it is 1 / (gamma^2 sum_i u_i^2 / (lambda_i - mu)^2). That is exact (up to the bisection
+tolerance) and costs one symmetric eigendecomposition per K plus O(K B D) per K.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.skeleton.pose import N_DOF, ROOT_ROTATION, ROOT_TRANSLATION
+
+K_GRID = (10, 20, 30, 50)
+B_MAX = 7
+TRANSLATION_SCALE_M = 0.5
+_BISECT_ITERS = 36
+_DEFLATE = 1e-13
+
+
+# ---------------------------------------------------------------------------------------------
+# root frame helpers (world: Y up, right-handed)
+
+
+@jit
+def _euler_matrix(rx, ry, rz):
+    """Rz(rz) Ry(ry) Rx(rx): the ASF dof convention (x applied first)."""
+    cx, sx = np.cos(rx), np.sin(rx)
+    cy, sy = np.cos(ry), np.sin(ry)
+    cz, sz = np.cos(rz), np.sin(rz)
+    m = np.empty((3, 3))
+    m[0, 0] = cz * cy
+    m[0, 1] = cz * sy * sx - sz * cx
+    m[0, 2] = cz * sy * cx + sz * sx
+    m[1, 0] = sz * cy
+    m[1, 1] = sz * sy * sx + cz * cx
+    m[1, 2] = sz * sy * cx - cz * sx
+    m[2, 0] = -sy
+    m[2, 1] = cy * sx
+    m[2, 2] = cy * cx
+    return m
+
+
+@jit
+def _matrix_euler(m, out):
+    """Inverse of `_euler_matrix`: ry in [-pi/2, pi/2], rx, rz in (-pi, pi]."""
+    sy = -m[2, 0]
+    if sy > 1.0:
+        sy = 1.0
+    elif sy < -1.0:
+        sy = -1.0
+    out[1] = np.arcsin(sy)
+    if abs(sy) < 1.0 - 1e-12:
+        out[0] = np.arctan2(m[2, 1], m[2, 2])
+        out[2] = np.arctan2(m[1, 0], m[0, 0])
+    else:  # gimbal lock: put everything in rx
+        out[2] = 0.0
+        out[0] = np.arctan2(-m[1, 2], m[1, 1])
+
+
+@jit
+def _transform_root(poses, yaw, translation, root_axis, out):
+    """out[n] = poses[n] with its root moved by x -> Ry(yaw[n]) x + translation[n]."""
+    eul = np.empty(3)
+    for n in range(poses.shape[0]):
+        c = np.cos(yaw[n])
+        s = np.sin(yaw[n])
+        ry = np.zeros((3, 3))
+        ry[0, 0] = c
+        ry[0, 2] = s
+        ry[1, 1] = 1.0
+        ry[2, 0] = -s
+        ry[2, 2] = c
+        for j in range(poses.shape[1]):
+            out[n, j] = poses[n, j]
+        t0, t1, t2 = poses[n, 0], poses[n, 1], poses[n, 2]
+        out[n, 0] = c * t0 + s * t2 + translation[n, 0]
+        out[n, 1] = t1 + translation[n, 1]
+        out[n, 2] = -s * t0 + c * t2 + translation[n, 2]
+        e = _euler_matrix(poses[n, 3], poses[n, 4], poses[n, 5])
+        # root world rotation W = C E C^T; W' = Ry W  =>  E' = (C^T Ry C) E
+        m = root_axis.T @ ry @ root_axis @ e
+        _matrix_euler(m, eul)
+        out[n, 3] = eul[0]
+        out[n, 4] = eul[1]
+        out[n, 5] = eul[2]
+
+
+def transform_root(poses, yaw, translation, root_axis=None) -> np.ndarray:
+    """Poses (N, 36) or (36,) moved rigidly in the world: x -> Ry(yaw) x + translation.
+
+    yaw: scalar or (N,) radians about +Y; translation: (3,) or (N, 3) metres; root_axis: the
+    skeleton's root axis rotation C (3, 3), identity for CMU skeletons. Body angles unchanged.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    single = poses.ndim == 1
+    poses = np.ascontiguousarray(np.atleast_2d(poses))
+    n = poses.shape[0]
+    yaw = np.ascontiguousarray(np.broadcast_to(np.asarray(yaw, dtype=np.float64), (n,)))
+    translation = np.ascontiguousarray(np.broadcast_to(
+        np.asarray(translation, dtype=np.float64), (n, 3)))
+    axis = np.eye(3) if root_axis is None else np.ascontiguousarray(root_axis, dtype=np.float64)
+    out = np.empty_like(poses)
+    _transform_root(poses, yaw, translation, axis, out)
+    return out[0] if single else out
+
+
+def heading(poses, root_axis=None) -> np.ndarray:
+    """Heading (radians about +Y) of each pose's root: atan2 of the root's forward axis (the
+    rest +Z) projected on the floor. Rotating a pose by yaw h' adds h' to it."""
+    poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))
+    axis = np.eye(3) if root_axis is None else np.asarray(root_axis, dtype=np.float64)
+    out = np.empty(poses.shape[0])
+    for n, q in enumerate(poses):
+        w = axis @ _euler_matrix(q[3], q[4], q[5]) @ axis.T
+        out[n] = np.arctan2(w[0, 2], w[2, 2])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# local linear model
+
+
+@dataclass(frozen=True)
+class LocalPoseModel:
+    """q = mean + diag(1/scale) basis phi.
+
+    mean: (36,) pose units (metres, radians). basis: (36, B) orthonormal, scaled coordinates.
+    scale: (36,) 1/translation_scale_m for the root translation, 1 for angles.
+    k, b: the chosen neighbour count and dimension. cv_error: (len(k_grid), b_max) mean
+    leave-one-out error (scaled units^2; inf where not evaluated). k_grid: the K values tried.
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    scale: np.ndarray
+    k: int
+    b: int
+    cv_error: np.ndarray
+    k_grid: tuple[int, ...]
+
+    def prior_matrix(self) -> np.ndarray:
+        """(36, 36) W with ||(P P^T - I) scale (q - mean)||^2 = (q - mean)^T W (q - mean)."""
+        a = np.eye(N_DOF) - self.basis @ self.basis.T
+        return self.scale[:, None] * a * self.scale[None, :]
+
+
+def pose_scale(translation_scale_m: float = TRANSLATION_SCALE_M) -> np.ndarray:
+    scale = np.ones(N_DOF)
+    scale[ROOT_TRANSLATION] = 1.0 / translation_scale_m
+    return scale
+
+
+@jit
+def _secular_sum(lam, u2, mu, m_count):
+    f = 0.0
+    for i in range(m_count):
+        f += u2[i] / (lam[i] - mu)
+    return f
+
+
+@jit
+def _loo_errors(d, lam, vecs, gamma, b_max, err):
+    """Adds, for each B = 1..b_max, sum over samples k of ||d_k||^2 - sum_{j<B} proj_j^2
+    (downdated eigenvectors) to err[B-1]. d: (K, D) centred samples; lam descending."""
+    n_samples, dim = d.shape
+    u = np.empty(dim)
+    lam_nd = np.empty(dim)  # non-deflated poles (descending) and their u^2
+    u2_nd = np.empty(dim)
+    lam_df = np.empty(dim)  # deflated eigenvalues (stay, zero projection)
+    for k in range(n_samples):
+        norm2 = 0.0
+        for i in range(dim):
+            acc = 0.0
+            for r in range(dim):
+                acc += vecs[r, i] * d[k, r]
+            u[i] = acc
+            norm2 += acc * acc
+        m_nd = 0
+        m_df = 0
+        for i in range(dim):
+            if u[i] * u[i] > _DEFLATE * norm2:
+                lam_nd[m_nd] = lam[i]
+                u2_nd[m_nd] = u[i] * u[i]
+                m_nd += 1
+            else:
+                lam_df[m_df] = lam[i]
+                m_df += 1
+        # merge the secular roots (descending) with the deflated eigenvalues, take b_max
+        taken = 0
+        proj_total = 0.0
+        r_idx = 0  # next secular root
+        f_idx = 0  # next deflated eigenvalue
+        root = 0.0
+        root_proj = 0.0
+        have_root = False
+        while taken < b_max:
+            if not have_root and r_idx < m_nd:
+                hi = lam_nd[r_idx]
+                if r_idx + 1 < m_nd:
+                    lo = lam_nd[r_idx + 1]
+                else:
+                    lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
+                for _ in range(_BISECT_ITERS):
+                    mid = 0.5 * (lo + hi)
+                    if 1.0 - gamma * _secular_sum(lam_nd, u2_nd, mid, m_nd) > 0.0:
+                        lo = mid
+                    else:
+                        hi = mid
+                root = 0.5 * (lo + hi)
+                g = 0.0
+                for i in range(m_nd):
+                    t = lam_nd[i] - root
+                    g += u2_nd[i] / (t * t)
+                root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
+                if root_proj > norm2:
+                    root_proj = norm2
+                have_root = True
+            if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
+                proj_total += root_proj
+                have_root = False
+                r_idx += 1
+            elif f_idx < m_df:
+                f_idx += 1
+            else:
+                break
+            err[taken] += norm2 - proj_total
+            taken += 1
+        while taken < b_max:  # fewer eigenvalues than b_max: residual stays
+            err[taken] += norm2 - proj_total
+            taken += 1
+
+
+def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
+                    translation_scale_m: float = TRANSLATION_SCALE_M,
+                    fixed: tuple[int, int] | None = None) -> LocalPoseModel:
+    """The local linear model of aligned neighbour poses (K_max, 36), nearest first.
+
+    K is taken from k_grid (values above the number of neighbours are dropped; if none is left
+    all neighbours are used), B from 1..min(b_max, K - 2), both by leave-one-out
+    cross-validation (module docstring). fixed=(K, B) skips the selection.
+    """
+    q = np.asarray(neighbours, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != N_DOF or q.shape[0] < 3:
+        raise ValueError(f"neighbours must be (K>=3, {N_DOF}), got {q.shape}")
+    scale = pose_scale(translation_scale_m)
+    z = q * scale
+    if fixed is not None:
+        grid = (int(fixed[0]),)
+    else:
+        grid = tuple(int(k) for k in k_grid if 3 <= k <= z.shape[0]) or (z.shape[0],)
+    cv = np.full((len(grid), b_max), np.inf)
+    fits = []
+    for gi, kk in enumerate(grid):
+        x = z[:kk]
+        mean = x.mean(axis=0)
+        d = np.ascontiguousarray(x - mean)
+        lam, vecs = np.linalg.eigh(d.T @ d)
+        lam = np.ascontiguousarray(lam[::-1])
+        vecs = np.ascontiguousarray(vecs[:, ::-1])
+        fits.append((mean, vecs))
+        if fixed is not None:
+            continue
+        err = np.zeros(b_max)
+        gamma = kk / (kk - 1.0)
+        _loo_errors(d, lam, vecs, gamma, b_max, err)
+        err *= gamma * gamma / kk
+        usable = min(b_max, kk - 2)
+        cv[gi, :usable] = err[:usable]
+    if fixed is not None:
+        gi, b = 0, int(fixed[1])
+    else:
+        gi, bi = np.unravel_index(int(np.argmin(cv)), cv.shape)
+        b = int(bi) + 1
+    mean, vecs = fits[gi]
+    return LocalPoseModel(mean / scale, np.ascontiguousarray(vecs[:, :b]), scale,
+                          int(grid[gi]), b, cv, grid)
+
+
+def warmup() -> None:
+    rng = np.random.default_rng(0)
+    fit_local_model(rng.normal(size=(12, N_DOF)), k_grid=(10,))
+    transform_root(np.zeros(N_DOF), 0.1, np.zeros(3))
+
+
+__all__ = ["LocalPoseModel", "fit_local_model", "transform_root", "heading", "pose_scale",
+           "ROOT_ROTATION"]
