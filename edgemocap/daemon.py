@@ -146,7 +146,7 @@ def load_tracker(config: TrackerConfig):
     """The real tracker. `edgemocap.tracker.Tracker` is the lead's module."""
     from edgemocap.tracker import Tracker
 
-    kwargs = {"actor_path": config.actor}
+    kwargs = {"actor_path": config.actor, "log": log.info}
     if config.forest is not None:
         kwargs["forest_path"] = config.forest
     if config.database is not None:
@@ -218,6 +218,7 @@ class Daemon:
         self.stats = DaemonStats()
         self.stop_event = threading.Event()
         self.fatal_error: Exception | None = None
+        self._first_error: Exception | None = None
         self.sinks: list = []
         self._queue = FrameQueue(self.settings.queue_size)
         self._capture_thread: threading.Thread | None = None
@@ -252,10 +253,16 @@ class Daemon:
         source.open()
         return source
 
-    def _capture(self, source) -> None:
+    def _capture(self, source, failures: int = 0) -> None:
         settings = self.settings
         delay = settings.reconnect_initial_s
-        failures = 0
+        if failures:  # the first open (in run) failed: back off before the next attempt
+            if settings.max_reconnects and failures > settings.max_reconnects:
+                self._give_up(self._first_error, failures)
+                return
+            if self.stop_event.wait(delay):
+                return
+            delay = min(delay * settings.reconnect_factor, settings.reconnect_max_s)
         while not self.stop_event.is_set():
             if source is None:
                 try:
@@ -400,16 +407,19 @@ class Daemon:
         tracker.warmup()
         log.info("tracker warm-up done in %.1f s", time.monotonic() - t0)
         source = None
+        first_failures = 0
         try:
             source = self._open_source()
             log.info("source %s open", source.name)
         except Exception as exc:  # noqa: BLE001 - retried by the capture thread
             with self._lock:
                 self.stats.source_faults += 1
+            first_failures = 1
+            self._first_error = exc
             self._fault("source", "cannot open the source: %s (will retry)", exc)
         fps = (source.fps if source is not None else None) or 30.0
         self._open_sinks(getattr(tracker, "skeleton", None), fps)
-        self._capture_thread = threading.Thread(target=self._capture, args=(source,),
+        self._capture_thread = threading.Thread(target=self._capture, args=(source, first_failures),
                                                 name="capture", daemon=True)
         self._capture_thread.start()
         next_status = time.monotonic() + self.settings.status_interval_s

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from edgemocap._numba import jit, pjit, prange
+from edgemocap._numba import jit, jit_fast, pjit, prange
 from edgemocap.frames import N_PARTS
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
 
@@ -184,6 +184,22 @@ def _exact_one(soa, n, obs_c, present, two_sigma2, out_rt):
     return rho
 
 
+@jit_fast
+def _accumulate(ax, ay, az, bxs, bys, bzs, acc_s, acc_c, acc_y, acc_x1, acc_y1, acc_z1, acc_ss):
+    """One marker's contribution to the per-pose dot products of a chunk (vectorised)."""
+    for j in range(bxs.shape[0]):
+        x = bxs[j]
+        y = bys[j]
+        z = bzs[j]
+        acc_s[j] += ax * z - az * x
+        acc_c[j] += ax * x + az * z
+        acc_y[j] += ay * y
+        acc_x1[j] += x
+        acc_y1[j] += y
+        acc_z1[j] += z
+        acc_ss[j] += x * x + y * y + z * z
+
+
 @jit
 def _smooth_one(angles_soa, n, pred):
     acc = 0.0
@@ -214,7 +230,7 @@ def _knn_blocks(soa, angles_soa, obs_c, present, pred, use_smooth, alpha, beta, 
         hi = heap_i[b]
         size = 0
         exact_count = 0
-        acc = work[b]  # (7, CHUNK) float32: S, C, Y, sx, sy, sz, ss
+        acc = work[b]  # (7, CHUNK) float32: S, C, Y, sum x, sum y, sum z, sum |b|^2
         sm = np.zeros(acc.shape[1], dtype=np.float32)
         rt = np.empty(4)
         n0 = block_start[b]
@@ -222,29 +238,26 @@ def _knn_blocks(soa, angles_soa, obs_c, present, pred, use_smooth, alpha, beta, 
         while n0 < end:
             n1 = min(n0 + acc.shape[1], end)
             m = n1 - n0
-            for r in range(7):
-                for j in range(m):
-                    acc[r, j] = 0.0
+            acc_s = acc[0]
+            acc_c = acc[1]
+            acc_y = acc[2]
+            acc_x1 = acc[3]
+            acc_y1 = acc[4]
+            acc_z1 = acc[5]
+            acc_ss = acc[6]
+            acc_s[:] = 0.0
+            acc_c[:] = 0.0
+            acc_y[:] = 0.0
+            acc_x1[:] = 0.0
+            acc_y1[:] = 0.0
+            acc_z1[:] = 0.0
+            acc_ss[:] = 0.0
             for i in range(n_markers):
                 if not present[i]:
                     continue
-                ax = obs32[i, 0]
-                ay = obs32[i, 1]
-                az = obs32[i, 2]
-                bxs = soa[i, 0, n0:n1]
-                bys = soa[i, 1, n0:n1]
-                bzs = soa[i, 2, n0:n1]
-                for j in range(m):
-                    x = bxs[j]
-                    y = bys[j]
-                    z = bzs[j]
-                    acc[0, j] += ax * z - az * x
-                    acc[1, j] += ax * x + az * z
-                    acc[2, j] += ay * y
-                    acc[3, j] += x
-                    acc[4, j] += y
-                    acc[5, j] += z
-                    acc[6, j] += x * x + y * y + z * z
+                _accumulate(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
+                            soa[i, 1, n0:n1], soa[i, 2, n0:n1], acc_s, acc_c, acc_y, acc_x1,
+                            acc_y1, acc_z1, acc_ss)
             if use_smooth:
                 for j in range(m):
                     sm[j] = 0.0

@@ -32,13 +32,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edgemocap._numba import jit
+from edgemocap._numba import jit, jit_fast
 from edgemocap.skeleton.pose import N_DOF, ROOT_ROTATION, ROOT_TRANSLATION
 
 K_GRID = (10, 20, 30, 50)
 B_MAX = 7
 TRANSLATION_SCALE_M = 0.5
-_BISECT_ITERS = 36
+_BISECT_ITERS = 60
 _DEFLATE = 1e-13
 
 
@@ -175,15 +175,45 @@ def pose_scale(translation_scale_m: float = TRANSLATION_SCALE_M) -> np.ndarray:
     return scale
 
 
-@jit
-def _secular_sum(lam, u2, mu, m_count):
-    f = 0.0
+@jit_fast
+def _secular_root(lam, u2, m_count, gamma, lo, hi):
+    """Root mu in (lo, hi) of 1 = gamma sum_i u2_i / (lam_i - mu), and sum_i u2_i/(lam_i-mu)^2.
+
+    Newton on phi(mu) = 1 / s1(mu) - gamma (nearly linear between the poles), kept inside the
+    bracket, bisection where Newton leaves it. s1 is increasing on the interval."""
+    target = 1.0 / gamma
+    mu = 0.5 * (lo + hi)
+    s2 = 0.0
+    for _ in range(_BISECT_ITERS):
+        s1 = 0.0
+        s2 = 0.0
+        for i in range(m_count):
+            t = 1.0 / (lam[i] - mu)
+            w = u2[i] * t
+            s1 += w
+            s2 += w * t
+        if s1 < target:
+            lo = mu
+        else:
+            hi = mu
+        if s1 > 0.0 and s2 > 0.0:
+            nxt = mu + (1.0 / s1 - gamma) * s1 * s1 / s2
+        else:
+            nxt = 0.5 * (lo + hi)
+        if not (lo < nxt < hi):
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - mu) <= 1e-13 * (abs(mu) + 1e-300) or hi - lo <= 1e-15 * abs(hi):
+            mu = nxt
+            break
+        mu = nxt
+    s2 = 0.0
     for i in range(m_count):
-        f += u2[i] / (lam[i] - mu)
-    return f
+        t = 1.0 / (lam[i] - mu)
+        s2 += u2[i] * t * t
+    return mu, s2
 
 
-@jit
+@jit_fast
 def _loo_errors(d, lam, vecs, gamma, b_max, err):
     """Adds, for each B = 1..b_max, sum over samples k of ||d_k||^2 - sum_{j<B} proj_j^2
     (downdated eigenvectors) to err[B-1]. d: (K, D) centred samples; lam descending."""
@@ -225,17 +255,7 @@ def _loo_errors(d, lam, vecs, gamma, b_max, err):
                     lo = lam_nd[r_idx + 1]
                 else:
                     lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
-                for _ in range(_BISECT_ITERS):
-                    mid = 0.5 * (lo + hi)
-                    if 1.0 - gamma * _secular_sum(lam_nd, u2_nd, mid, m_nd) > 0.0:
-                        lo = mid
-                    else:
-                        hi = mid
-                root = 0.5 * (lo + hi)
-                g = 0.0
-                for i in range(m_nd):
-                    t = lam_nd[i] - root
-                    g += u2_nd[i] / (t * t)
+                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, lo, hi)
                 root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
                 if root_proj > norm2:
                     root_proj = norm2

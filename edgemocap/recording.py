@@ -143,13 +143,14 @@ class RecordingWriter:
         index = self.count
         if timestamp_s is None:
             timestamp_s = index / self.fps
-        units = depth_to_units(depth_m, self.depth_unit_m)
-        _atomic_write_png(self.directory / "depth" / frame_name(index), uint16_png_image(units),
-                          self.fsync)
         if labels is not None:
             labels = np.asarray(labels)
             if labels.shape != shape or labels.dtype != np.uint8:
                 raise ValueError(f"labels must be uint8 {shape}, got {labels.dtype} {labels.shape}")
+        units = depth_to_units(depth_m, self.depth_unit_m)
+        _atomic_write_png(self.directory / "depth" / frame_name(index), uint16_png_image(units),
+                          self.fsync)
+        if labels is not None:
             label_dir = self.directory / "labels"
             label_dir.mkdir(exist_ok=True)
             image = Image.fromarray(np.ascontiguousarray(labels), mode="L")

@@ -16,6 +16,9 @@ import numpy as np
 from edgemocap.frames import PART_INDEX, CameraIntrinsics
 
 
+SECOND_PERSON = 99
+
+
 def label_of(part: str) -> int:
     return PART_INDEX[part] + 1
 
@@ -242,7 +245,7 @@ def living_room(intrinsics: CameraIntrinsics | None = None, person_z: float = -2
         scene.add_box([1.1, 0.0, -3.6], [1.6, 1.7, -3.2])  # tall cabinet, right
     if second_person:
         second = cylinder_person(x=person_x + 0.45, z=person_z - 1.0, yaw_deg=20.0)
-        scene.spheres += [(c, r, 0) for c, r, _ in second["spheres"]]
-        scene.capsules += [(a, b, r, 0) for a, b, r, _ in second["capsules"]]
+        scene.spheres += [(c, r, SECOND_PERSON) for c, r, _ in second["spheres"]]
+        scene.capsules += [(a, b, r, SECOND_PERSON) for a, b, r, _ in second["capsules"]]
     scene.add_person(x=person_x, z=person_z, **person)
     return scene

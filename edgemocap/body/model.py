@@ -195,8 +195,7 @@ def _build_templates(skeleton: Skeleton, shape: BodyShape) -> _Templates:
         # Shoulder: the outer clavicle and the deltoid cap over the top of the arm.
         if f"{s}clavicle" in names:
             v = vec(f"{s}clavicle")
-            add(f"{s}clavicle", 0.45 * v, v + 0.012 * size * v / np.linalg.norm(v),
-                0.058 * size * g)
+            add(f"{s}clavicle", 0.45 * v, v, 0.052 * size * g)
         along(f"{s}humerus", 0.0, 0.5, 0.047 * limb)
         along(f"{s}humerus", 0.5, 1.0, 0.040 * limb)
         along(f"{s}radius", 0.0, 1.0, 0.040 * limb)

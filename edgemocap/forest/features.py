@@ -60,13 +60,19 @@ def make_feature_table(n_features: int, max_offset_px_m: float = 250.0, seed: in
     return FeatureTable(u.astype(np.float32), v.astype(np.float32))
 
 
-@pjit
-def _probe_image(depth, mask, background, out):
-    h, w = depth.shape
-    for r in prange(h):
-        for c in range(w):
+@jit
+def _probe_region(depth, mask, background, out, r0, r1, c0, c1):
+    """out[r0:r1, c0:c1] = depth where mask and depth > 0, else background."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
             z = depth[r, c]
             out[r, c] = z if (mask[r, c] and z > 0.0) else background
+
+
+@jit
+def _probe_image(depth, mask, background, out):
+    h, w = depth.shape
+    _probe_region(depth, mask, background, out, 0, h, 0, w)
 
 
 def probe_image(depth: np.ndarray, mask: np.ndarray | None = None, out: np.ndarray | None = None,

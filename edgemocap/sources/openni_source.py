@@ -66,7 +66,9 @@ def initialize_openni2(extra_dirs=()) -> object:
 
 
 def _format_name(pixel_format) -> str:
-    return str(getattr(pixel_format, "name", pixel_format)).replace("ONI_PIXEL_FORMAT_", "")
+    # The bindings' enums print as "OniPixelFormat.ONI_PIXEL_FORMAT_DEPTH_1_MM".
+    text = str(getattr(pixel_format, "name", None) or pixel_format).rpartition(".")[2]
+    return text.replace("ONI_PIXEL_FORMAT_", "")
 
 
 def choose_mode(modes, profile: OpenNIProfile):

@@ -1,0 +1,215 @@
+"""Per-pixel body-part probabilities: a parallel walk of the forest over the person's pixels,
+features computed on the fly from the probe image (see `features`).
+
+Pixels are taken in raster order inside the mask's bounding box (neighbours are processed
+together and tend to follow the same branches), optionally on a grid of every `stride`-th row
+and column (rows and columns that are multiples of `stride`, so the grid does not move with the
+bounding box). Buffers live in a `ForestWorkspace` allocated once per stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit, pjit, prange
+from edgemocap.forest.features import _feature, _probe_region
+from edgemocap.forest.model import Forest
+from edgemocap.frames import N_PARTS
+
+
+class ForestWorkspace:
+    """Scratch buffers for one image size and stride (probe image, pixel lists, outputs).
+
+    parallel: walk pixels on all numba threads (default) or on the calling thread only. Two
+    threads pay when the second core is free; when another process holds it, a parallel region
+    waits a scheduler time slice for its worker (measured ~8 ms here), so a box that runs other
+    busy work beside the tracker may prefer parallel=False.
+    """
+
+    def __init__(self, height: int, width: int, stride: int = 2, parallel: bool = True):
+        if stride < 1:
+            raise ValueError("stride must be >= 1")
+        self.parallel = bool(parallel)
+        self.height, self.width, self.stride = int(height), int(width), int(stride)
+        cap = ((height + stride - 1) // stride) * ((width + stride - 1) // stride)
+        self.probe = np.full((height, width), np.inf, np.float32)  # set on first use
+        self._probe_background = None
+        self._probe_box = (0, 0, 0, 0)  # region of probe holding depth, the rest is background
+        self.rows = np.empty(cap, np.int32)
+        self.cols = np.empty(cap, np.int32)
+        self.probs = np.empty((cap, N_PARTS), np.float32)
+
+
+@dataclass(frozen=True)
+class PartProbabilities:
+    """Forest output of one frame (views into the workspace: valid until its next use).
+
+    rows, cols: (n,) int32 pixel coordinates; probs: (n, 15) float32, P(part | pixel), columns in
+    BODY_PARTS order (rows may sum to < 1 when leaves keep background mass).
+    stride: the pixel grid spacing used (each pixel stands for stride^2 image pixels).
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    probs: np.ndarray
+    stride: int
+
+    @property
+    def n(self) -> int:
+        return int(self.rows.shape[0])
+
+
+@jit
+def _pixel_list(mask, r0, r1, c0, c1, stride, rows, cols):
+    n = 0
+    r_start = ((r0 + stride - 1) // stride) * stride
+    c_start = ((c0 + stride - 1) // stride) * stride
+    for r in range(r_start, r1, stride):
+        for c in range(c_start, c1, stride):
+            if mask[r, c]:
+                rows[n] = r
+                cols[n] = c
+                n += 1
+    return n
+
+
+@pjit
+def _classify(img, rows, cols, n, nodes_f, nodes_i, roots, leaves, scale, background, clip, out):
+    n_trees = roots.shape[0]
+    n_parts = out.shape[1]
+    for i in prange(n):
+        r = rows[i]
+        c = cols[i]
+        z = img[r, c]
+        for k in range(n_parts):
+            out[i, k] = 0.0
+        for t in range(n_trees):
+            node = roots[t]
+            while nodes_i[node, 0] >= 0:
+                f = _feature(img, r, c, z, nodes_f[node, 2], nodes_f[node, 3], nodes_f[node, 4],
+                             nodes_f[node, 5], background, clip)
+                if f <= nodes_f[node, 6]:
+                    node = nodes_i[node, 0]
+                else:
+                    node = nodes_i[node, 1]
+            leaf = nodes_i[node, 1]
+            for k in range(n_parts):
+                out[i, k] += np.float32(leaves[leaf, k + 1])
+        for k in range(n_parts):
+            out[i, k] *= scale
+
+
+@jit
+def _classify_serial(img, rows, cols, n, nodes_f, nodes_i, roots, leaves, scale, background, clip, out):
+    n_trees = roots.shape[0]
+    n_parts = out.shape[1]
+    for i in range(n):
+        r = rows[i]
+        c = cols[i]
+        z = img[r, c]
+        for k in range(n_parts):
+            out[i, k] = 0.0
+        for t in range(n_trees):
+            node = roots[t]
+            while nodes_i[node, 0] >= 0:
+                f = _feature(img, r, c, z, nodes_f[node, 2], nodes_f[node, 3], nodes_f[node, 4],
+                             nodes_f[node, 5], background, clip)
+                if f <= nodes_f[node, 6]:
+                    node = nodes_i[node, 0]
+                else:
+                    node = nodes_i[node, 1]
+            leaf = nodes_i[node, 1]
+            for k in range(n_parts):
+                out[i, k] += np.float32(leaves[leaf, k + 1])
+        for k in range(n_parts):
+            out[i, k] *= scale
+
+
+@pjit
+def _classify_features(x, nodes_f, nodes_i, feature_index, roots, leaves, scale, out):
+    """Walk the forest on precomputed features (test/debug path): x (n, F), feature_index per node."""
+    n_parts = out.shape[1]
+    for i in prange(x.shape[0]):
+        for k in range(n_parts):
+            out[i, k] = 0.0
+        for t in range(roots.shape[0]):
+            node = roots[t]
+            while nodes_i[node, 0] >= 0:
+                if x[i, feature_index[node]] <= nodes_f[node, 6]:
+                    node = nodes_i[node, 0]
+                else:
+                    node = nodes_i[node, 1]
+            leaf = nodes_i[node, 1]
+            for k in range(n_parts):
+                out[i, k] += np.float32(leaves[leaf, k + 1])
+        for k in range(n_parts):
+            out[i, k] *= scale
+
+
+def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
+                    workspace: ForestWorkspace, bbox: tuple | None = None) -> PartProbabilities:
+    """Part probabilities of the masked pixels (on the workspace's stride grid).
+
+    depth: (H, W) float32 metres, 0 = missing; mask: (H, W) bool person mask;
+    bbox: (top, left, bottom, right) of the mask if known (e.g. Segmentation.bbox), else computed.
+    """
+    ws = workspace
+    depth = np.asarray(depth)
+    mask = np.asarray(mask)
+    if depth.shape != (ws.height, ws.width) or mask.shape != depth.shape:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be ({ws.height}, {ws.width})"
+                         " like the workspace")
+    if depth.dtype != np.float32 or not depth.flags.c_contiguous:
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+    if mask.dtype != np.bool_ or not mask.flags.c_contiguous:
+        mask = np.ascontiguousarray(mask, dtype=np.bool_)
+    if bbox is None:
+        rr = np.flatnonzero(mask.any(axis=1))
+        cc = np.flatnonzero(mask.any(axis=0))
+        bbox = (0, 0, 0, 0) if rr.size == 0 else (rr[0], cc[0], rr[-1] + 1, cc[-1] + 1)
+    top, left, bottom, right = (int(b) for b in bbox)
+    scale = np.float32(1.0 / (forest.leaf_scale * forest.n_trees))
+    background = np.float32(forest.background_depth)
+    if ws._probe_background != background:  # first use, or a forest of another constant
+        ws.probe.fill(background)
+        ws._probe_background = background
+    t0, l0, b0, r0 = ws._probe_box  # clear last frame's region, fill this frame's
+    ws.probe[t0:b0, l0:r0] = background
+    _probe_region(depth, mask, background, ws.probe, top, bottom, left, right)
+    ws._probe_box = (top, left, bottom, right)
+    n = _pixel_list(mask, top, bottom, left, right, ws.stride, ws.rows, ws.cols)
+    kernel = _classify if ws.parallel else _classify_serial
+    kernel(ws.probe, ws.rows, ws.cols, n, forest.nodes, forest.nodes_i, forest.roots,
+              forest.leaves, scale, background, np.float32(forest.feature_clip), ws.probs)
+    return PartProbabilities(ws.rows[:n], ws.cols[:n], ws.probs[:n], ws.stride)
+
+
+def predict_from_features(forest: Forest, x: np.ndarray, feature_index: np.ndarray) -> np.ndarray:
+    """(n, 15) probabilities from a precomputed feature matrix; feature_index[node] = column of
+    x used by each node (as scikit-learn's tree_.feature, concatenated; 0 for leaves)."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    feature_index = np.ascontiguousarray(feature_index, dtype=np.int32)
+    if feature_index.shape != (forest.n_nodes,):
+        raise ValueError("feature_index must have one entry per node")
+    out = np.empty((x.shape[0], N_PARTS), np.float32)
+    scale = np.float32(1.0 / (forest.leaf_scale * forest.n_trees))
+    _classify_features(x, forest.nodes, forest.nodes_i, feature_index, forest.roots, forest.leaves,
+                       scale, out)
+    return out
+
+
+def warmup() -> None:
+    """Compile the kernels for every leaf dtype on a one-node-per-tree forest."""
+    from edgemocap.forest.model import _pack
+
+    nodes = _pack(np.array([1, -1, -1]), np.array([2, 0, 1]), np.zeros((3, 2)), np.zeros((3, 2)),
+                  np.zeros(3, np.float32))
+    depth = np.full((6, 6), 2.0, np.float32)
+    mask = np.ones((6, 6), np.bool_)
+    for dt in (np.uint8, np.uint16, np.float32):
+        forest = Forest(nodes, np.array([0], np.int32), np.ones((2, N_PARTS + 1), dt), 1.0)
+        for parallel in (True, False):
+            classify_pixels(forest, depth, mask, ForestWorkspace(6, 6, 1, parallel), (0, 0, 6, 6))
+        predict_from_features(forest, np.zeros((2, 1), np.float32), np.zeros(3, np.int32))

@@ -1,0 +1,282 @@
+"""The exported body-part forest: flat arrays a Numba kernel walks, and its versioned .npz file.
+
+Node table `nodes` (n_nodes, 8) of 32-bit words, one node per 32 bytes so a node's fields share
+a cache line:
+    word 0 left child (int32, global node index; LEAF = -1 marks a leaf)
+    word 1 right child (int32), or for a leaf its row in `leaves`
+    words 2-3 u (float32 px*m, column, row), words 4-5 v, word 6 threshold (float32), 7 unused.
+Go left when f(x; u, v) <= threshold. `nodes_i` is the int32 view of the same memory.
+Thresholds are sklearn's float64 thresholds rounded *down* to float32: for float32 features
+x <= t64 exactly when x <= t32, so traversal matches scikit-learn bit for bit.
+
+Leaves (n_leaves, 16): distribution over background (column 0) and the 15 parts (columns 1..15,
+label k = BODY_PARTS[k - 1]), stored quantised (uint8/uint16, value / leaf_scale is the
+probability) or float32 (leaf_scale 1). The forest's probability = mean over trees.
+
+File (.npz, no pickle): format "edgemocap-forest", version 1, part_names, the node fields as
+separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the candidate
+feature table (feature_u, feature_v) and a JSON `meta` string (training settings).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edgemocap.errors import BadFileError
+from edgemocap.forest.features import BACKGROUND_DEPTH_M, FEATURE_CLIP_M, FeatureTable
+from edgemocap.frames import BODY_PARTS
+
+FORMAT = "edgemocap-forest"
+VERSION = 1
+LEAF = -1
+N_COLUMNS = len(BODY_PARTS) + 1  # background + parts
+_LEAF_DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
+
+
+@dataclass(frozen=True)
+class Forest:
+    """A forest ready for `edgemocap.forest.kernel`. See the module doc for the layout."""
+
+    nodes: np.ndarray  # (n_nodes, 8) float32, packed
+    roots: np.ndarray  # (n_trees,) int32
+    leaves: np.ndarray  # (n_leaves, 16) uint8 | uint16 | float32
+    leaf_scale: float
+    background_depth: float = BACKGROUND_DEPTH_M
+    feature_clip: float = FEATURE_CLIP_M
+    part_names: tuple = BODY_PARTS
+    feature_table: FeatureTable | None = None
+    meta: dict = field(default_factory=dict)
+    feature_index: np.ndarray | None = None  # (n_nodes,) int32 row of feature_table per node
+
+    @property
+    def nodes_i(self) -> np.ndarray:
+        return self.nodes.view(np.int32)
+
+    @property
+    def n_trees(self) -> int:
+        return int(self.roots.shape[0])
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def left(self):
+        return self.nodes_i[:, 0]
+
+    @property
+    def right(self):
+        return self.nodes_i[:, 1]
+
+    @property
+    def u(self):
+        return self.nodes[:, 2:4]
+
+    @property
+    def v(self):
+        return self.nodes[:, 4:6]
+
+    @property
+    def threshold(self):
+        return self.nodes[:, 6]
+
+    def depth(self) -> int:
+        """Largest root-to-leaf depth (edges)."""
+        left, right = self.left, self.right
+        best = 0
+        for root in self.roots:
+            stack = [(int(root), 0)]
+            while stack:
+                n, d = stack.pop()
+                if left[n] == LEAF:
+                    best = max(best, d)
+                else:
+                    stack += [(int(left[n]), d + 1), (int(right[n]), d + 1)]
+        return best
+
+
+def _pack(left, right, u, v, threshold) -> np.ndarray:
+    n = left.shape[0]
+    nodes = np.zeros((n, 8), np.float32)
+    ints = nodes.view(np.int32)
+    ints[:, 0] = left
+    ints[:, 1] = right
+    nodes[:, 2:4] = u
+    nodes[:, 4:6] = v
+    nodes[:, 6] = threshold
+    return nodes
+
+
+def _round_down_f32(t: np.ndarray) -> np.ndarray:
+    t32 = t.astype(np.float32)
+    above = t32.astype(np.float64) > t
+    t32[above] = np.nextafter(t32[above], np.float32(-np.inf))
+    return t32
+
+
+def quantise_leaves(values: np.ndarray, leaf_dtype: str = "uint16"):
+    """Fractions (n, 16) -> (leaves, leaf_scale) in the chosen dtype."""
+    if leaf_dtype not in _LEAF_DTYPES:
+        raise ValueError(f"leaf_dtype must be one of {sorted(_LEAF_DTYPES)}, got {leaf_dtype!r}")
+    dt = _LEAF_DTYPES[leaf_dtype]
+    if dt is np.float32:
+        return values.astype(np.float32), 1.0
+    scale = float(np.iinfo(dt).max)
+    return np.rint(np.clip(values, 0.0, 1.0) * scale).astype(dt), scale
+
+
+def export_sklearn_forest(clf, feature_table: FeatureTable, leaf_dtype: str = "uint16",
+                          background_depth: float = BACKGROUND_DEPTH_M,
+                          feature_clip: float = FEATURE_CLIP_M, meta: dict | None = None) -> Forest:
+    """Flatten a fitted scikit-learn RandomForestClassifier / ExtraTreesClassifier.
+
+    The classifier must have been fitted on `feature_matrix(..., feature_table)` columns with
+    labels in 0..15 (0 = background, k = BODY_PARTS[k - 1]). Since scikit-learn 1.4.1,
+    `tree_.value` holds class fractions per node; classes absent from training get 0.
+    """
+    estimators = getattr(clf, "estimators_", None)
+    if not estimators:
+        raise ValueError("export_sklearn_forest needs a fitted forest classifier")
+    classes = np.asarray(clf.classes_)
+    if classes.ndim != 1 or not np.all((classes >= 0) & (classes < N_COLUMNS)) or \
+            not np.all(classes == np.round(classes)):
+        raise ValueError(f"classifier classes must be labels 0..{N_COLUMNS - 1}, got {classes}")
+    if getattr(clf, "n_features_in_", len(feature_table)) != len(feature_table):
+        raise ValueError(f"classifier has {clf.n_features_in_} features, table {len(feature_table)}")
+    col = classes.astype(np.int64)
+    lefts, rights, us, vs, thrs, vals, roots, feats = [], [], [], [], [], [], [], []
+    node_off = leaf_off = 0
+    for est in estimators:
+        tree = est.tree_
+        cl, cr = tree.children_left, tree.children_right
+        is_leaf = cl == -1
+        n = cl.shape[0]
+        leaf_rows = np.cumsum(is_leaf) - 1 + leaf_off
+        left = np.where(is_leaf, LEAF, cl + node_off)
+        right = np.where(is_leaf, leaf_rows, cr + node_off)
+        feat = np.where(is_leaf, 0, tree.feature)
+        feats.append(feat)
+        u = np.where(is_leaf[:, None], 0.0, feature_table.u[feat])
+        v = np.where(is_leaf[:, None], 0.0, feature_table.v[feat])
+        thr = np.where(is_leaf, 0.0, tree.threshold)
+        value = tree.value[:, 0, :]
+        value = value / np.maximum(value.sum(axis=1, keepdims=True), 1e-300)  # fractions
+        full = np.zeros((int(is_leaf.sum()), N_COLUMNS))
+        full[:, col] = value[is_leaf]
+        lefts.append(left)
+        rights.append(right)
+        us.append(u)
+        vs.append(v)
+        thrs.append(thr)
+        vals.append(full)
+        roots.append(node_off)
+        node_off += n
+        leaf_off += full.shape[0]
+    leaves, scale = quantise_leaves(np.concatenate(vals), leaf_dtype)
+    nodes = _pack(np.concatenate(lefts), np.concatenate(rights), np.concatenate(us),
+                  np.concatenate(vs), _round_down_f32(np.concatenate(thrs)))
+    return Forest(nodes, np.array(roots, np.int32), leaves, scale, float(background_depth),
+                  float(feature_clip), BODY_PARTS, feature_table, dict(meta or {}),
+                  np.concatenate(feats).astype(np.int32))
+
+
+def save_forest(forest: Forest, path: str | os.PathLike) -> None:
+    """Write a forest .npz (see module doc). Overwrites `path`."""
+    table = forest.feature_table
+    np.savez_compressed(
+        path,
+        format=np.array(FORMAT),
+        version=np.array(VERSION, np.int32),
+        part_names=np.array(forest.part_names),
+        left=forest.left.copy(),
+        right=forest.right.copy(),
+        u=forest.u.copy(),
+        v=forest.v.copy(),
+        threshold=forest.threshold.copy(),
+        roots=forest.roots,
+        leaves=forest.leaves,
+        leaf_scale=np.array(forest.leaf_scale, np.float64),
+        background_depth=np.array(forest.background_depth, np.float64),
+        feature_clip=np.array(forest.feature_clip, np.float64),
+        feature_u=table.u if table is not None else np.zeros((0, 2), np.float32),
+        feature_v=table.v if table is not None else np.zeros((0, 2), np.float32),
+        meta=np.array(json.dumps(forest.meta)),
+        feature_index=(forest.feature_index if forest.feature_index is not None
+                       else np.zeros(0, np.int32)),
+    )
+
+
+_REQUIRED = {
+    "format": None, "version": None, "part_names": None, "left": np.int32, "right": np.int32,
+    "u": np.float32, "v": np.float32, "threshold": np.float32, "roots": np.int32, "leaves": None,
+    "leaf_scale": None, "background_depth": None, "feature_clip": None,
+}
+
+
+def load_forest(path: str | os.PathLike) -> Forest:
+    """Read and check a forest .npz. Raises BadFileError naming the file on any problem."""
+    path = os.fspath(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise BadFileError(f"{path}: forest file not found") from None
+    except (OSError, ValueError) as e:
+        raise BadFileError(f"{path}: not a readable .npz forest file ({e})") from None
+
+    def bad(msg):
+        return BadFileError(f"{path}: {msg}")
+
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        raise bad(f"not an edgemocap forest (missing {', '.join(missing)})")
+    if str(data["format"]) != FORMAT:
+        raise bad(f"format is {str(data['format'])!r}, expected {FORMAT!r}")
+    if int(data["version"]) != VERSION:
+        raise bad(f"forest format version {int(data['version'])} is not supported "
+                  f"(this edgemocap reads version {VERSION}); retrain or update edgemocap")
+    if tuple(str(p) for p in data["part_names"]) != BODY_PARTS:
+        raise bad("part names differ from this edgemocap's BODY_PARTS; retrain the forest")
+    for k, dt in _REQUIRED.items():
+        if dt is not None and data[k].dtype != dt:
+            raise bad(f"field {k!r} has dtype {data[k].dtype}, expected {np.dtype(dt)}")
+    left, right, u, v, thr = data["left"], data["right"], data["u"], data["v"], data["threshold"]
+    roots, leaves = data["roots"], data["leaves"]
+    n = left.shape[0]
+    if not (left.ndim == right.ndim == thr.ndim == 1 and right.shape[0] == thr.shape[0] == n
+            and u.shape == v.shape == (n, 2)):
+        raise bad("node arrays have inconsistent shapes")
+    if leaves.ndim != 2 or leaves.shape[1] != N_COLUMNS or leaves.dtype.name not in _LEAF_DTYPES:
+        raise bad(f"leaves must be (n, {N_COLUMNS}) of {sorted(_LEAF_DTYPES)}")
+    is_leaf = left == LEAF
+    if roots.ndim != 1 or roots.size == 0 or np.any((roots < 0) | (roots >= n)):
+        raise bad("roots out of range")
+    if np.any(~is_leaf & ((left < 0) | (left >= n) | (right < 0) | (right >= n))):
+        raise bad("child index out of range")
+    if np.any(is_leaf & ((right < 0) | (right >= leaves.shape[0]))):
+        raise bad("leaf index out of range")
+    # children must come after their parent (sklearn order): no cycles, traversal terminates
+    idx = np.arange(n)
+    if np.any(~is_leaf & ((left <= idx) | (right <= idx))):
+        raise bad("a child precedes its parent (corrupt tree)")
+    scale = float(data["leaf_scale"])
+    if not scale > 0:
+        raise bad("leaf_scale must be > 0")
+    table = None
+    if "feature_u" in data and data["feature_u"].shape[0] > 0:
+        table = FeatureTable(data["feature_u"].astype(np.float32), data["feature_v"].astype(np.float32))
+    meta = {}
+    if "meta" in data:
+        try:
+            meta = json.loads(str(data["meta"]))
+        except json.JSONDecodeError:
+            raise bad("meta is not valid JSON") from None
+    fidx = data.get("feature_index")
+    fidx = fidx.astype(np.int32) if fidx is not None and fidx.shape == (n,) else None
+    return Forest(_pack(left, right, u, v, thr), roots.astype(np.int32), leaves, scale,
+                  float(data["background_depth"]), float(data["feature_clip"]), BODY_PARTS,
+                  table, meta, fidx)

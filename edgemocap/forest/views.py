@@ -1,0 +1,110 @@
+"""Synthetic training views for the body-part forest: database poses rendered with variety.
+
+Each view draws a pose from the pose database (or the T-pose, so one forest serves calibration
+too), a performer (overall size 150-195 cm, bone proportions +-5%, girth thin to heavy), a
+heading relative to the camera (mostly facing it), a camera (1.7-4.0 m away, 0.5-1.8 m high,
+pitched towards the body), a random room with clutter, and the Kinect-like sensor model.
+The same seed gives the same views.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap.body.model import BodyModel, BodyShape
+from edgemocap.body.render import Camera, Renderer, Room
+from edgemocap.body.sensor import SensorModel
+from edgemocap.calibration.skeleton_prior import (
+    SYMMETRIC_BONES, expand_lengths, symmetric_lengths,
+)
+from edgemocap.calibration.fit import rest_height
+from edgemocap.frames import CameraIntrinsics
+from edgemocap.posedb import PoseDatabase, apply_heading
+from edgemocap.skeleton.pose import N_DOF
+from edgemocap.skeleton.skeleton import Skeleton
+
+
+@dataclass(frozen=True)
+class ViewRanges:
+    height_m: tuple[float, float] = (1.50, 1.95)
+    proportion_jitter: float = 0.05
+    distance_m: tuple[float, float] = (1.7, 4.0)
+    camera_height_m: tuple[float, float] = (0.5, 1.8)
+    facing_fraction: float = 0.7  # views whose heading is within +-60 deg of the camera
+    tpose_fraction: float = 0.06
+    noise: bool = True
+
+
+def random_performer(base: Skeleton, rng: np.random.Generator, ranges: ViewRanges) -> Skeleton:
+    """The base skeleton scaled to a random height with jittered bone proportions."""
+    lengths = symmetric_lengths(base) * rng.uniform(1 - ranges.proportion_jitter,
+                                                   1 + ranges.proportion_jitter,
+                                                   len(SYMMETRIC_BONES))
+    skel = base.with_lengths(expand_lengths(lengths))
+    target = rng.uniform(*ranges.height_m)
+    return skel.scaled(target / rest_height(skel))
+
+
+def tpose(rng: np.random.Generator) -> np.ndarray:
+    """A held T-pose: zero angles with small natural deviations of arms and legs."""
+    q = np.zeros(N_DOF)
+    q[6:] = rng.normal(0.0, math.radians(3.0), N_DOF - 6)
+    return q
+
+
+def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0,
+                   ranges: ViewRanges = ViewRanges(), exclude_motions: tuple[str, ...] = (),
+                   intrinsics: CameraIntrinsics | None = None
+                   ) -> Iterator[tuple[np.ndarray, np.ndarray, CameraIntrinsics]]:
+    """Yield (depth float32 metres, labels uint8, intrinsics) for `n_views` random views."""
+    rng = np.random.default_rng(seed)
+    intrinsics = intrinsics or CameraIntrinsics.kinect_default()
+    allowed = np.flatnonzero(~np.isin(np.asarray(db.motions)[db.motion_id],
+                                      np.asarray(exclude_motions, dtype=str)))
+    sensor = SensorModel(noise=ranges.noise, edges=ranges.noise,
+                         dropout=0.01 if ranges.noise else 0.0, seed=seed)
+    renderer = None
+    for _ in range(n_views):
+        skeleton = random_performer(base, rng, ranges)
+        model = BodyModel(skeleton, BodyShape.random(rng).__class__(
+            height_scale=1.0, girth=float(rng.uniform(0.8, 1.4)),
+            torso_depth=float(rng.uniform(0.85, 1.2)), limb_girth=float(rng.uniform(0.9, 1.12)),
+            head_scale=float(rng.uniform(0.93, 1.07))))
+        if rng.random() < ranges.tpose_fraction:
+            pose = tpose(rng)
+            heading = rng.uniform(-0.5, 0.5)
+        else:
+            pose = db.poses[rng.choice(allowed)].astype(np.float64)
+            if rng.random() < ranges.facing_fraction:
+                heading = rng.uniform(-math.pi / 3, math.pi / 3)
+            else:
+                heading = rng.uniform(-math.pi, math.pi)
+        # database poses are canonical (facing +z = towards a yaw-0 camera); turn and place
+        pose = apply_heading(pose, heading, np.zeros(2))[0]
+        prims = model.primitives(pose)
+        pose[1] -= prims.lowest_point()  # feet (or whatever is lowest) on the floor
+        prims = model.primitives(pose)
+        distance = rng.uniform(*ranges.distance_m)
+        cam_height = rng.uniform(*ranges.camera_height_m)
+        pitch = math.degrees(math.atan2(cam_height - 0.9 * skeleton_height(skeleton), distance))
+        pitch += rng.normal(0, 4.0)
+        camera = Camera.looking_at(distance, cam_height, yaw_deg=0.0, pitch_deg=pitch,
+                                   target=(pose[0], 0.0, pose[2]), intrinsics=intrinsics)
+        room = Room.random(rng, clear_distance=distance)
+        if renderer is None:
+            renderer = Renderer(camera, room)
+        else:
+            renderer.set_camera(camera)
+            renderer.set_room(room)
+        depth, labels = renderer.render(prims)
+        depth = sensor.apply(depth, rng)
+        labels = np.where(depth > 0, labels, 0).astype(np.uint8)
+        yield depth, labels, intrinsics
+
+
+def skeleton_height(skeleton: Skeleton) -> float:
+    return rest_height(skeleton)

@@ -1,0 +1,15 @@
+"""CMU motions held out of forest training, so accuracy figures come from unseen motions.
+
+The pose database keeps them (the product should know every motion); evaluations drop the
+motion under test from the database at run time (leave-one-out, as in the paper's Fig. 8).
+"""
+
+HELD_OUT_MOTIONS = (
+    "cmu/02/02_01.amc",  # walk (also the bundled demo motion)
+    "cmu/16/16_16.amc",  # walk
+    "cmu/02/02_03.amc",  # run/jog
+    "cmu/16/16_08.amc",  # run/jog, sudden stop
+    "cmu/135/135_04.amc",  # front kick
+    "cmu/16/16_02.amc",  # jump
+    "cmu/05/05_02.amc",  # dance, expressive arms
+)

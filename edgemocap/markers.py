@@ -1,0 +1,289 @@
+"""Sparse 3D virtual markers from per-pixel part probabilities: weighted mean-shift per part.
+
+For part k and classified pixel i with 3D point x_i (camera frame, metres):
+
+    w_ik = P(k | i) * a_i,   a_i = z_i^2 * stride^2 / (fx * fy)
+
+a_i is the surface area (m^2) the pixel covers facing the camera (Shotton's d^2 weighting makes
+the density world-area invariant). Pixels with P(k | i) < `prob_threshold` are ignored.
+The part's support is sum_i w_ik (m^2 of visible surface); below `min_support_m2` (or fewer than
+`min_points` pixels) the part is reported missing.
+
+Mean-shift with a Gaussian kernel of per-part bandwidth h_k (metres):
+
+    m <- sum_i w_ik K(x_i - m) x_i / sum_i w_ik K(x_i - m),   K(e) = exp(-|e|^2 / (2 h_k^2))
+
+(truncated at 3 h_k), from seeds: the previous frame's marker (pushed forward again by its
+push-back) when given, the part's weighted centroid, then greedily the `n_seeds`
+highest-weight points at least h_k from every seed so far. At most `max_iterations` steps per seed, stopping when a step is under `tolerance_m`.
+The mode of highest density sum_i w_ik K(x_i - m) is the marker; that density (m^2) is its
+confidence. A mode lies on the visible surface; with `push_back` it is moved away from the
+camera along its ray by PUSH_BACK_M[k] (about the limb radius) so it sits near the bone.
+
+The kernel is serial: ~1 ms for a person at 2.7 m on a stride-2 grid (5.6k points), and a
+parallel loop over the 15 parts (dominated by the torso) gained little when idle but cost a
+scheduler time slice (~8 ms) whenever another process held the second core.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.errors import ConfigError
+from edgemocap.frames import BODY_PARTS, N_PARTS, CameraIntrinsics, Markers
+
+# per part, BODY_PARTS order: head, neck, l/r shoulder, l/r upper arm, l/r lower arm, torso,
+# l/r waist, l/r upper leg, l/r lower leg
+BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.06, 0.06, 0.12, 0.08, 0.08, 0.08,
+                        0.08, 0.07, 0.07])
+# approximate radius of each part (adult): how far the surface mode sits in front of the bone
+PUSH_BACK_M = np.array([0.09, 0.05, 0.05, 0.05, 0.045, 0.045, 0.035, 0.035, 0.10, 0.08, 0.08,
+                        0.07, 0.07, 0.05, 0.05])
+_CUTOFF_SIGMAS = 3.0
+
+
+@dataclass(frozen=True)
+class MarkerParams:
+    prob_threshold: float = 0.1
+    min_support_m2: float = 0.002  # ~ a 4.5 x 4.5 cm patch of visible surface
+    min_points: int = 4
+    n_seeds: int = 1  # point seeds besides the previous marker and the centroid
+    max_iterations: int = 10
+    tolerance_m: float = 1e-3
+    bandwidth_m: tuple = tuple(BANDWIDTH_M)
+    push_back: bool = True
+    push_back_m: tuple = tuple(PUSH_BACK_M)
+
+    def __post_init__(self):
+        for name in ("prob_threshold", "min_support_m2", "tolerance_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"markers.{name} must be a finite number >= 0, got {v!r}")
+        if not self.prob_threshold <= 1.0:
+            raise ConfigError("markers.prob_threshold must be <= 1")
+        for name in ("min_points", "n_seeds", "max_iterations"):
+            if int(getattr(self, name)) < (0 if name == "n_seeds" else 1):
+                raise ConfigError(f"markers.{name} must be >= 1")
+        for name in ("bandwidth_m", "push_back_m"):
+            a = np.asarray(getattr(self, name), dtype=np.float64)
+            if a.shape != (N_PARTS,) or not np.all(np.isfinite(a)):
+                raise ConfigError(f"markers.{name} needs {N_PARTS} finite values (BODY_PARTS order)")
+        if np.any(np.asarray(self.bandwidth_m) <= 0):
+            raise ConfigError("markers.bandwidth_m values must be > 0")
+
+
+@jit
+def _backproject(rows, cols, depth, fx, fy, cx, cy, stride, points, area):
+    s2 = float(stride * stride) / (fx * fy)
+    for i in range(rows.shape[0]):
+        z = np.float64(depth[rows[i], cols[i]])
+        points[i, 0] = (cols[i] - cx) * z / fx
+        points[i, 1] = (rows[i] - cy) * z / fy
+        points[i, 2] = z
+        area[i] = z * z * s2
+
+
+@jit
+def _density_step(xs, ws, m, inv2h2, cut2, new_m):
+    """One mean-shift evaluation at m: density and weighted mean (into new_m)."""
+    den = 0.0
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for i in range(xs.shape[0]):
+        dx = xs[i, 0] - m[0]
+        dy = xs[i, 1] - m[1]
+        dz = xs[i, 2] - m[2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 >= cut2:
+            continue
+        kw = ws[i] * np.exp(-d2 * inv2h2)
+        den += kw
+        sx += kw * xs[i, 0]
+        sy += kw * xs[i, 1]
+        sz += kw * xs[i, 2]
+    if den > 0.0:
+        new_m[0] = sx / den
+        new_m[1] = sy / den
+        new_m[2] = sz / den
+    else:
+        new_m[:] = m
+    return den
+
+
+@jit
+def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, prev, has_prev, push,
+              min_support, min_points, out_pos):
+    """Marker of part k; returns (present, confidence) and writes out_pos[k]."""
+    n = points.shape[0]
+    m_k = 0
+    for i in range(n):
+        if probs[i, k] >= thr:
+            m_k += 1
+    xs = np.empty((m_k, 3))
+    ws = np.empty(m_k)
+    j = 0
+    support = 0.0
+    for i in range(n):
+        p = probs[i, k]
+        if p >= thr:
+            xs[j] = points[i]
+            ws[j] = p * area[i]
+            support += ws[j]
+            j += 1
+    if m_k < min_points or support < min_support:
+        return False, 0.0
+    seeds = np.empty((n_seeds + 2, 3))
+    n_s = 0
+    if has_prev:
+        norm = np.sqrt(prev[0] ** 2 + prev[1] ** 2 + prev[2] ** 2)
+        for a in range(3):
+            seeds[0, a] = prev[a] - push * prev[a] / norm
+        n_s = 1
+    for a in range(3):
+        acc = 0.0
+        for i in range(m_k):
+            acc += ws[i] * xs[i, a]
+        seeds[n_s, a] = acc / support
+    n_s += 1
+    h2 = h * h
+    for _ in range(n_seeds):
+        best = -1
+        best_w = -1.0
+        for i in range(m_k):
+            if ws[i] <= best_w:
+                continue
+            far = True
+            for s in range(n_s):
+                d2 = ((xs[i, 0] - seeds[s, 0]) ** 2 + (xs[i, 1] - seeds[s, 1]) ** 2
+                      + (xs[i, 2] - seeds[s, 2]) ** 2)
+                if d2 < h2:
+                    far = False
+                    break
+            if far:
+                best = i
+                best_w = ws[i]
+        if best < 0:
+            break
+        seeds[n_s] = xs[best]
+        n_s += 1
+    inv2h2 = 0.5 / h2
+    cut2 = (_CUTOFF_SIGMAS * h) ** 2
+    best_den = -1.0
+    best_m = np.zeros(3)
+    m = np.empty(3)
+    new_m = np.empty(3)
+    tol2 = tol * tol
+    for s in range(n_s):
+        m[:] = seeds[s]
+        for _ in range(max_iter):
+            _density_step(xs, ws, m, inv2h2, cut2, new_m)
+            step2 = ((new_m[0] - m[0]) ** 2 + (new_m[1] - m[1]) ** 2 + (new_m[2] - m[2]) ** 2)
+            m[:] = new_m
+            if step2 < tol2:
+                break
+        den = _density_step(xs, ws, m, inv2h2, cut2, new_m)
+        if den > best_den:
+            best_den = den
+            best_m[:] = m
+    if best_den <= 0.0:
+        return False, 0.0
+    norm = np.sqrt(best_m[0] ** 2 + best_m[1] ** 2 + best_m[2] ** 2)
+    for a in range(3):
+        out_pos[k, a] = best_m[a] + push * best_m[a] / norm
+    return True, best_den
+
+
+@jit
+def _markers(points, probs, area, thr, bandwidth, n_seeds, max_iter, tol, prev_pos, prev_ok, push,
+             min_support, min_points, out_pos, out_present, out_conf):
+    for k in range(bandwidth.shape[0]):
+        ok, conf = _one_part(points, probs, area, k, thr, bandwidth[k], n_seeds, max_iter, tol,
+                             prev_pos[k], prev_ok[k], push[k], min_support, min_points, out_pos)
+        out_present[k] = ok
+        out_conf[k] = conf
+        if not ok:
+            out_pos[k, 0] = np.nan
+            out_pos[k, 1] = np.nan
+            out_pos[k, 2] = np.nan
+
+
+def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
+                        previous: Markers | None = None,
+                        params: MarkerParams = MarkerParams()) -> Markers:
+    """Markers from 3D points (n, 3) metres (camera frame), their part probabilities (n, 15)
+    and the surface area each point stands for (n,) m^2 (see module doc)."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    probs = np.ascontiguousarray(probs, dtype=np.float32)
+    area = np.ascontiguousarray(area, dtype=np.float64)
+    n = points.shape[0]
+    if points.shape != (n, 3) or probs.shape != (n, N_PARTS) or area.shape != (n,):
+        raise ValueError(f"points (n, 3), probs (n, {N_PARTS}), area (n,) expected; got "
+                         f"{points.shape}, {probs.shape}, {area.shape}")
+    if n and not (np.all(np.isfinite(points)) and np.all(points[:, 2] > 0)):
+        raise ValueError("points must be finite and in front of the camera (z > 0)")
+    p = params
+    if previous is not None:
+        prev_pos = np.ascontiguousarray(previous.positions, dtype=np.float64)
+        prev_ok = np.ascontiguousarray(previous.present, dtype=np.bool_)
+        prev_ok = prev_ok & np.all(np.isfinite(prev_pos), axis=1) & (prev_pos[:, 2] > 0)
+        prev_pos = np.where(prev_ok[:, None], prev_pos, 1.0)
+    else:
+        prev_pos = np.ones((N_PARTS, 3))
+        prev_ok = np.zeros(N_PARTS, np.bool_)
+    push = np.asarray(p.push_back_m, np.float64) if p.push_back else np.zeros(N_PARTS)
+    pos = np.empty((N_PARTS, 3))
+    present = np.zeros(N_PARTS, np.bool_)
+    conf = np.zeros(N_PARTS)
+    _markers(points, probs, area, np.float32(p.prob_threshold), np.asarray(p.bandwidth_m, np.float64),
+             int(p.n_seeds), int(p.max_iterations), float(p.tolerance_m), prev_pos, prev_ok, push,
+             float(p.min_support_m2), int(p.min_points), pos, present, conf)
+    return Markers(pos, present, conf)
+
+
+def find_markers(rows: np.ndarray, cols: np.ndarray, probs: np.ndarray, depth: np.ndarray,
+                 intrinsics: CameraIntrinsics, stride: int = 1, previous: Markers | None = None,
+                 params: MarkerParams = MarkerParams()) -> Markers:
+    """Markers from the forest's output (e.g. `PartProbabilities` fields): pixels (rows, cols)
+    with depth > 0 in `depth` (H, W) float32 metres, probabilities (n, 15); each pixel stands for
+    stride x stride image pixels."""
+    rows = np.ascontiguousarray(rows, dtype=np.int32)
+    cols = np.ascontiguousarray(cols, dtype=np.int32)
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"depth shape {depth.shape} differs from the intrinsics")
+    if rows.shape != cols.shape or rows.ndim != 1 or probs.shape[0] != rows.shape[0]:
+        raise ValueError("rows, cols and probs must describe the same pixels")
+    if rows.size and (rows.min() < 0 or rows.max() >= depth.shape[0] or cols.min() < 0
+                      or cols.max() >= depth.shape[1]):
+        raise ValueError("pixel coordinates outside the image")
+    if stride < 1:
+        raise ValueError("stride must be >= 1")
+    points = np.empty((rows.size, 3))
+    area = np.empty(rows.size)
+    _backproject(rows, cols, depth, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
+                 int(stride), points, area)
+    valid = points[:, 2] > 0
+    if not valid.all():
+        points, area, probs = points[valid], area[valid], np.asarray(probs)[valid]
+    return markers_from_points(points, probs, area, previous, params)
+
+
+def markers_as_dict(markers: Markers) -> dict:
+    """{part name: [x, y, z] or None} in BODY_PARTS order, as the pose JSONL writes them."""
+    return {name: (markers.positions[k].tolist() if markers.present[k] else None)
+            for k, name in enumerate(BODY_PARTS)}
+
+
+def warmup() -> None:
+    """Compile the kernels on a tiny cloud."""
+    intr = CameraIntrinsics(8, 8, 8.0, 8.0, 3.5, 3.5)
+    depth = np.full((8, 8), 2.0, np.float32)
+    rr, cc = np.nonzero(np.ones((8, 8), bool))
+    probs = np.full((rr.size, N_PARTS), 1.0 / N_PARTS, np.float32)
+    probs[:, 0] = 1.0
+    m = find_markers(rr, cc, probs, depth, intr, params=MarkerParams(min_support_m2=0.0))
+    find_markers(rr, cc, probs, depth, intr, previous=m, params=MarkerParams(min_support_m2=0.0))

@@ -1,0 +1,198 @@
+"""Steps 5-7 in one object: KNN search, local pose prior, MAP solve, with (re)initialisation.
+
+Frames. Markers come in the WORLD frame (Y up). Database poses are canonical (root x/z = 0,
+heading removed). Each frame the estimator works in a local frame: the world rotated about +Y
+by psi and shifted by o, where psi and o are the heading and floor position of the best KNN
+match once aligned to the markers. In that frame the root yaw of the aligned neighbours, of the
+previous poses and of the solution is small, so their root Euler angles can be averaged,
+differenced and optimised without gimbal lock or +-pi wraps; the pose is mapped back to the
+world at the end (`edgemocap.prior.transform_root`, matrices, not angle sums).
+
+States: "init" on the first frame and after a loss (start from the best aligned database match,
+no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
+"lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
+`lost_residual_m`; `ok` is then False and the next frame re-initialises.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edgemocap import knn as knn_mod
+from edgemocap import prior as prior_mod
+from edgemocap.frames import N_PARTS, Markers
+from edgemocap.markerset import anchor_points
+from edgemocap.prior import fit_local_model, heading, transform_root
+from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
+from edgemocap.skeleton.skeleton import Skeleton
+from edgemocap.solver import PoseSolver, SolverParams
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """k_grid / b_max: the cross-validation grid of the local model; alpha, beta, sigma_m: the
+    KNN distance; min_present: fewer present markers = lost; lost_residual_m: median marker
+    residual (metres) above which tracking is declared lost; init_candidates: database matches
+    tried as starting poses when (re)initialising (the best solve is kept)."""
+
+    k_grid: tuple[int, ...] = prior_mod.K_GRID
+    b_max: int = prior_mod.B_MAX
+    alpha: float = knn_mod.ALPHA
+    beta: float = knn_mod.BETA
+    sigma_m: float = knn_mod.SIGMA_M
+    min_present: int = 6
+    lost_residual_m: float = 0.12
+    init_candidates: int = 3
+    solver: SolverParams = field(default_factory=SolverParams)
+
+    def __post_init__(self):
+        if not self.k_grid or min(self.k_grid) < 3:
+            raise ValueError("EstimatorParams.k_grid needs values >= 3")
+        if not 1 <= self.b_max <= 20:
+            raise ValueError("EstimatorParams.b_max must be in 1..20")
+        if not 2 <= self.min_present <= N_PARTS:
+            raise ValueError(f"EstimatorParams.min_present must be in 2..{N_PARTS}")
+        if self.lost_residual_m <= 0 or self.init_candidates < 1:
+            raise ValueError("EstimatorParams.lost_residual_m and init_candidates must be > 0")
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """pose: (36,) float64 world pose (the last good pose, or NaN, when ok is False).
+    ok: a pose was produced and fits the markers. residual_m: median |f_i(q) - a_i| over present
+    markers (NaN if not solved). timings_ms: {knn, prior, solve}. n_iterations: LM
+    linearisations. state: "init" | "ok" | "lost". k, b: the local model chosen.
+    neighbours: (K,) database rows found by the KNN search."""
+
+    pose: np.ndarray
+    ok: bool
+    residual_m: float
+    timings_ms: dict
+    n_iterations: int
+    state: str
+    k: int = 0
+    b: int = 0
+    neighbours: np.ndarray | None = None
+
+
+class PoseEstimator:
+    """KNN + local prior + LM for one actor; keeps the per-stream history (two last poses)."""
+
+    def __init__(self, skeleton: Skeleton, database_poses, marker_offsets=None,
+                 params: EstimatorParams | None = None):
+        self.params = params or EstimatorParams()
+        poses = getattr(database_poses, "poses", database_poses)
+        poses = np.asarray(poses)
+        if poses.ndim != 2 or poses.shape[1] != N_DOF or poses.shape[0] < max(self.params.k_grid):
+            raise ValueError(f"database_poses must be (N >= {max(self.params.k_grid)}, {N_DOF})")
+        self.skeleton = skeleton
+        self.db_poses = np.ascontiguousarray(poses, dtype=np.float64)
+        kin = PointKinematics(skeleton, anchor_points(skeleton, marker_offsets))
+        markers = kin.positions(self.db_poses)
+        self.db = knn_mod.prepare_database(markers, self.db_poses)
+        self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver)
+        self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
+        self.k_search = min(max(self.params.k_grid), self.db.n_poses)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history: the next frame initialises from the database."""
+        self._history: list[np.ndarray] = []
+        self._neighbours: np.ndarray | None = None
+        self._last_pose = np.full(N_DOF, np.nan)
+
+    @property
+    def tracking(self) -> bool:
+        return bool(self._history)
+
+    def _to_local(self, poses, yaw, origin):
+        c, s = np.cos(-yaw), np.sin(-yaw)
+        shift = -np.array([c * origin[0] + s * origin[2], origin[1], -s * origin[0] + c * origin[2]])
+        return transform_root(poses, -yaw, shift, self.root_axis)
+
+    def estimate(self, markers: Markers) -> EstimateResult:
+        """The world pose for one frame of world-frame markers."""
+        p = self.params
+        positions = np.asarray(markers.positions, dtype=np.float64)
+        present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
+        if int(present.sum()) < p.min_present:
+            return self._lost(np.nan, {"knn": 0.0, "prior": 0.0, "solve": 0.0}, 0)
+        tracking = self.tracking
+        smooth = tracking and len(self._history) >= 2
+        prev1 = self._history[-1] if smooth else None
+        prev2 = self._history[-2] if smooth else None
+        seed = None
+        if self._neighbours is not None:
+            seed = np.concatenate([self._neighbours, np.minimum(self._neighbours + 1,
+                                                                self.db.n_poses - 1)])
+
+        t0 = time.perf_counter()
+        found = knn_mod.knn_search(self.db, None, positions, present, prev1, prev2,
+                                   self.k_search, seed=seed, alpha=p.alpha,
+                                   beta=p.beta if smooth else 0.0, sigma=p.sigma_m)
+        t1 = time.perf_counter()
+        world = transform_root(self.db_poses[found.indices], found.yaw, found.translation,
+                               self.root_axis)
+        yaw = float(heading(world[0], self.root_axis)[0])
+        origin = np.array([world[0, 0], 0.0, world[0, 2]])
+        local = self._to_local(world, yaw, origin)
+        model = fit_local_model(local, p.k_grid, p.b_max, p.solver.translation_scale_m)
+        c, s = np.cos(-yaw), np.sin(-yaw)
+        d = positions - origin
+        observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
+                            axis=1)
+        t2 = time.perf_counter()
+        if smooth:
+            prev_local = self._to_local(np.stack([prev1, prev2]), yaw, origin)
+            result = self.solver.solve(prev_local[0], observed, present, model, prev_local[0],
+                                       prev_local[1])
+            n_iter = result.n_iterations
+        elif tracking:
+            start = self._to_local(self._history[-1], yaw, origin)
+            result = self.solver.solve(start, observed, present, model)
+            n_iter = result.n_iterations
+        else:
+            result, n_iter = None, 0
+            for start in local[:p.init_candidates]:
+                r = self.solver.solve(start, observed, present, model)
+                n_iter += r.n_iterations
+                if result is None or r.energy < result.energy:
+                    result = r
+        t3 = time.perf_counter()
+        timings = {"knn": (t1 - t0) * 1e3, "prior": (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
+        residual = float(np.nanmedian(result.marker_error))
+        self._neighbours = found.indices
+        if not np.isfinite(residual) or residual > p.lost_residual_m:
+            return self._lost(residual, timings, n_iter, model, found.indices)
+        pose = transform_root(result.pose, yaw, origin, self.root_axis)
+        self._history = (self._history + [pose])[-2:]
+        self._last_pose = pose
+        return EstimateResult(pose.copy(), True, residual, timings, n_iter,
+                              "ok" if tracking else "init", model.k, model.b, found.indices)
+
+    def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
+        self._history = []
+        self._neighbours = None
+        return EstimateResult(self._last_pose.copy(), False, float(residual), timings, n_iter,
+                              "lost", model.k if model else 0, model.b if model else 0,
+                              neighbours)
+
+    def warmup(self) -> None:
+        """Compile every kernel (KNN, prior, solver, kinematics) on tiny inputs."""
+        knn_mod.warmup()
+        prior_mod.warmup()
+        self.solver.warmup()
+        saved = (self._history, self._neighbours, self._last_pose)
+        q = self.db_poses[0]
+        pts = self.solver.positions(q)
+        m = Markers(pts, np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
+        for _ in range(3):
+            self.estimate(m)
+        self._history, self._neighbours, self._last_pose = saved
+
+
+__all__ = ["PoseEstimator", "EstimatorParams", "EstimateResult", "BODY_ANGLES"]

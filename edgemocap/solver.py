@@ -1,0 +1,410 @@
+"""Step 7: the MAP pose by Levenberg-Marquardt.
+
+    E(q) = lambda1 || (P_B P_B^T - I) scale (q - q_mean) ||^2          local prior
+         + lambda2 sum_i log(1 + |f_i(q; s, v) - a_i|^2 / (2 sigma^2))  markers (Lorentzian)
+         + lambda3 || scale (q - 2 q_-1 + q_-2) ||^2                    smoothness
+
+f: forward kinematics of the 15 marker anchors (`PointKinematics` kernels, analytic Jacobian);
+missing markers are left out of the sum. `scale` is the unit choice of `edgemocap.prior`
+(root translation divided by translation_scale_m = 0.5 m, angles in radians); the prior term is
+written q^T W q with W = diag(scale) (I - P P^T) diag(scale) (`LocalPoseModel.prior_matrix`).
+
+Robust term: iteratively reweighted least squares. With s_i = |e_i|^2, the exact gradient of
+log(1 + s_i / 2 sigma^2) is w_i J_i^T e_i with w_i = 2 / (2 sigma^2 + s_i); the Hessian is
+approximated by w_i J_i^T J_i (the exact Gauss-Newton of the Lorentzian adds a term in
+rho'' < 0 that can make the normal matrix indefinite). J^T J is accumulated directly from the
+(15, 3, 36) Jacobian, no residual matrix is formed.
+
+LM: solve (H + mu diag(H)) delta = -g by Cholesky (float64, 36 x 36) over the free dofs (a dof
+at a limit of `pose_limits` whose descent direction points outside is held: projected Newton
+active set), project q + delta onto the limits, accept if E decreases (mu / 3) else mu * 4 and retry; stop
+when the relative decrease is below `tolerance` or the step is tiny. `n_iterations` counts the
+linearisations (Jacobian evaluations). The whole loop is one Numba kernel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.markerset import anchor_points
+from edgemocap.prior import LocalPoseModel, pose_scale
+from edgemocap.skeleton.kinematics import KinematicModel, _points_one, ancestor_table
+from edgemocap.skeleton.pose import N_DOF, pose_limits
+from edgemocap.skeleton.skeleton import Skeleton
+
+LAMBDA_PRIOR = 0.2
+LAMBDA_MARKERS = 5.0
+LAMBDA_SMOOTH = 1.0
+SIGMA_M = 0.05
+
+
+@dataclass(frozen=True)
+class SolverParams:
+    """lambda_*: the weights of E (paper: 0.2, 5, 1). use_prior / use_smooth switch terms off
+    (ablation: markers only = IK; markers + prior; all three). max_iterations caps the
+    linearisations per frame; LM stops when the energy decrease is below tolerance * E or below
+    tolerance_abs (E units: 1e-3 is about 0.3 mm of error on every marker)."""
+
+    lambda_prior: float = LAMBDA_PRIOR
+    lambda_markers: float = LAMBDA_MARKERS
+    lambda_smooth: float = LAMBDA_SMOOTH
+    sigma_m: float = SIGMA_M
+    use_prior: bool = True
+    use_smooth: bool = True
+    use_limits: bool = True
+    max_iterations: int = 10
+    tolerance: float = 5e-4
+    tolerance_abs: float = 1e-3
+    initial_damping: float = 1e-3
+    translation_scale_m: float = 0.5
+
+    def __post_init__(self):
+        for name in ("lambda_prior", "lambda_markers", "lambda_smooth"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SolverParams.{name} must be >= 0")
+        if self.sigma_m <= 0 or self.translation_scale_m <= 0:
+            raise ValueError("SolverParams.sigma_m and translation_scale_m must be > 0")
+        if self.max_iterations < 1:
+            raise ValueError("SolverParams.max_iterations must be >= 1")
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """pose (36,) float64; energy E at the pose; n_iterations linearisations; marker_error (15,)
+    metres |f_i(q) - a_i| (NaN for missing markers); converged: stopped by the tolerance."""
+
+    pose: np.ndarray
+    energy: float
+    n_iterations: int
+    marker_error: np.ndarray
+    converged: bool
+
+
+# ---------------------------------------------------------------------------------------------
+# kernels
+
+
+@jit
+def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p, prior_w,
+                  prior_mean, use_smooth, lam_s, pred, scale2):
+    e = 0.0
+    for i in range(points.shape[0]):
+        if present[i]:
+            s = 0.0
+            for k in range(3):
+                d = points[i, k] - observed[i, k]
+                s += d * d
+            e += lam_m * np.log(1.0 + s / two_sigma2)
+    n = q.shape[0]
+    if use_prior:
+        for a in range(n):
+            da = q[a] - prior_mean[a]
+            acc = 0.0
+            for b in range(n):
+                acc += prior_w[a, b] * (q[b] - prior_mean[b])
+            e += lam_p * da * acc
+    if use_smooth:
+        for a in range(n):
+            d = q[a] - pred[a]
+            e += lam_s * scale2[a] * d * d
+    return e
+
+
+@jit
+def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
+                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g):
+    """IRLS normal matrix h (36, 36) and exact gradient g (36,) of E at q."""
+    n = q.shape[0]
+    for a in range(n):
+        g[a] = 0.0
+        for b in range(n):
+            h[a, b] = 0.0
+    for i in range(points.shape[0]):
+        if not present[i]:
+            continue
+        s = 0.0
+        for k in range(3):
+            d = points[i, k] - observed[i, k]
+            s += d * d
+        w = lam_m * 2.0 / (two_sigma2 + s)
+        for k in range(3):
+            r = w * (points[i, k] - observed[i, k])
+            row = jac[i, k]
+            for a in range(n):
+                ja = row[a]
+                if ja == 0.0:
+                    continue
+                g[a] += r * ja
+                wja = w * ja
+                for b in range(a, n):
+                    h[a, b] += wja * row[b]
+    for a in range(n):
+        for b in range(a):
+            h[a, b] = h[b, a]
+    if use_prior:
+        for a in range(n):
+            acc = 0.0
+            for b in range(n):
+                acc += prior_w[a, b] * (q[b] - prior_mean[b])
+                h[a, b] += 2.0 * lam_p * prior_w[a, b]
+            g[a] += 2.0 * lam_p * acc
+    if use_smooth:
+        for a in range(n):
+            g[a] += 2.0 * lam_s * scale2[a] * (q[a] - pred[a])
+            h[a, a] += 2.0 * lam_s * scale2[a]
+
+
+@jit
+def _cholesky_solve(a, rhs, l, out):
+    """Solve a x = rhs for SPD a (n, n) by Cholesky into out; False if not positive definite."""
+    n = a.shape[0]
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= l[j, k] * l[j, k]
+        if s <= 0.0:
+            return False
+        d = np.sqrt(s)
+        l[j, j] = d
+        for i in range(j + 1, n):
+            t = a[i, j]
+            for k in range(j):
+                t -= l[i, k] * l[j, k]
+            l[i, j] = t / d
+    for i in range(n):
+        t = rhs[i]
+        for k in range(i):
+            t -= l[i, k] * out[k]
+        out[i] = t / l[i, i]
+    for i in range(n - 1, -1, -1):
+        t = out[i]
+        for k in range(i + 1, n):
+            t -= l[k, i] * out[k]
+        out[i] = t / l[i, i]
+    return True
+
+
+@jit
+def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bone,
+              point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w, prior_mean,
+              use_smooth, lam_s, pred, scale2, lower, upper, max_iter, tol, tol_abs, mu0, info):
+    """LM in place on q (36,). info <- [linearisations, energy, converged]."""
+    n = q.shape[0]
+    n_bones = parents.shape[0]
+    n_pts = point_bone.shape[0]
+    rot = np.empty((n_bones, 3, 3))
+    start = np.empty((n_bones, 3))
+    end = np.empty((n_bones, 3))
+    axis_world = np.empty((n_bones, 3, 3))
+    points = np.empty((n_pts, 3))
+    jac = np.empty((n_pts, 3, n))
+    h = np.empty((n, n))
+    hd = np.empty((n, n))
+    lfac = np.empty((n, n))
+    g = np.empty(n)
+    neg_g = np.empty(n)
+    step = np.empty(n)
+    trial = np.empty(n)
+    fixed = np.zeros(n, dtype=np.bool_)
+    for a in range(n):
+        q[a] = min(max(q[a], lower[a]), upper[a])
+    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
+                points, jac, True, rot, start, end, axis_world)
+    energy = _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
+                           prior_w, prior_mean, use_smooth, lam_s, pred, scale2)
+    mu = mu0
+    n_lin = 0
+    converged = False
+    need_jac = False  # the Jacobian at q was computed together with the points above
+    while n_lin < max_iter:
+        if need_jac:
+            _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset,
+                        ancestors, points, jac, True, rot, start, end, axis_world)
+        n_lin += 1
+        _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior,
+                          lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
+        # active set: a dof at a bound whose descent direction points outside stays fixed
+        # (projected Newton); without it the clipped steps crawl along the limits
+        for a in range(n):
+            span = 1e-9 * (1.0 + abs(q[a]))
+            fixed[a] = ((q[a] <= lower[a] + span and g[a] > 0.0)
+                        or (q[a] >= upper[a] - span and g[a] < 0.0))
+        dmax = 0.0
+        for a in range(n):
+            dmax = max(dmax, h[a, a])
+            neg_g[a] = 0.0 if fixed[a] else -g[a]
+        for a in range(n):
+            if fixed[a]:
+                for b in range(n):
+                    h[a, b] = 0.0
+                    h[b, a] = 0.0
+                h[a, a] = dmax + 1.0
+        floor = 1e-9 * dmax + 1e-12
+        accepted = False
+        for _attempt in range(12):
+            for a in range(n):
+                for b in range(n):
+                    hd[a, b] = h[a, b]
+                hd[a, a] += mu * max(h[a, a], floor) + floor
+            if not _cholesky_solve(hd, neg_g, lfac, step):
+                mu *= 10.0
+                continue
+            step_max = 0.0
+            for a in range(n):
+                trial[a] = min(max(q[a] + step[a], lower[a]), upper[a])
+                step_max = max(step_max, abs(trial[a] - q[a]))
+            _points_one(trial, parents, offsets, axes, dof_index, point_bone, point_offset,
+                        ancestors, points, jac, False, rot, start, end, axis_world)
+            e_new = _energy_terms(trial, points, observed, present, two_sigma2, lam_m,
+                                  use_prior, lam_p, prior_w, prior_mean, use_smooth, lam_s,
+                                  pred, scale2)
+            if e_new < energy:
+                decrease = energy - e_new
+                for a in range(n):
+                    q[a] = trial[a]
+                energy = e_new
+                mu = max(mu / 3.0, 1e-9)
+                accepted = True
+                if decrease <= tol * energy or decrease <= tol_abs or step_max < 1e-7:
+                    converged = True
+                break
+            mu *= 4.0
+            if step_max < 1e-9:
+                break
+        need_jac = True
+        if not accepted:
+            converged = True  # no descent step left: at a (projected) minimum
+            break
+        if converged:
+            break
+    info[0] = n_lin
+    info[1] = energy
+    info[2] = 1.0 if converged else 0.0
+
+
+@jit
+def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, point_bone,
+                     point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
+                     prior_mean, use_smooth, lam_s, pred, scale2, g):
+    n = q.shape[0]
+    n_bones = parents.shape[0]
+    n_pts = point_bone.shape[0]
+    rot = np.empty((n_bones, 3, 3))
+    start = np.empty((n_bones, 3))
+    end = np.empty((n_bones, 3))
+    axis_world = np.empty((n_bones, 3, 3))
+    points = np.empty((n_pts, 3))
+    jac = np.empty((n_pts, 3, n))
+    h = np.empty((n, n))
+    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
+                points, jac, True, rot, start, end, axis_world)
+    _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
+                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
+    return _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
+                         prior_w, prior_mean, use_smooth, lam_s, pred, scale2)
+
+
+# ---------------------------------------------------------------------------------------------
+# public
+
+
+class PoseSolver:
+    """The LM solver for one actor (skeleton + marker offsets), built once, reused per frame."""
+
+    def __init__(self, skeleton: Skeleton, marker_offsets=None, params: SolverParams | None = None):
+        self.params = params or SolverParams()
+        self.skeleton = skeleton
+        model = KinematicModel.of(skeleton)
+        pts = anchor_points(skeleton, marker_offsets)
+        self._kin = (model.parents, model.offsets, model.axis_rotations, model.dof_index,
+                     np.ascontiguousarray(pts.bone, dtype=np.int32),
+                     np.ascontiguousarray(pts.offset, dtype=np.float64),
+                     ancestor_table(model.parents))
+        lower, upper = pose_limits(skeleton)
+        if not self.params.use_limits:
+            lower, upper = np.full(N_DOF, -np.inf), np.full(N_DOF, np.inf)
+        self.lower = np.ascontiguousarray(lower, dtype=np.float64)
+        self.upper = np.ascontiguousarray(upper, dtype=np.float64)
+        self.scale2 = pose_scale(self.params.translation_scale_m) ** 2
+        self._zero_w = np.zeros((N_DOF, N_DOF))
+        self._zero_q = np.zeros(N_DOF)
+
+    def _terms(self, observed, present, prior, prev1, prev2):
+        p = self.params
+        observed = np.ascontiguousarray(observed, dtype=np.float64).reshape(-1, 3)
+        present = np.asarray(present, dtype=np.bool_).ravel() & np.isfinite(observed).all(axis=1)
+        observed = np.where(present[:, None], observed, 0.0)
+        use_prior = p.use_prior and prior is not None and p.lambda_prior > 0
+        if use_prior:
+            if isinstance(prior, LocalPoseModel):
+                w, mean = prior.prior_matrix(), prior.mean
+            else:
+                mean, w = prior
+            w = np.ascontiguousarray(w, dtype=np.float64)
+            mean = np.ascontiguousarray(mean, dtype=np.float64)
+        else:
+            w, mean = self._zero_w, self._zero_q
+        use_smooth = (p.use_smooth and prev1 is not None and prev2 is not None
+                      and p.lambda_smooth > 0)
+        pred = (2.0 * np.asarray(prev1, dtype=np.float64) - np.asarray(prev2, dtype=np.float64)
+                if use_smooth else self._zero_q)
+        return (np.ascontiguousarray(observed), np.ascontiguousarray(present),
+                *self._kin, 2.0 * p.sigma_m ** 2, p.lambda_markers, use_prior, p.lambda_prior,
+                w, mean, use_smooth, p.lambda_smooth, np.ascontiguousarray(pred), self.scale2)
+
+    def solve(self, q0, observed, present, prior=None, prev1=None, prev2=None,
+              max_iterations: int | None = None) -> SolveResult:
+        """Minimise E from q0 (36,). observed (15, 3) metres in the frame of q; present (15,).
+
+        prior: a `LocalPoseModel`, or (mean (36,), W (36, 36)), or None (term off);
+        prev1, prev2: the last two poses in the same frame (smoothness off if either is None).
+        """
+        q = np.array(q0, dtype=np.float64).ravel()
+        if q.shape != (N_DOF,):
+            raise ValueError(f"q0 must have {N_DOF} values")
+        terms = self._terms(observed, present, prior, prev1, prev2)
+        info = np.zeros(3)
+        iters = self.params.max_iterations if max_iterations is None else int(max_iterations)
+        _lm_solve(q, *terms, self.lower, self.upper, iters, self.params.tolerance,
+                  self.params.tolerance_abs, self.params.initial_damping, info)
+        obs, pres = terms[0], terms[1]
+        err = self.marker_error(q, obs, pres)
+        return SolveResult(q, float(info[1]), int(info[0]), err, bool(info[2]))
+
+    def marker_error(self, q, observed, present) -> np.ndarray:
+        """(15,) |f_i(q) - a_i| metres, NaN where missing."""
+        points = self.positions(q)
+        err = np.linalg.norm(points - np.asarray(observed, dtype=np.float64), axis=1)
+        return np.where(np.asarray(present, dtype=bool), err, np.nan)
+
+    def positions(self, q) -> np.ndarray:
+        """(15, 3) marker anchor positions f(q)."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        parents = self._kin[0]
+        nb = parents.shape[0]
+        points = np.empty((self._kin[4].shape[0], 3))
+        jac = np.empty((1, 1, N_DOF))
+        _points_one(q, *self._kin, points, jac, False, np.empty((nb, 3, 3)), np.empty((nb, 3)),
+                    np.empty((nb, 3)), np.empty((nb, 3, 3)))
+        return points
+
+    def energy_and_gradient(self, q, observed, present, prior=None, prev1=None, prev2=None):
+        """E(q) and its exact gradient (36,) (the tests compare it with finite differences)."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        g = np.empty(N_DOF)
+        e = _energy_gradient(q, *self._terms(observed, present, prior, prev1, prev2), g)
+        return float(e), g
+
+    def energy(self, q, observed, present, prior=None, prev1=None, prev2=None) -> float:
+        return self.energy_and_gradient(q, observed, present, prior, prev1, prev2)[0]
+
+    def warmup(self) -> None:
+        obs = self.positions(np.zeros(N_DOF))
+        present = np.ones(obs.shape[0], dtype=bool)
+        w = (np.zeros(N_DOF), np.eye(N_DOF))
+        self.solve(np.zeros(N_DOF), obs, present, w, np.zeros(N_DOF), np.zeros(N_DOF),
+                   max_iterations=1)
+        self.energy_and_gradient(np.zeros(N_DOF), obs, present)

@@ -1,0 +1,201 @@
+"""The tracker: one depth frame in, one pose out. Wires the stages; does no I/O.
+
+    segment_person -> classify_pixels (forest) -> find_markers (mean-shift) -> camera-to-world
+    -> PoseEstimator (KNN + local PCA prior + LM) -> PoseResult (joints in the camera frame)
+
+Owns the per-stream state (previous segmentation, markers, pose history, buffers), so use one
+Tracker per camera stream, from one thread. Models are loaded once by `Tracker.load`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from edgemocap.errors import BadFileError, TrackingError
+from edgemocap.frames import DepthFrame, Markers, PoseResult
+from edgemocap.skeleton.joints import pose_record
+from edgemocap.skeleton.pose import angles_by_bone
+from edgemocap.skeleton.skeleton import Skeleton
+
+STAGES = ("segment", "forest", "markers", "knn", "prior", "solve")
+
+
+def default_forest_path() -> Path:
+    return Path(str(resources.files("edgemocap") / "data" / "forest.npz"))
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """stride: forest pixel grid (2 = every 2nd row and column). exclude_motions: database
+    motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
+    switches of the method's energy. min_person_pixels: smaller masks are "no person"."""
+
+    stride: int = 2
+    exclude_motions: tuple[str, ...] = ()
+    use_prior: bool = True
+    use_smoothness: bool = True
+    min_person_pixels: int = 1500
+
+
+def invert_rigid(transform: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    r = transform[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ transform[:3, 3]
+    return out
+
+
+class Tracker:
+    """Depth frames in, `PoseResult`s out, with per-stage timings."""
+
+    def __init__(self, skeleton: Skeleton, forest, database, marker_offsets=None,
+                 options: TrackerOptions = TrackerOptions(), actor=None):
+        from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
+
+        self.skeleton = skeleton
+        self.forest = forest
+        self.options = options
+        self.actor = actor
+        self.marker_offsets = marker_offsets
+        poses = database.poses
+        if options.exclude_motions:
+            names = np.asarray(database.motions)
+            keep = ~np.isin(names[database.motion_id], np.asarray(options.exclude_motions))
+            poses = poses[keep]
+        self.n_database_poses = int(poses.shape[0])
+        params = EstimatorParams()
+        solver = replace(params.solver, use_prior=options.use_prior,
+                         use_smooth=options.use_smoothness)
+        self.estimator = PoseEstimator(skeleton, poses, marker_offsets,
+                                       replace(params, solver=solver))
+        self._workspace = None
+        self.reset()
+
+    @staticmethod
+    def load(actor_path=None, forest_path=None, database_path=None,
+             options: TrackerOptions = TrackerOptions(), skeleton: Skeleton | None = None,
+             log=None) -> "Tracker":
+        """Build a tracker from model files (defaults: the bundled forest and database).
+
+        actor_path: an actor.json from `edgemocap calibrate`; without it the standard skeleton
+        is used (and `log`, if given, is told so). skeleton: use this skeleton instead (tests).
+        """
+        from edgemocap.forest.model import load_forest
+        from edgemocap.posedb import load_pose_database
+        from edgemocap.skeleton.standard import standard_skeleton
+
+        forest_path = Path(forest_path) if forest_path else default_forest_path()
+        if not forest_path.exists():
+            raise TrackingError(f"{forest_path}: forest file not found "
+                                "(retrain with `edgemocap train-forest`)")
+        forest = load_forest(forest_path)
+        database = load_pose_database(database_path)
+        actor = None
+        offsets = None
+        if actor_path:
+            from edgemocap.calibration.fit import load_actor
+
+            actor = load_actor(actor_path)
+            skeleton = actor.skeleton(standard_skeleton())
+            offsets = actor.marker_offsets
+        elif skeleton is None:
+            skeleton = standard_skeleton()
+            if log:
+                log("no actor file: tracking with the standard skeleton "
+                    f"({skeleton_height(skeleton):.2f} m); run `edgemocap calibrate` for a "
+                    "performer's own bone lengths")
+        return Tracker(skeleton, forest, database, offsets, options, actor)
+
+    def reset(self) -> None:
+        """Forget the stream: the next frame initialises from the database."""
+        self._segmentation = None
+        self._markers: Markers | None = None
+        self.estimator.reset()
+
+    def warmup(self) -> None:
+        """Compile every kernel before a camera opens (numba caches it on disk)."""
+        from edgemocap import forest as forest_pkg
+        from edgemocap import markers, segmentation
+        from edgemocap.skeleton import kinematics
+
+        kinematics.warmup()
+        segmentation.warmup()
+        forest_pkg.warmup()
+        markers.warmup()
+        self.estimator.warmup()
+
+    def _workspace_for(self, height: int, width: int):
+        from edgemocap.forest.kernel import ForestWorkspace
+
+        ws = self._workspace
+        if ws is None or (ws.height, ws.width) != (height, width):
+            ws = self._workspace = ForestWorkspace(height, width, self.options.stride)
+        return ws
+
+    def process(self, frame: DepthFrame) -> PoseResult:
+        """Track one frame. Never raises for bad frame content: returns ok=False instead."""
+        from edgemocap.forest.kernel import classify_pixels
+        from edgemocap.markers import find_markers
+        from edgemocap.segmentation import segment_person
+
+        t_start = time.perf_counter()
+        timings = dict.fromkeys(STAGES, 0.0)
+        depth = frame.depth
+        if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
+            raise BadFileError(f"frame {frame.index}: depth shape {depth.shape} does not match "
+                               f"the camera ({frame.intrinsics.height}x{frame.intrinsics.width})")
+        if depth.dtype != np.float32 or not np.all(np.isfinite(depth)):
+            depth = np.nan_to_num(np.asarray(depth, dtype=np.float32), nan=0.0, posinf=0.0,
+                                  neginf=0.0)
+            depth[depth < 0] = 0.0
+        t0 = time.perf_counter()
+        seg = segment_person(depth, frame.intrinsics, self._segmentation)
+        t1 = time.perf_counter()
+        timings["segment"] = (t1 - t0) * 1e3
+        self._segmentation = seg
+        world_from_camera = seg.world_from_camera
+        if seg.n_pixels < self.options.min_person_pixels:
+            self.estimator.reset()
+            self._markers = None
+            timings["total"] = (time.perf_counter() - t_start) * 1e3
+            return PoseResult(frame.index, frame.timestamp_s, False,
+                              world_from_camera=world_from_camera, timings_ms=timings,
+                              state="no_person")
+        ws = self._workspace_for(*depth.shape)
+        parts = classify_pixels(self.forest, depth, seg.mask, ws, seg.bbox)
+        t2 = time.perf_counter()
+        timings["forest"] = (t2 - t1) * 1e3
+        markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
+                                   parts.stride, self._markers)
+        t3 = time.perf_counter()
+        timings["markers"] = (t3 - t2) * 1e3
+        self._markers = markers_cam
+        rot, trans = world_from_camera[:3, :3], world_from_camera[:3, 3]
+        world_positions = markers_cam.positions @ rot.T + trans
+        markers_world = Markers(world_positions, markers_cam.present, markers_cam.confidence)
+        estimate = self.estimator.estimate(markers_world)
+        for key in ("knn", "prior", "solve"):
+            timings[key] = float(estimate.timings_ms.get(key, 0.0))
+        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        if not estimate.ok:
+            return PoseResult(frame.index, frame.timestamp_s, False, markers=markers_cam,
+                              world_from_camera=world_from_camera, timings_ms=timings,
+                              state=estimate.state)
+        camera_from_world = invert_rigid(world_from_camera)
+        record = pose_record(self.skeleton, estimate.pose, camera_from_world)
+        return PoseResult(frame.index, frame.timestamp_s, True, pose=estimate.pose,
+                          joints=record["joints"],
+                          angles_deg=angles_by_bone(estimate.pose, self.skeleton),
+                          markers=markers_cam, world_from_camera=world_from_camera,
+                          timings_ms=timings, state=estimate.state)
+
+
+def skeleton_height(skeleton: Skeleton) -> float:
+    from edgemocap.calibration.fit import rest_height
+
+    return rest_height(skeleton)

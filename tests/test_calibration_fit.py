@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from edgemocap.calibration.fit import Actor, fit_actor, load_actor, rest_height
+from edgemocap.calibration.skeleton_prior import (
+    SYMMETRIC_BONES, bundled_skeleton_prior, expand_lengths, symmetric_lengths,
+)
+from edgemocap.errors import BadFileError
+from edgemocap.markerset import anchor_points
+from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.pose import N_DOF
+from edgemocap.skeleton.standard import standard_skeleton
+
+
+def performer(scale, proportions_seed):
+    """A performer unlike the standard: scaled, with random proportions within +-6%."""
+    std = standard_skeleton()
+    rng = np.random.default_rng(proportions_seed)
+    s = symmetric_lengths(std) * scale * rng.uniform(0.94, 1.06, len(SYMMETRIC_BONES))
+    return std.with_lengths(expand_lengths(s))
+
+
+def tpose_markers(skel, n_frames, noise, rng, heading=0.4, root=(0.3, 0.0, -2.5)):
+    q = np.zeros(N_DOF)
+    q[4] = heading
+    q[:3] = root
+    kin = PointKinematics(skel, anchor_points(skel))
+    rest = kin.positions(np.zeros(N_DOF))
+    # feet on the floor: lift so the toes' end sits at the sole height used by calibration
+    from edgemocap.skeleton.kinematics import forward_kinematics
+    toes = forward_kinematics(skel, q).bone_end[skel.index("ltoes"), 1]
+    q[1] = 0.02 - toes
+    clean = kin.positions(q)
+    del rest
+    markers = clean[None] + rng.normal(0, noise, (n_frames, 15, 3))
+    return markers, np.ones((n_frames, 15), bool)
+
+
+@pytest.mark.parametrize("scale, seed", [(0.9, 1), (1.0, 2), (1.15, 3), (1.25, 4)])
+def test_fit_recovers_lengths_from_tpose_markers(scale, seed):
+    truth = performer(scale, seed)
+    rng = np.random.default_rng(seed)
+    markers, present = tpose_markers(truth, 10, 0.01, rng)
+    height = rest_height(truth)
+    fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present,
+                    measured_height=height + rng.normal(0, 0.005))
+    err = np.abs(fit.skeleton.lengths - truth.lengths)
+    main = [truth.index(b) for b in ("lfemur", "ltibia", "lhumerus", "lradius", "lclavicle",
+                                     "upperback", "lhipjoint")]
+    assert err[main].mean() < 0.02, err[main]
+    assert err[main].max() < 0.04
+    assert abs(fit.actor.height_m - height) < 0.02
+    assert fit.marker_rms_m < 0.03
+    assert abs(fit.heading - 0.4) < 0.05
+
+
+def test_actor_file_round_trip_and_errors(tmp_path):
+    truth = performer(1.1, 7)
+    markers, present = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
+    fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present)
+    path = tmp_path / "actor.json"
+    fit.actor.save(path)
+    back = load_actor(path)
+    assert isinstance(back, Actor)
+    assert back.bone_lengths["lfemur"] == pytest.approx(fit.actor.bone_lengths["lfemur"], abs=1e-5)
+    np.testing.assert_allclose(back.marker_offsets, fit.actor.marker_offsets, atol=1e-5)
+    path.write_text('{"format": "something-else"}')
+    with pytest.raises(BadFileError, match="edgemocap calibrate"):
+        load_actor(path)
+    with pytest.raises(BadFileError, match="not found"):
+        load_actor(tmp_path / "missing.json")
+
+
+def test_too_few_parts_is_an_error():
+    truth = performer(1.0, 0)
+    markers, present = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
+    present[:, :7] = False
+    with pytest.raises(ValueError, match="body parts seen"):
+        fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present)
