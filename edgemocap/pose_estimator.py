@@ -37,7 +37,10 @@ class EstimatorParams:
     """k_grid / b_max: the cross-validation grid of the local model; alpha, beta, sigma_m: the
     KNN distance; min_present: fewer present markers = lost; lost_residual_m: median marker
     residual (metres) above which tracking is declared lost; init_candidates: database matches
-    tried as starting poses when (re)initialising (the best solve is kept)."""
+    tried as starting poses when (re)initialising (the best solve is kept). single_thread_blas:
+    limit BLAS/LAPACK to one thread for the whole process (threadpoolctl): the per-frame 36 x 36
+    eigendecompositions are tiny, and OpenBLAS threads spinning against Numba's workers on two
+    cores made the prior stage 5-15x slower (3 ms -> 15-50 ms measured)."""
 
     k_grid: tuple[int, ...] = prior_mod.K_GRID
     b_max: int = prior_mod.B_MAX
@@ -47,6 +50,7 @@ class EstimatorParams:
     min_present: int = 6
     lost_residual_m: float = 0.12
     init_candidates: int = 3
+    single_thread_blas: bool = True
     solver: SolverParams = field(default_factory=SolverParams)
 
     def __post_init__(self):
@@ -79,12 +83,27 @@ class EstimateResult:
     neighbours: np.ndarray | None = None
 
 
+_BLAS_LIMITED = []
+
+
+def _limit_blas_threads() -> None:
+    if _BLAS_LIMITED:
+        return
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it, set OPENBLAS_NUM_THREADS=1 before starting
+        return
+    _BLAS_LIMITED.append(threadpool_limits(limits=1, user_api="blas"))
+
+
 class PoseEstimator:
     """KNN + local prior + LM for one actor; keeps the per-stream history (two last poses)."""
 
     def __init__(self, skeleton: Skeleton, database_poses, marker_offsets=None,
                  params: EstimatorParams | None = None):
         self.params = params or EstimatorParams()
+        if self.params.single_thread_blas:
+            _limit_blas_threads()
         poses = getattr(database_poses, "poses", database_poses)
         poses = np.asarray(poses)
         if poses.ndim != 2 or poses.shape[1] != N_DOF or poses.shape[0] < max(self.params.k_grid):
@@ -195,4 +214,4 @@ class PoseEstimator:
         self._history, self._neighbours, self._last_pose = saved
 
 
-__all__ = ["PoseEstimator", "EstimatorParams", "EstimateResult", "BODY_ANGLES"]
+__all__ = ["BODY_ANGLES", "EstimateResult", "EstimatorParams", "PoseEstimator"]

@@ -257,8 +257,7 @@ def _loo_errors(d, lam, vecs, gamma, b_max, err):
                     lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
                 root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, lo, hi)
                 root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
-                if root_proj > norm2:
-                    root_proj = norm2
+                root_proj = min(root_proj, norm2)
                 have_root = True
             if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
                 proj_total += root_proj
@@ -327,5 +326,11 @@ def warmup() -> None:
     transform_root(np.zeros(N_DOF), 0.1, np.zeros(3))
 
 
-__all__ = ["LocalPoseModel", "fit_local_model", "transform_root", "heading", "pose_scale",
-           "ROOT_ROTATION"]
+__all__ = [
+    "ROOT_ROTATION",
+    "LocalPoseModel",
+    "fit_local_model",
+    "heading",
+    "pose_scale",
+    "transform_root",
+]

@@ -438,7 +438,7 @@ def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has
              max_depth, dz0, dz1, eight, limits, zgrid, comp, parent, mask):
     """Grid candidates -> components -> choice -> full-resolution mask, in one call.
     Returns (n_pixels, top, left, bottom, right)."""
-    h, w = depth.shape
+    _h, w = depth.shape
     _grid_candidates(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid)
     n_comp = _components(zgrid, dz0, dz1, eight, parent, comp)
     stats = _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask, has_prev)

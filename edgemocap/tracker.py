@@ -42,6 +42,22 @@ class TrackerOptions:
     min_person_pixels: int = 1500
 
 
+@dataclass(frozen=True)
+class Observation:
+    """What the image stages saw in one frame (see `Tracker.observe`).
+
+    depth: the cleaned depth (float32 metres, 0 = missing). parts: forest output or None.
+    markers_camera / markers_world: the 15 markers in the camera / world frame, or None when
+    no person was found.
+    """
+
+    depth: np.ndarray
+    segmentation: object
+    parts: object
+    markers_camera: Markers | None
+    markers_world: Markers | None
+
+
 def invert_rigid(transform: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     r = transform[:3, :3]
@@ -137,14 +153,16 @@ class Tracker:
             ws = self._workspace = ForestWorkspace(height, width, self.options.stride)
         return ws
 
-    def process(self, frame: DepthFrame) -> PoseResult:
-        """Track one frame. Never raises for bad frame content: returns ok=False instead."""
+    def observe(self, frame: DepthFrame, timings: dict | None = None) -> Observation:
+        """The image stages: segmentation, forest, mean-shift markers (camera and world frame).
+
+        Updates the per-stream state (previous mask and markers). `timings` gets the stage ms.
+        """
         from edgemocap.forest.kernel import classify_pixels
         from edgemocap.markers import find_markers
         from edgemocap.segmentation import segment_person
 
-        t_start = time.perf_counter()
-        timings = dict.fromkeys(STAGES, 0.0)
+        timings = {} if timings is None else timings
         depth = frame.depth
         if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
             raise BadFileError(f"frame {frame.index}: depth shape {depth.shape} does not match "
@@ -158,32 +176,40 @@ class Tracker:
         t1 = time.perf_counter()
         timings["segment"] = (t1 - t0) * 1e3
         self._segmentation = seg
-        world_from_camera = seg.world_from_camera
         if seg.n_pixels < self.options.min_person_pixels:
-            self.estimator.reset()
             self._markers = None
-            timings["total"] = (time.perf_counter() - t_start) * 1e3
-            return PoseResult(frame.index, frame.timestamp_s, False,
-                              world_from_camera=world_from_camera, timings_ms=timings,
-                              state="no_person")
+            return Observation(depth, seg, None, None, None)
         ws = self._workspace_for(*depth.shape)
         parts = classify_pixels(self.forest, depth, seg.mask, ws, seg.bbox)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
                                    parts.stride, self._markers)
-        t3 = time.perf_counter()
-        timings["markers"] = (t3 - t2) * 1e3
+        timings["markers"] = (time.perf_counter() - t2) * 1e3
         self._markers = markers_cam
-        rot, trans = world_from_camera[:3, :3], world_from_camera[:3, 3]
-        world_positions = markers_cam.positions @ rot.T + trans
-        markers_world = Markers(world_positions, markers_cam.present, markers_cam.confidence)
-        estimate = self.estimator.estimate(markers_world)
+        rot, trans = seg.world_from_camera[:3, :3], seg.world_from_camera[:3, 3]
+        markers_world = Markers(markers_cam.positions @ rot.T + trans, markers_cam.present,
+                                markers_cam.confidence)
+        return Observation(depth, seg, parts, markers_cam, markers_world)
+
+    def process(self, frame: DepthFrame) -> PoseResult:
+        """Track one frame. Returns ok=False (never raises) for frames without a person."""
+        t_start = time.perf_counter()
+        timings = dict.fromkeys(STAGES, 0.0)
+        obs = self.observe(frame, timings)
+        world_from_camera = obs.segmentation.world_from_camera
+        if obs.markers_world is None:
+            self.estimator.reset()
+            timings["total"] = (time.perf_counter() - t_start) * 1e3
+            return PoseResult(frame.index, frame.timestamp_s, False,
+                              world_from_camera=world_from_camera, timings_ms=timings,
+                              state="no_person")
+        estimate = self.estimator.estimate(obs.markers_world)
         for key in ("knn", "prior", "solve"):
             timings[key] = float(estimate.timings_ms.get(key, 0.0))
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         if not estimate.ok:
-            return PoseResult(frame.index, frame.timestamp_s, False, markers=markers_cam,
+            return PoseResult(frame.index, frame.timestamp_s, False, markers=obs.markers_camera,
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state=estimate.state)
         camera_from_world = invert_rigid(world_from_camera)
@@ -191,7 +217,7 @@ class Tracker:
         return PoseResult(frame.index, frame.timestamp_s, True, pose=estimate.pose,
                           joints=record["joints"],
                           angles_deg=angles_by_bone(estimate.pose, self.skeleton),
-                          markers=markers_cam, world_from_camera=world_from_camera,
+                          markers=obs.markers_camera, world_from_camera=world_from_camera,
                           timings_ms=timings, state=estimate.state)
 
 

@@ -6,7 +6,7 @@ heading (yaw about +Y, `edgemocap.prior.heading`) removed, root height and tilt 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +30,13 @@ def require_cmu():
         pytest.skip("CMU motions not available (../shared/mocap)")
 
 
-@lru_cache(maxsize=None)
+@cache
 def subject():
     asf = read_asf(CMU / SUBJECT / f"{SUBJECT}.asf")
     return asf, Skeleton.from_asf(asf)
 
 
-@lru_cache(maxsize=None)
+@cache
 def motion(name: str, step: int = 4) -> np.ndarray:
     """World poses (F, 36) of one motion, every `step`-th frame of 120 fps."""
     asf, sk = subject()
@@ -54,7 +54,7 @@ def canonicalise(poses: np.ndarray) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def database(step: int = 4):
     """(canonical poses (N, 36), their markers (N, 15, 3) float32) from DB_MOTIONS."""
     _, sk = subject()

@@ -15,7 +15,6 @@ import numpy as np
 
 from edgemocap.frames import PART_INDEX, CameraIntrinsics
 
-
 SECOND_PERSON = 99
 
 

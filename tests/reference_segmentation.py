@@ -26,7 +26,7 @@ def components(zgrid: np.ndarray, dz0: float, dz1: float, eight: bool) -> np.nda
                     c, d = a + da, b + db
                     if not (0 <= c < h and 0 <= d < w) or zgrid[c, d] <= 0 or comp[c, d] >= 0:
                         continue
-                    later = (c, d) if (c, d) > (a, b) else (a, b)
+                    later = max((c, d), (a, b))  # the raster-later cell
                     z_later = zgrid[later]
                     if abs(float(zgrid[a, b]) - float(zgrid[c, d])) < dz0 + dz1 * z_later:
                         comp[c, d] = n

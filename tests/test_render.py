@@ -49,7 +49,7 @@ def test_camera_looking_at_frame():
     assert np.linalg.det(r) == pytest.approx(1.0)
     side = Camera.looking_at(2.0, 1.0, yaw_deg=90.0, pitch_deg=10.0, target=(1.0, 0.0, -1.0))
     np.testing.assert_allclose(side.position, [3.0, 1.0, -1.0], atol=1e-12)
-    uv, z = side.project(np.array([[1.0, 1.0 - 2.0 * math.tan(math.radians(10)), -1.0]]))
+    uv, _ = side.project(np.array([[1.0, 1.0 - 2.0 * math.tan(math.radians(10)), -1.0]]))
     np.testing.assert_allclose(uv[0], [319.5, 239.5], atol=1e-6)
 
 

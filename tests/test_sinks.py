@@ -365,7 +365,8 @@ def test_bvh_file_round_trip_with_bvhio(skeleton, tmp_path):
         fk = forward_kinematics(skeleton, poses[frame])
         got = _bvhio_positions(path, frame)
         for b, name in enumerate(skeleton.names):
-            expected = (fk.bone_start[b] + world[:3, 3]) * 100.0
+            # the pose is already in the world frame: world_from_camera must not move it again
+            expected = fk.bone_start[b] * 100.0
             np.testing.assert_allclose(got[name], expected, atol=0.1, err_msg=name)  # 1 mm
 
 

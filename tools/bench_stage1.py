@@ -19,22 +19,22 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-import numba  # noqa: E402
-from reference_scenes import living_room  # noqa: E402
+import numba
+from reference_scenes import living_room
 
-from edgemocap import markers, segmentation  # noqa: E402
-from edgemocap import forest as forest_mod  # noqa: E402
-from edgemocap.forest.kernel import ForestWorkspace, classify_pixels  # noqa: E402
-from edgemocap.forest.train import train_forest  # noqa: E402
-from edgemocap.frames import CameraIntrinsics  # noqa: E402
+from edgemocap import forest as forest_mod
+from edgemocap import markers, segmentation
+from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
+from edgemocap.forest.train import train_forest
+from edgemocap.frames import CameraIntrinsics
 
 
 def random_pose(rng):
-    return dict(arm_abduction_deg=tuple(rng.uniform(0, 90, 2)),
-                arm_flexion_deg=tuple(rng.uniform(-20, 70, 2)),
-                elbow_deg=tuple(rng.uniform(0, 100, 2)),
-                hip_flexion_deg=tuple(rng.uniform(-15, 35, 2)),
-                knee_deg=tuple(rng.uniform(0, 50, 2)), yaw_deg=rng.uniform(-40, 40))
+    return {"arm_abduction_deg": tuple(rng.uniform(0, 90, 2)),
+                "arm_flexion_deg": tuple(rng.uniform(-20, 70, 2)),
+                "elbow_deg": tuple(rng.uniform(0, 100, 2)),
+                "hip_flexion_deg": tuple(rng.uniform(-15, 35, 2)),
+                "knee_deg": tuple(rng.uniform(0, 50, 2)), "yaw_deg": rng.uniform(-40, 40)}
 
 
 def main() -> int:

@@ -17,7 +17,7 @@ the zero pose, since every W_b is the identity there) and posed by W_b and the b
 Part labels follow `markerset.PART_BONES` (label k = BODY_PARTS[k - 1]).
 
 Sizes are those of an adult of 1.70 m at girth 1 (upper arm 4.7 cm, thigh 8.2 cm, chest
-half-widths 15.5 x 10 cm), scaled by the skeleton's standing height / 1.70 and by the shape.
+half-widths 15.5 x 10.5 cm), scaled by the skeleton's standing height / 1.70 and by the shape.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ import numpy as np
 from edgemocap._numba import jit
 from edgemocap.frames import PART_INDEX
 from edgemocap.markerset import PART_BONES
-from edgemocap.skeleton.kinematics import KinematicModel, forward_kinematics
+from edgemocap.skeleton.kinematics import KinematicModel, _pose_one
+from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.skeleton import Skeleton
 
 REFERENCE_HEIGHT_M = 1.70
@@ -63,7 +64,7 @@ class BodyShape:
                 raise ValueError(f"BodyShape.{name} must be in [{lo}, {hi}], got {value}")
 
     @staticmethod
-    def random(rng: np.random.Generator) -> "BodyShape":
+    def random(rng: np.random.Generator) -> BodyShape:
         """A plausible random adult build (for training variety)."""
         return BodyShape(
             height_scale=float(rng.uniform(0.92, 1.08)),
@@ -96,7 +97,7 @@ class Primitives:
     def __len__(self) -> int:
         return int(self.p0.shape[0])
 
-    def transformed(self, transform: np.ndarray) -> "Primitives":
+    def transformed(self, transform: np.ndarray) -> Primitives:
         """The primitives in another frame: x' = R x + t for a (4, 4) rigid `transform`."""
         rot, t = transform[:3, :3], transform[:3, 3]
         return replace(self, p0=self.p0 @ rot.T + t, p1=self.p1 @ rot.T + t,
@@ -177,9 +178,9 @@ def _build_templates(skeleton: Skeleton, shape: BodyShape) -> _Templates:
         add("lowerneck", -0.25 * vec("lowerneck"), vec("lowerneck"), 0.058 * size * g**0.7)
     # Torso: three elliptic cylinders along the spine, wider and deeper towards the chest.
     depth = shape.torso_depth
-    for bone, half_w, half_d, top_cut in (("lowerback", 0.135, 0.095, 0.0),
-                                          ("upperback", 0.146, 0.10, 0.0),
-                                          ("thorax", 0.155, 0.10, 0.04)):
+    for bone, half_w, half_d, top_cut in (("lowerback", 0.135, 0.10, 0.0),
+                                          ("upperback", 0.146, 0.105, 0.0),
+                                          ("thorax", 0.155, 0.105, 0.04)):
         if bone in names:
             v = vec(bone)
             p1 = v - top_cut * size * v / np.linalg.norm(v)
@@ -190,13 +191,15 @@ def _build_templates(skeleton: Skeleton, shape: BodyShape) -> _Templates:
             hip = vec(bone)
             centre = np.array([0.0, 0.55 * hip[1], 0.2 * hip[2] - 0.01 * size])
             end = centre + np.array([hip[0], 0.0, 0.0])
-            add(bone, centre, end, 0.10 * trunk, 0.11 * trunk * depth, Y)
+            add(bone, centre, end, 0.095 * trunk, 0.105 * trunk * depth, Y)
     for s in ("l", "r"):
         # Shoulder: the outer clavicle and the deltoid cap over the top of the arm.
         if f"{s}clavicle" in names:
             v = vec(f"{s}clavicle")
-            add(f"{s}clavicle", 0.45 * v, v, 0.052 * size * g)
-        along(f"{s}humerus", 0.0, 0.5, 0.047 * limb)
+            # Lowered a little: the shoulder line slopes from the neck, not up to the joint.
+            add(f"{s}clavicle", 0.4 * v, v - 0.02 * size * Y, 0.05 * size * g)
+        # The arm starts a little below the joint, so its round top does not stand above it.
+        along(f"{s}humerus", 0.12, 0.5, 0.047 * limb)
         along(f"{s}humerus", 0.5, 1.0, 0.040 * limb)
         along(f"{s}radius", 0.0, 1.0, 0.040 * limb)
         along(f"{s}wrist", 0.0, 1.0, 0.030 * limb)
@@ -230,20 +233,29 @@ def _build_templates(skeleton: Skeleton, shape: BodyShape) -> _Templates:
 
 
 @jit
-def _pose_templates(bone_start, bone_rot, t_bone, t_p0, t_p1, t_axes, p0, p1, axes):
+def _pose_templates(q, parents, offsets, axis_rotations, dof_index, t_bone, t_p0, t_p1, t_axes,
+                    p0, p1, axes):
+    """FK of one pose (the kinematics module's serial `_pose_one`: no thread launch per frame)
+    then every template moved by its bone: x_world = start_b + W_b x_rest, rows a_world = W_b a."""
+    n_bones = parents.shape[0]
+    rot = np.empty((n_bones, 3, 3))
+    start = np.empty((n_bones, 3))
+    end = np.empty((n_bones, 3))
+    axis_world = np.empty((n_bones, 3, 3))
+    _pose_one(q, parents, offsets, axis_rotations, dof_index, rot, start, end, axis_world)
     for i in range(t_bone.shape[0]):
         b = t_bone[i]
         for k in range(3):
-            p0[i, k] = bone_start[b, k]
-            p1[i, k] = bone_start[b, k]
+            p0[i, k] = start[b, k]
+            p1[i, k] = start[b, k]
             for j in range(3):
-                p0[i, k] += bone_rot[b, k, j] * t_p0[i, j]
-                p1[i, k] += bone_rot[b, k, j] * t_p1[i, j]
-        for r in range(3):  # rows rotate with the bone: a_world = W a_rest
+                p0[i, k] += rot[b, k, j] * t_p0[i, j]
+                p1[i, k] += rot[b, k, j] * t_p1[i, j]
+        for r in range(3):
             for k in range(3):
                 acc = 0.0
                 for j in range(3):
-                    acc += bone_rot[b, k, j] * t_axes[i, r, j]
+                    acc += rot[b, k, j] * t_axes[i, r, j]
                 axes[i, r, k] = acc
 
 
@@ -261,15 +273,29 @@ class BodyModel:
 
     def primitives(self, pose) -> Primitives:
         """World-frame primitives for one 36-DoF pose (metres, radians)."""
-        fk = forward_kinematics(self.kinematics, np.asarray(pose, dtype=np.float64))
+        q = np.ascontiguousarray(pose, dtype=np.float64)
+        if q.shape != (N_DOF,):
+            raise ValueError(f"pose must have shape ({N_DOF},), got {q.shape}")
         t = self.templates
+        m = self.kinematics
         n = len(self)
         p0 = np.empty((n, 3))
         p1 = np.empty((n, 3))
         axes = np.empty((n, 3, 3))
-        _pose_templates(fk.bone_start, fk.bone_rotation, t.bone, t.p0, t.p1, t.axes,
-                        p0, p1, axes)
+        _pose_templates(q, m.parents, m.offsets, m.axis_rotations, m.dof_index, t.bone, t.p0,
+                        t.p1, t.axes, p0, p1, axes)
         return Primitives(p0, p1, t.radii.copy(), axes, t.labels.copy(), t.bone.copy())
+
+
+def warmup() -> None:
+    """Compile the posing kernel on a two-bone skeleton's arrays."""
+    parents = np.array([-1, 0], dtype=np.int32)
+    offsets = np.array([[0.0, 0, 0], [0, 1.0, 0]])
+    axes = np.ascontiguousarray(np.broadcast_to(np.eye(3), (2, 3, 3)))
+    dofs = np.array([[3, 4, 5], [6, 7, 8]], dtype=np.int32)
+    out = (np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3, 3)))
+    _pose_templates(np.zeros(N_DOF), parents, offsets, axes, dofs, np.array([1], np.int32),
+                    np.zeros((1, 3)), np.ones((1, 3)), axes[:1].copy(), *out)
 
 
 def body_primitives(skeleton: Skeleton, pose, shape: BodyShape | None = None) -> Primitives:

@@ -44,7 +44,7 @@ class Camera:
     @staticmethod
     def looking_at(distance: float = 2.8, height: float = 1.0, yaw_deg: float = 0.0,
                    pitch_deg: float = 0.0, target=(0.0, 0.0, 0.0),
-                   intrinsics: CameraIntrinsics | None = None) -> "Camera":
+                   intrinsics: CameraIntrinsics | None = None) -> Camera:
         """A camera `distance` metres (horizontally) from `target`, `height` m above the floor.
 
         yaw_deg = 0 puts the camera on the target's +Z side looking along -Z, so world X is the
@@ -102,12 +102,12 @@ class Room:
     boxes: tuple[tuple[float, float, float, float, float, float], ...] = field(default=())
 
     @staticmethod
-    def empty() -> "Room":
+    def empty() -> Room:
         return Room(floor=False, back_wall=None, side_walls=None)
 
     @staticmethod
     def random(rng: np.random.Generator, clear_distance: float = 2.8,
-               clear_radius: float = 0.9, max_boxes: int = 4) -> "Room":
+               clear_radius: float = 0.9, max_boxes: int = 4) -> Room:
         """A random room with 0..max_boxes clutter boxes kept out of a disc of `clear_radius`
         around the point `clear_distance` metres in front of the camera (the performer)."""
         back = float(rng.uniform(3.6, 6.0))
@@ -243,10 +243,10 @@ def _prepare(p0, p1, radii, axes, rot, trans, fx, fy, cx, cy, width, height,
                 xmax = max(xmax, (q[0] + rb) / zz)
                 ymin = min(ymin, (q[1] - rb) / zz)
                 ymax = max(ymax, (q[1] + rb) / zz)
-        u0 = max(int(math.floor(fx * xmin + cx)), 0)
-        u1 = min(int(math.ceil(fx * xmax + cx)), width - 1)
-        v0 = max(int(math.floor(fy * ymin + cy)), 0)
-        v1 = min(int(math.ceil(fy * ymax + cy)), height - 1)
+        u0 = max(int(np.floor(fx * xmin + cx)), 0)
+        u1 = min(int(np.ceil(fx * xmax + cx)), width - 1)
+        v0 = max(int(np.floor(fy * ymin + cy)), 0)
+        v1 = min(int(np.ceil(fy * ymax + cy)), height - 1)
         box[i, 0], box[i, 1], box[i, 2], box[i, 3] = u0, u1, v0, v1
 
 

@@ -99,7 +99,7 @@ def prepare_motion(amc_path, asf_path, distance: float = 2.8, height: float = 1.
     if motion.shape[0] == 0:
         raise BadFileError(f"{amc_path}: no frames")
     duration = (motion.shape[0] - 1) / MOTION_FPS
-    n_out = int(math.floor(duration * fps + 1e-9)) + 1
+    n_out = math.floor(duration * fps + 1e-9) + 1
     source = np.minimum(np.rint(np.arange(n_out) * MOTION_FPS / fps).astype(np.int64),
                         motion.shape[0] - 1)
     body = BodyModel(skeleton, shape)

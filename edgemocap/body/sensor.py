@@ -163,11 +163,11 @@ class SensorModel:
         self._rng = np.random.default_rng(self.seed)
 
     @staticmethod
-    def kinect(seed: int | None = 0) -> "SensorModel":
+    def kinect(seed: int | None = 0) -> SensorModel:
         return SensorModel(seed=seed)
 
     @staticmethod
-    def ideal() -> "SensorModel":
+    def ideal() -> SensorModel:
         """Only the range limits and millimetre quantisation: no noise, holes or flying pixels."""
         return SensorModel(noise=False, edges=False, dropout=0.0)
 

@@ -70,6 +70,22 @@ def _check(args: argparse.Namespace) -> None:
             raise BadFileError(f"{path}: file not found ({flag})")
 
 
+def _warn_if_out_of_view(scene) -> None:
+    """A walk straight at the camera reaches it: say so, and how to avoid it."""
+    import numpy as np
+
+    uv, z = scene.camera.project(scene.poses[:, :3])
+    intr = scene.camera.intrinsics
+    inside = (z > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (
+        uv[:, 1] < intr.height)
+    if not inside.all():
+        first = int(np.flatnonzero(~inside)[0])
+        print(f"edgemocap render: warning: the performer's root leaves the view or comes "
+              f"nearer than 0.5 m from frame {first} (of {len(scene)}); try a larger "
+              f"--distance, another --yaw (e.g. 90 for a side view) or --frames {first}",
+              file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     _check(args)
     from edgemocap.body.model import BodyShape
@@ -85,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
                            yaw_deg=args.yaw, pitch_deg=args.pitch, fps=args.fps,
                            tpose_frames=args.tpose_frames, shape=BodyShape(girth=args.girth),
                            max_frames=args.frames)
+    _warn_if_out_of_view(scene)
     stopping = []
     previous = signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     started = time.monotonic()

@@ -55,7 +55,7 @@ def make_feature_table(n_features: int, max_offset_px_m: float = 250.0, seed: in
     rng = np.random.default_rng(seed)
     u = rng.uniform(-max_offset_px_m, max_offset_px_m, (n_features, 2))
     v = rng.uniform(-max_offset_px_m, max_offset_px_m, (n_features, 2))
-    n_unary = int(round(unary_fraction * n_features))
+    n_unary = round(unary_fraction * n_features)
     v[rng.permutation(n_features)[:n_unary]] = 0.0
     return FeatureTable(u.astype(np.float32), v.astype(np.float32))
 

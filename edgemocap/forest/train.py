@@ -4,9 +4,11 @@ Per image: the foreground is `labels > 0` (renders label every body pixel), pixe
 balanced across the parts present, their features computed with `feature_matrix`, and stacked
 into one float32 matrix (sklearn then trains without a copy). Memory is bounded by
 `max_pixels * n_features * 4` bytes; images beyond that budget are not read.
-Measured on this machine (2 cores, 40k pixels x 300 features, 3 trees, depth 20): ExtraTrees
-fits ~3x faster than RandomForest at a similar accuracy on the geometric test scenes, so it is the
-default (`algorithm="extra"`).
+Measured on this machine (tools/bench_stage1.py, 63k pixels x 400 features, 3 trees, depth 20,
+loaded 2-core box): fit RandomForest 0.65-1.4 s, ExtraTrees 1.0-1.5 s (ExtraTrees grows ~2x the
+nodes at this size; ecosystem notes measured it 2.5x faster at 200k+ pixels); held-out pixel
+accuracy on the geometric scenes ~0.80 for both. ExtraTrees stays the default
+(`algorithm="extra"`) for large training sets; re-measure on body-model renders.
 """
 
 from __future__ import annotations
@@ -23,13 +25,14 @@ from edgemocap.forest.features import (
     feature_matrix,
     probe_image,
 )
-from edgemocap.forest.model import Forest, export_sklearn_forest
+from edgemocap.forest.model import export_sklearn_forest
 from edgemocap.frames import N_PARTS
 
 
 def sample_pixels(labels: np.ndarray, n: int, rng: np.random.Generator, depth: np.ndarray | None = None):
     """Up to n pixels of labels > 0 (and depth > 0), balanced across the parts present:
-    each part gets n / n_parts_present (all of its pixels if it has fewer). (rows, cols) int32."""
+    each part gets n / n_parts_present (all of its pixels if it has fewer). (rows, cols) int32,
+    raster order."""
     valid = labels > 0
     if depth is not None:
         valid &= depth > 0
@@ -45,7 +48,10 @@ def sample_pixels(labels: np.ndarray, n: int, rng: np.random.Generator, depth: n
         if idx.size > per:
             idx = rng.choice(idx, per, replace=False)
         pick.append(idx)
-    pick = np.sort(np.concatenate(pick))
+    pick = np.concatenate(pick)
+    if pick.size > n:  # more parts than pixels asked for
+        pick = rng.choice(pick, n, replace=False)
+    pick = np.sort(pick)
     return rr[pick].astype(np.int32), cc[pick].astype(np.int32)
 
 

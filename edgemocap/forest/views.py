@@ -18,10 +18,12 @@ import numpy as np
 from edgemocap.body.model import BodyModel, BodyShape
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.sensor import SensorModel
-from edgemocap.calibration.skeleton_prior import (
-    SYMMETRIC_BONES, expand_lengths, symmetric_lengths,
-)
 from edgemocap.calibration.fit import rest_height
+from edgemocap.calibration.skeleton_prior import (
+    SYMMETRIC_BONES,
+    expand_lengths,
+    symmetric_lengths,
+)
 from edgemocap.frames import CameraIntrinsics
 from edgemocap.posedb import PoseDatabase, apply_heading
 from edgemocap.skeleton.pose import N_DOF
@@ -34,7 +36,7 @@ class ViewRanges:
     proportion_jitter: float = 0.05
     distance_m: tuple[float, float] = (1.7, 4.0)
     camera_height_m: tuple[float, float] = (0.5, 1.8)
-    facing_fraction: float = 0.7  # views whose heading is within +-60 deg of the camera
+    facing_fraction: float = 0.5  # views whose heading is within +-60 deg of the camera
     tpose_fraction: float = 0.06
     noise: bool = True
 

@@ -66,7 +66,7 @@ class BvhFileSink(PoseSink):
         if self._fd is None:
             raise ValueError("BvhFileSink is not open")
         if result.ok and result.pose is not None:
-            values = np.asarray(self.layout.frame_values(result.pose, result.world_from_camera))
+            values = np.asarray(self.layout.frame_values(result.pose))
             if values.shape != (self.layout.channel_count,):
                 raise ValueError(f"frame_values gave shape {values.shape}")
             self._last = values

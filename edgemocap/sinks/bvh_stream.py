@@ -126,8 +126,7 @@ class BvhStreamSink(PoseSink):
         from edgemocap.bvh import format_frame
 
         if result.ok and result.pose is not None:
-            self._last = np.asarray(self.layout.frame_values(result.pose,
-                                                             result.world_from_camera))
+            self._last = np.asarray(self.layout.frame_values(result.pose))
         return f"0 {self.avatar} {format_frame(self._last)} ||\n".encode("ascii")
 
     def write(self, result: PoseResult) -> None:

@@ -9,8 +9,8 @@ body pose (where the performer stands and faces) is carried by Hips. Frames with
 OK (tracking 0) and T only, so the receiver holds the last pose.
 
 Frames and handedness:
-- The tracker's pose is in the camera frame; `world_from_camera` of the result puts it in our
-  world frame (right-handed, Y up, metres), as for BVH.
+- The tracker's pose is already in our world frame (right-handed, Y up, metres, floor y = 0),
+  as for BVH; `world_from_camera` is only needed for camera-frame joints.
 - Unity is left-handed, Y up, X right, Z forward. A humanoid faces +Z with its left hand at -X;
   CMU's skeleton faces +Z with its left side at +X. So the conversion mirrors X:
   p_unity = M p, R_unity = M R M with M = diag(-1, 1, 1), which for quaternions is
@@ -198,7 +198,7 @@ class VmcSink(PoseSink):
         if result.ok and result.pose is not None:
             fk = self._fk(self.skeleton, np.asarray(result.pose, dtype=np.float64))
             poses = unity_bone_poses(np.asarray(fk.bone_start), np.asarray(fk.bone_rotation),
-                                     self._bones, result.world_from_camera)
+                                     self._bones)
         data = vmc_bundle(result.t, poses, poses is not None)
         self._socket.send(data)
         self.bytes_sent += len(data)

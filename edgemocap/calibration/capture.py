@@ -1,0 +1,121 @@
+"""Calibration from a depth stream: wait for a still T-pose, take 10 frames, fit the actor.
+
+Uses the tracker's image stages (segmentation, forest, markers) with the standard skeleton; the
+forest is trained with T-poses among its views, so it serves as the T-pose forest.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from edgemocap.calibration.cylinders import fit_cylinder
+from edgemocap.calibration.fit import FitResult, fit_actor
+from edgemocap.calibration.skeleton_prior import bundled_skeleton_prior
+from edgemocap.calibration.tpose import is_still, tpose_problem
+from edgemocap.errors import EdgemocapError
+from edgemocap.frames import BODY_PARTS, DepthFrame
+
+N_FRAMES = 10
+# part -> the bone whose length the part's cylinder measures (clean single-bone parts only)
+CYLINDER_BONES = {"l_upper_arm": "lhumerus", "r_upper_arm": "rhumerus",
+                  "l_upper_leg": "lfemur", "r_upper_leg": "rfemur"}
+
+
+class CalibrationError(EdgemocapError):
+    """The stream did not give a usable T-pose; the message says what the performer should do."""
+
+
+def _cut_off(obs) -> str | None:
+    top, left, bottom, right = obs.segmentation.bbox
+    h, w = obs.depth.shape
+    if top <= 2:
+        return "the head is cut off at the top of the image: step back or tilt the camera up"
+    if bottom >= h - 2:
+        return "the feet are cut off at the bottom of the image: step back or tilt it down"
+    if left <= 2 or right >= w - 2:
+        return "an arm is cut off at the side of the image: move to the centre or step back"
+    return None
+
+
+def _part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
+    """World points of each part (argmax label with probability > 0.5)."""
+    parts = obs.parts
+    intr = frame.intrinsics
+    z = obs.depth[parts.rows, parts.cols].astype(np.float64)
+    x = (parts.cols - intr.cx) / intr.fx * z
+    y = (parts.rows - intr.cy) / intr.fy * z
+    cam = np.stack([x, y, z], axis=1)
+    world = cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+    label = np.argmax(parts.probs, axis=1)
+    sure = parts.probs.max(axis=1) > 0.5
+    return {name: world[(label == k) & sure & (z > 0)] for k, name in enumerate(BODY_PARTS)}
+
+
+def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
+              log: Callable[[str], None] = print, seed: int = 0) -> FitResult:
+    """Run on frames until N_FRAMES still T-pose frames are seen; returns the fit.
+
+    Raises CalibrationError with the last problem seen when the stream ends or times out.
+    """
+    t0 = time.monotonic()
+    window: list = []
+    last_problem = "no frames"
+    said = None
+    for frame in frames:
+        if time.monotonic() - t0 > timeout_s:
+            break
+        obs = tracker.observe(frame)
+        problem = None
+        if obs.markers_world is None:
+            problem = "no person in view: stand 2-3.5 m in front of the camera"
+        else:
+            problem = _cut_off(obs) or tpose_problem(obs.markers_world)
+        if problem is None:
+            window.append((frame, obs))
+            if len(window) > N_FRAMES:
+                window.pop(0)
+            if len(window) == N_FRAMES and is_still(
+                    [o.markers_world.positions for _, o in window]):
+                break
+            continue
+        window.clear()
+        last_problem = problem
+        if problem != said:
+            log(f"waiting for a T-pose: {problem}")
+            said = problem
+    else:
+        if len(window) < N_FRAMES:
+            raise CalibrationError(f"no usable T-pose in the stream ({last_problem})")
+    if len(window) < N_FRAMES:
+        raise CalibrationError(f"no still T-pose within {timeout_s:.0f} s ({last_problem})")
+    markers = np.stack([o.markers_world.positions for _, o in window])
+    present = np.stack([o.markers_world.present for _, o in window])
+    first_frame, first = window[0]
+    world_from_camera = first.segmentation.world_from_camera
+    points = _part_points(first, first_frame, world_from_camera)
+    rng = np.random.default_rng(seed)
+    radii, initial = {}, {}
+    for part, pts in points.items():
+        cyl = fit_cylinder(pts, rng)
+        if cyl is None:
+            continue
+        radii[part] = round(cyl.radius, 4)
+        if part in CYLINDER_BONES:
+            initial[CYLINDER_BONES[part]] = cyl.length
+    # the head top: the highest person points of the first frame (95th percentile of the top)
+    person = first.depth > 0
+    intr = first_frame.intrinsics
+    rows, cols = np.nonzero(first.segmentation.mask & person)
+    z = first.depth[rows, cols].astype(np.float64)
+    cam = np.stack([(cols - intr.cx) / intr.fx * z, (rows - intr.cy) / intr.fy * z, z], axis=1)
+    heights = cam @ world_from_camera[1, :3] + world_from_camera[1, 3]
+    measured = float(np.percentile(heights, 99.8)) if first.segmentation.floor_plane is not None \
+        else None
+    from edgemocap.skeleton.standard import standard_skeleton
+
+    fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present,
+                    measured_height=measured, initial_lengths=initial, limb_radii=radii)
+    return fit

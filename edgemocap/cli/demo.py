@@ -1,0 +1,83 @@
+"""`edgemocap demo`: the embedded default. Renders the bundled CMU walk as a Kinect-like depth
+sequence, tracks it (the walk is left out of the pose database, so this is an honest test),
+prints accuracy and speed, and writes the tracked motion as BVH and JSONL."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("-o", "--output", default="edgemocap-demo",
+                        help="folder for demo.bvh and demo.jsonl (default ./edgemocap-demo)")
+    parser.add_argument("--frames", type=int, default=150, help="frames to track (30 fps)")
+    parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
+    parser.add_argument("--standard-skeleton", action="store_true",
+                        help="track with the standard skeleton instead of the performer's own")
+
+
+def run(args) -> int:
+    from dataclasses import replace
+    from importlib import resources
+
+    import numpy as np
+
+    from edgemocap.bvh import BvhLayout
+    from edgemocap.evaluation import frame_camera, wrap_deg
+    from edgemocap.body.scene import prepare_motion, render_scene
+    from edgemocap.frames import DepthFrame
+    from edgemocap.heldout import HELD_OUT_MOTIONS
+    from edgemocap.sinks.bvh_file import BvhFileSink
+    from edgemocap.sinks.jsonl import JsonlSink
+    from edgemocap.skeleton.joints import JOINT_NAMES
+    from edgemocap.skeleton.pose import BODY_ANGLES
+    from edgemocap.tracker import Tracker, TrackerOptions
+
+    data = resources.files("edgemocap") / "data"
+    amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    print("edgemocap demo: CMU subject 02, motion 01 (walk), rendered as a Kinect-like depth "
+          f"camera with {args.noise} noise")
+    t0 = time.perf_counter()
+    scene = prepare_motion(amc, asf, fps=30.0, max_frames=args.frames)
+    scene = replace(scene, camera=frame_camera(scene))
+    options = TrackerOptions(exclude_motions=(HELD_OUT_MOTIONS[0],))
+    tracker = Tracker.load(options=options,
+                           skeleton=None if args.standard_skeleton else scene.skeleton, log=print)
+    print(f"loaded models ({tracker.n_database_poses} database poses, walk left out) in "
+          f"{time.perf_counter() - t0:.1f} s; compiling kernels (cached after the first run)...")
+    t1 = time.perf_counter()
+    tracker.warmup()
+    print(f"warm-up {time.perf_counter() - t1:.1f} s; tracking {len(scene)} frames")
+    frames = list(render_scene(scene, args.noise, seed=1))
+    layout = BvhLayout.from_skeleton(tracker.skeleton, "cm")
+    angle_err, joint_err, totals, ok = [], [], [], 0
+    with BvhFileSink(out / "demo.bvh", layout, fps=30.0) as bvh, \
+            JsonlSink(out / "demo.jsonl") as jsonl:
+        for index, (depth, _labels, truth, t) in enumerate(frames):
+            result = tracker.process(DepthFrame(depth, scene.camera.intrinsics, index, t))
+            bvh.write(result)
+            jsonl.write(result)
+            totals.append(result.timings_ms["total"])
+            if result.ok:
+                ok += 1
+                true_pose = np.asarray(truth["pose"])
+                angle_err.append(np.abs(wrap_deg(np.degrees(
+                    result.pose[BODY_ANGLES] - true_pose[BODY_ANGLES]))).mean())
+                joint_err.append([np.linalg.norm(np.subtract(result.joints[n],
+                                                             truth["joints"][n]))
+                                  for n in JOINT_NAMES])
+    joint_err = np.array(joint_err)
+    ms = np.array(totals[3:] or totals)
+    print(f"tracked {ok}/{len(frames)} frames")
+    if ok:
+        print(f"  MPJPE {1000 * joint_err.mean():.0f} mm, joints within 10 cm "
+              f"{100 * (joint_err < 0.1).mean():.1f}%, joint-angle error "
+              f"{np.mean(angle_err):.1f} deg per DoF")
+    print(f"  speed: median {np.median(ms):.1f} ms/frame ({1000 / np.median(ms):.0f} fps), "
+          f"95th percentile {np.percentile(ms, 95):.1f} ms")
+    print(f"wrote {out / 'demo.bvh'} (open it in Blender: File > Import > BVH) and "
+          f"{out / 'demo.jsonl'}")
+    return 0

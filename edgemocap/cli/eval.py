@@ -1,0 +1,65 @@
+"""`edgemocap eval`: the paper's experiments on held-out CMU motions (needs the CMU data).
+
+--experiment crossval: every held-out motion, all three terms (Fig. 8).
+--experiment ablation: markers only (IK) / markers + prior / all three terms (Fig. 9).
+Prints a Markdown table, writes it and PNG plots to --output.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from edgemocap.errors import BadFileError
+
+DEFAULT_MOCAP = Path(__file__).resolve().parents[3] / "shared" / "mocap"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--experiment", choices=("crossval", "ablation", "both"),
+                        default="both")
+    parser.add_argument("--mocap", default=str(DEFAULT_MOCAP), help="CMU data folder")
+    parser.add_argument("--motions", nargs="*", default=None,
+                        help="motions relative to the data folder (default: the held-out set)")
+    parser.add_argument("--frames", type=int, default=150, help="frames per motion (30 fps)")
+    parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
+    parser.add_argument("-o", "--output", default="eval-results")
+
+
+def run(args) -> int:
+    from edgemocap.evaluation import ABLATIONS, markdown_table, run_motion, save_plots
+    from edgemocap.heldout import HELD_OUT_MOTIONS
+
+    mocap = Path(args.mocap)
+    motions = args.motions or list(HELD_OUT_MOTIONS)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    if args.experiment in ("crossval", "both"):
+        jobs += [(m, "all three terms") for m in motions]
+    if args.experiment in ("ablation", "both"):
+        jobs += [(m, c) for m in motions for c in ABLATIONS if c != "all three terms"
+                 or args.experiment == "ablation"]
+    results, rows = [], []
+    for rel, condition in jobs:
+        amc = mocap / rel
+        asfs = sorted(amc.parent.glob("*.asf"))
+        if not amc.is_file() or not asfs:
+            raise BadFileError(f"{amc}: motion or its .asf not found (pass --mocap)")
+        name = rel.removeprefix("cmu/")
+        result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
+                            motion_name=name)
+        results.append(result)
+        rows.append(result.summary())
+        r = rows[-1]
+        print(f"{name:<14} {condition:<18} tracked {r['tracked_pct']:5.1f}%  angle "
+              f"{r['angle_err_deg']:5.2f} deg  MPJPE {r['mpjpe_mm']:5.0f} mm  "
+              f"mAP@10 {r['map10_pct']:5.1f}%  {r['total_ms']:.1f} ms", flush=True)
+    table = markdown_table(rows)
+    print()
+    print(table)
+    (out / "results.md").write_text(table + "\n")
+    (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
+    for path in save_plots(results, out):
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,200 @@
+"""The paper's experiments (method.md, "results"): cross-validation and ablation on renders.
+
+Cross-validation (Fig. 8): a held-out CMU motion drives the subject's body, is rendered with the
+Kinect-like sensor model, tracked with that motion left out of the pose database, and compared
+with the original. Ablation (Fig. 9): markers only (IK), markers + prior, all three terms.
+
+Metrics per run: joint-angle error (degrees, mean over the 30 body DoFs and frames, and per
+joint), MPJPE (mm, camera frame, no alignment), mAP@10cm (share of joints within 10 cm),
+tracked share of frames, per-stage milliseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from edgemocap.body.render import Camera
+from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
+from edgemocap.frames import CameraIntrinsics, DepthFrame
+from edgemocap.skeleton.pose import BODY_ANGLES, POSE_DOFS
+from edgemocap.tracker import STAGES, Tracker, TrackerOptions
+
+ABLATIONS = {
+    "markers only (IK)": dict(use_prior=False, use_smoothness=False),
+    "markers + prior": dict(use_prior=True, use_smoothness=False),
+    "all three terms": dict(use_prior=True, use_smoothness=True),
+}
+
+
+def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 4.3,
+                 height: float = 1.0, intrinsics: CameraIntrinsics | None = None) -> Camera:
+    """A camera that keeps the whole motion in view, the performer facing it as much as possible.
+
+    Tries headings around the trajectory's centre, scoring how much the performer faces the
+    camera (mean cosine) minus how far (metres) root positions fall beyond max_depth or outside
+    the horizontal field of view (0.5 m margin for the arms); the nearest root is at min_depth.
+    A long walk is therefore seen at an angle rather than head-on (it would leave the range).
+    """
+    intrinsics = intrinsics or CameraIntrinsics.kinect_default()
+    half_fov = math.atan2(intrinsics.width / 2, intrinsics.fx)
+    xz = scene.poses[~scene.tpose][:, [0, 2]]
+    centre = 0.5 * (xz.min(axis=0) + xz.max(axis=0))
+    from edgemocap.body.scene import heading_of
+
+    step = max(1, len(scene) // 30)
+    headings = np.array([heading_of(scene.skeleton, q) for q in scene.poses[::step]])
+    face_dirs = np.stack([np.sin(headings), np.cos(headings)], axis=1)
+    best, best_score = None, -np.inf
+    for yaw in np.radians(np.arange(0, 360, 10)):
+        back = np.array([math.sin(yaw), math.cos(yaw)])  # target -> camera
+        right = np.array([math.cos(yaw), -math.sin(yaw)])
+        rel = xz - centre
+        along = rel @ -back
+        distance = min_depth - along.min()
+        depth = distance + along
+        lateral = np.abs(rel @ right)
+        overshoot = max(0.0, depth.max() - max_depth) + float(
+            np.max(np.maximum(0.0, lateral + 0.5 - depth * math.tan(half_fov))))
+        score = float(np.mean(face_dirs @ back)) - overshoot
+        if score > best_score:
+            best, best_score = (math.degrees(yaw), distance), score
+    yaw_deg, distance = best
+    return Camera.looking_at(distance, height, yaw_deg, 0.0, target=(centre[0], 0.0, centre[1]),
+                             intrinsics=intrinsics)
+
+
+@dataclass
+class RunResult:
+    motion: str
+    condition: str
+    frames: int
+    tracked: int
+    angle_err_deg: np.ndarray  # (F, 30) abs error per body DoF, NaN when not tracked
+    joint_err_m: np.ndarray  # (F, 23) 3D error, NaN when not tracked
+    timings_ms: dict  # stage -> list of ms
+
+    def summary(self) -> dict:
+        ok = np.isfinite(self.joint_err_m[:, 0])
+        per_joint = self.per_joint_angle_error()
+        return {
+            "motion": self.motion, "condition": self.condition, "frames": self.frames,
+            "tracked_pct": 100.0 * self.tracked / max(1, self.frames),
+            "angle_err_deg": float(np.nanmean(self.angle_err_deg)) if ok.any() else float("nan"),
+            "worst_joint": max(per_joint, key=per_joint.get) if per_joint else "",
+            "worst_joint_deg": max(per_joint.values()) if per_joint else float("nan"),
+            "mpjpe_mm": 1000 * float(np.nanmean(self.joint_err_m)) if ok.any() else float("nan"),
+            # untracked frames count as misses
+            "map10_pct": 100.0 * float(np.mean(np.nan_to_num(self.joint_err_m, nan=1.0) < 0.10)),
+            "total_ms": float(np.median(self.timings_ms["total"])) if self.timings_ms["total"]
+            else float("nan"),
+        }
+
+    def per_joint_angle_error(self) -> dict:
+        """Mean degrees per bone (averaged over its DoFs and the tracked frames)."""
+        bones: dict[str, list[int]] = {}
+        for j, (bone, _) in enumerate(POSE_DOFS[BODY_ANGLES]):
+            bones.setdefault(bone, []).append(j)
+        if not np.isfinite(self.angle_err_deg).any():
+            return {}
+        return {b: float(np.nanmean(self.angle_err_deg[:, idx])) for b, idx in bones.items()}
+
+
+def wrap_deg(delta: np.ndarray) -> np.ndarray:
+    return (delta + 180.0) % 360.0 - 180.0
+
+
+def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
+               tracker: Tracker | None = None, max_frames: int | None = 150, seed: int = 0,
+               noise: str = "kinect", motion_name: str | None = None,
+               skeleton_mode: str = "true", shape=None, progress=None) -> RunResult:
+    """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
+    "standard" (uncalibrated). The motion is left out of the database (leave-one-out)."""
+    motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
+    scene = prepare_motion(amc, asf, fps=30.0, shape=shape, max_frames=max_frames)
+    scene = replace(scene, camera=frame_camera(scene))
+    if tracker is None:
+        options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",), **ABLATIONS[condition])
+        skeleton = scene.skeleton if skeleton_mode == "true" else None
+        tracker = Tracker.load(options=options, skeleton=skeleton)
+        tracker.warmup()
+    tracker.reset()
+    intrinsics = scene.camera.intrinsics
+    angle_err, joint_err = [], []
+    timings = {k: [] for k in (*STAGES, "total")}
+    tracked = 0
+    from edgemocap.skeleton.joints import JOINT_NAMES
+
+    for index, (depth, _labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
+        result = tracker.process(DepthFrame(depth, intrinsics, index, t))
+        for k in timings:
+            timings[k].append(result.timings_ms.get(k, 0.0))
+        if not result.ok:
+            angle_err.append(np.full(30, np.nan))
+            joint_err.append(np.full(len(JOINT_NAMES), np.nan))
+            continue
+        tracked += 1
+        true_pose = np.asarray(truth["pose"])
+        angle_err.append(np.abs(wrap_deg(np.degrees(result.pose[BODY_ANGLES]
+                                                    - true_pose[BODY_ANGLES]))))
+        joint_err.append(np.array([np.linalg.norm(np.subtract(result.joints[n],
+                                                              truth["joints"][n]))
+                                   for n in JOINT_NAMES]))
+        if progress:
+            progress(index, len(scene))
+    return RunResult(motion_name, condition, len(scene), tracked, np.array(angle_err),
+                     np.array(joint_err), timings)
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ("| motion | condition | frames | tracked % | angle err (deg) | worst joint (deg) "
+            "| MPJPE (mm) | mAP@10cm % | ms/frame |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        lines.append(f"| {r['motion']} | {r['condition']} | {r['frames']} | "
+                     f"{r['tracked_pct']:.0f} | {r['angle_err_deg']:.2f} | "
+                     f"{r['worst_joint']} {r['worst_joint_deg']:.1f} | {r['mpjpe_mm']:.0f} | "
+                     f"{r['map10_pct']:.1f} | {r['total_ms']:.1f} |")
+    return "\n".join(lines)
+
+
+def save_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
+    """Per-joint angle error (bars) and error over time (lines) as PNG, if matplotlib exists."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    full = [r for r in results if r.condition == "all three terms"] or results
+    fig, ax = plt.subplots(figsize=(10, 4))
+    width = 0.8 / max(1, len(full))
+    for i, r in enumerate(full):
+        per = r.per_joint_angle_error()
+        ax.bar(np.arange(len(per)) + i * width, list(per.values()), width, label=r.motion)
+        ax.set_xticks(np.arange(len(per)) + 0.4 - width / 2, list(per), rotation=60,
+                      fontsize=7)
+    ax.axhline(2.5, color="k", ls="--", lw=0.8, label="paper: 2.5 deg")
+    ax.set_ylabel("mean angle error (deg)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "per_joint_angle_error.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for r in results:
+        ax.plot(np.nanmean(r.angle_err_deg, axis=1), lw=0.9, label=f"{r.motion} / {r.condition}")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("mean angle error (deg)")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    paths.append(out_dir / "angle_error_over_time.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths

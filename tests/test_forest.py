@@ -1,0 +1,214 @@
+import numpy as np
+import pytest
+from reference_forest import features as ref_features
+from reference_forest import forest_proba
+from reference_scenes import living_room
+from sklearn.ensemble import ExtraTreesClassifier, RandomForestClassifier
+
+from edgemocap import forest as forest_mod
+from edgemocap.errors import BadFileError
+from edgemocap.forest import (
+    BACKGROUND_DEPTH_M,
+    FEATURE_CLIP_M,
+    ForestWorkspace,
+    classify_pixels,
+    export_sklearn_forest,
+    feature_matrix,
+    load_forest,
+    make_feature_table,
+    probe_image,
+    save_forest,
+)
+from edgemocap.forest.kernel import predict_from_features
+from edgemocap.forest.model import FORMAT
+from edgemocap.forest.train import sample_pixels, train_forest
+from edgemocap.frames import CameraIntrinsics
+
+# small images keep rendering and training fast; offsets are px*m so they scale with fx
+INTR = CameraIntrinsics(160, 120, 131.25, 131.25, 79.5, 59.5)
+TABLE = make_feature_table(120, 70.0, seed=3)
+
+
+def _pose(rng):
+    return {"arm_abduction_deg": tuple(rng.uniform(0, 90, 2)),
+                "arm_flexion_deg": tuple(rng.uniform(-20, 60, 2)),
+                "elbow_deg": tuple(rng.uniform(0, 90, 2)), "knee_deg": tuple(rng.uniform(0, 40, 2)),
+                "yaw_deg": rng.uniform(-30, 30)}
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    forest_mod.warmup()
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(14):
+        sc = living_room(INTR, person_z=-rng.uniform(2.2, 3.2), person_x=rng.uniform(-0.3, 0.3),
+                         second_person=False, boxes=False, **_pose(rng))
+        d, lab = sc.render(noise_m=0.003, seed=i)
+        lab[lab > 15] = 0
+        out.append((d, lab, INTR))
+    return out
+
+
+@pytest.fixture(scope="module")
+def fitted(scenes):
+    """An ExtraTrees forest fitted here on features of the first 10 scenes."""
+    rng = np.random.default_rng(1)
+    xs, ys = [], []
+    for d, lab, _ in scenes[:10]:
+        rows, cols = sample_pixels(lab, 600, rng, d)
+        xs.append(feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE))
+        ys.append(lab[rows, cols])
+    clf = ExtraTreesClassifier(n_estimators=3, max_depth=20, min_samples_leaf=2, n_jobs=2,
+                               random_state=0).fit(np.concatenate(xs), np.concatenate(ys))
+    return clf
+
+
+def test_feature_table_is_seeded_and_has_unary_features():
+    a, b = make_feature_table(200, 100.0, 7), make_feature_table(200, 100.0, 7)
+    np.testing.assert_array_equal(a.u, b.u)
+    np.testing.assert_array_equal(a.v, b.v)
+    unary = np.all(a.v == 0, axis=1)
+    assert 0.15 < unary.mean() < 0.35
+    assert np.abs(a.u).max() <= 100.0 and a.u.dtype == np.float32
+    assert not np.array_equal(make_feature_table(200, 100.0, 8).u, a.u)
+
+
+def test_features_match_reference(scenes):
+    d, lab, _ = scenes[0]
+    mask = lab > 0
+    rows, cols = np.nonzero(mask)
+    sel = np.random.default_rng(2).choice(rows.size, 300, replace=False)
+    rows, cols = rows[sel], cols[sel]
+    table = make_feature_table(60, 250.0, 4)  # long offsets: many probes off the image
+    got = feature_matrix(probe_image(d, mask), rows, cols, table)
+    want = ref_features(d, mask, rows, cols, table.u, table.v, BACKGROUND_DEPTH_M, FEATURE_CLIP_M)
+    np.testing.assert_array_equal(got, want)
+    assert np.any(got == FEATURE_CLIP_M)  # probes on background happen
+
+
+def test_feature_matrix_checks_inputs(scenes):
+    d, lab, _ = scenes[0]
+    img = probe_image(d, lab > 0)
+    with pytest.raises(ValueError, match="foreground"):
+        feature_matrix(img, np.array([0]), np.array([0]), TABLE)
+    with pytest.raises(ValueError, match="outside"):
+        feature_matrix(img, np.array([500]), np.array([0]), TABLE)
+
+
+@pytest.mark.parametrize("algorithm", [ExtraTreesClassifier, RandomForestClassifier])
+def test_kernel_matches_sklearn_predict_proba(scenes, fitted, algorithm):
+    clf = fitted
+    if algorithm is RandomForestClassifier:
+        rng = np.random.default_rng(4)
+        d, lab, _ = scenes[0]
+        rows, cols = sample_pixels(lab, 1500, rng, d)
+        clf = RandomForestClassifier(n_estimators=2, max_depth=12, n_jobs=2, random_state=0).fit(
+            feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE), lab[rows, cols])
+    forest = export_sklearn_forest(clf, TABLE, leaf_dtype="float32")
+    ws = ForestWorkspace(INTR.height, INTR.width, stride=1)
+    for d, lab, _ in scenes[10:12]:
+        mask = lab > 0
+        out = classify_pixels(forest, d, mask, ws)
+        x = feature_matrix(probe_image(d, mask), out.rows, out.cols, TABLE)
+        want = np.zeros((out.n, 15))
+        want[:, clf.classes_.astype(int) - 1] = clf.predict_proba(x)
+        np.testing.assert_allclose(out.probs, want, atol=2e-6)
+        np.testing.assert_allclose(predict_from_features(forest, x, forest.feature_index), want,
+                                   atol=2e-6)
+        top2 = np.sort(want, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-6
+        np.testing.assert_array_equal(out.probs.argmax(1)[clear], want.argmax(1)[clear])
+    np.testing.assert_allclose(forest_proba(forest, x[:200]), want[:200], atol=2e-6)
+
+
+def test_quantised_leaves_and_stride(scenes, fitted):
+    d, lab, _ = scenes[11]
+    mask = lab > 0
+    exact = export_sklearn_forest(fitted, TABLE, leaf_dtype="float32")
+    ws1 = ForestWorkspace(INTR.height, INTR.width, stride=1)
+    ref = classify_pixels(exact, d, mask, ws1).probs.copy()
+    for dtype, tol in (("uint16", 5e-5), ("uint8", 1e-2)):
+        q = export_sklearn_forest(fitted, TABLE, leaf_dtype=dtype)
+        np.testing.assert_allclose(classify_pixels(q, d, mask, ws1).probs, ref, atol=tol)
+    ws2 = ForestWorkspace(INTR.height, INTR.width, stride=2, parallel=False)
+    out2 = classify_pixels(exact, d, mask, ws2)
+    assert np.all(out2.rows % 2 == 0) and np.all(out2.cols % 2 == 0)
+    assert out2.n == mask[::2, ::2].sum()
+    full = classify_pixels(exact, d, mask, ws1)
+    index = {(r, c): i for i, (r, c) in enumerate(zip(full.rows, full.cols))}
+    sub = [index[(r, c)] for r, c in zip(out2.rows, out2.cols)]
+    np.testing.assert_allclose(out2.probs, full.probs[sub], atol=1e-7)
+    # the workspace is reused across frames: an earlier, larger mask must not leak probes
+    other = classify_pixels(exact, *scenes[12][:1], scenes[12][1] > 0, ws1).probs.copy()
+    fresh = classify_pixels(exact, *scenes[12][:1], scenes[12][1] > 0,
+                            ForestWorkspace(INTR.height, INTR.width, 1)).probs
+    np.testing.assert_array_equal(other, fresh)
+
+
+def test_save_load_round_trip(tmp_path, fitted, scenes):
+    forest = export_sklearn_forest(fitted, TABLE, meta={"note": "test"})
+    path = tmp_path / "forest.npz"
+    save_forest(forest, path)
+    back = load_forest(path)
+    np.testing.assert_array_equal(back.nodes, forest.nodes)
+    np.testing.assert_array_equal(back.leaves, forest.leaves)
+    np.testing.assert_array_equal(back.feature_index, forest.feature_index)
+    np.testing.assert_array_equal(back.feature_table.u, TABLE.u)
+    assert back.meta == {"note": "test"} and back.leaves.dtype == np.uint16
+    d, lab, _ = scenes[13]
+    ws = ForestWorkspace(INTR.height, INTR.width, 2)
+    np.testing.assert_array_equal(classify_pixels(back, d, lab > 0, ws).probs,
+                                  classify_pixels(forest, d, lab > 0, ws).probs)
+
+
+def test_bad_forest_files(tmp_path, fitted):
+    forest = export_sklearn_forest(fitted, TABLE)
+    good = tmp_path / "good.npz"
+    save_forest(forest, good)
+    data = dict(np.load(good, allow_pickle=False))
+
+    def write(name, **changes):
+        p = tmp_path / name
+        d = {**data, **changes}
+        np.savez(p, **{k: v for k, v in d.items() if v is not None})
+        return p
+
+    with pytest.raises(BadFileError, match="not found"):
+        load_forest(tmp_path / "nope.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(BadFileError, match="junk.npz"):
+        load_forest(tmp_path / "junk.npz")
+    with pytest.raises(BadFileError, match="format"):
+        load_forest(write("fmt.npz", format=np.array("something-else")))
+    with pytest.raises(BadFileError, match="version 9"):
+        load_forest(write("ver.npz", version=np.array(9, np.int32)))
+    with pytest.raises(BadFileError, match="missing leaves"):
+        load_forest(write("miss.npz", leaves=None))
+    bad_left = data["left"].copy()
+    bad_left[0] = 10**6
+    with pytest.raises(BadFileError, match="out of range"):
+        load_forest(write("idx.npz", left=bad_left))
+    with pytest.raises(BadFileError):  # object arrays would need pickle: refused
+        load_forest(write("obj.npz", meta=np.array([{"a": 1}], dtype=object)))
+    assert FORMAT == str(data["format"])
+
+
+def test_train_forest_on_geometric_scenes(scenes):
+    calls = []
+    forest, _clf = train_forest(scenes[:10], TABLE, n_trees=3, max_depth=20, pixels_per_image=800,
+                               progress=lambda *a: calls.append(a), return_classifier=True)
+    assert forest.n_trees == 3 and forest.depth() <= 20
+    assert [c for c in calls if c[0] == "features"][-1] == ("features", 10, None)
+    assert ("fit", 1, 1) in calls
+    assert forest.meta["n_images"] == 10 and forest.meta["algorithm"] == "extra"
+    ws = ForestWorkspace(INTR.height, INTR.width, 1)
+    acc = []
+    for d, lab, _ in scenes[10:]:
+        out = classify_pixels(forest, d, lab > 0, ws)
+        acc.append(np.mean(out.probs.argmax(1) + 1 == lab[out.rows, out.cols]))
+    assert np.mean(acc) > 0.75, acc
+    # bounded memory: stops reading once max_pixels are collected
+    small = train_forest(scenes[:10], TABLE, n_trees=1, max_depth=5, pixels_per_image=800,
+                         max_pixels=1000, algorithm="random")
+    assert 990 <= small.meta["n_pixels"] <= 1000 and small.meta["n_images"] <= 3

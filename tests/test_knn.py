@@ -1,0 +1,102 @@
+"""KNN search against the full NumPy computation + sort of tests/reference_knn.py."""
+
+import numpy as np
+import pytest
+from reference_knn import knn_reference
+
+from edgemocap.knn import knn_search, prepare_database
+from edgemocap.markerset import anchor_points
+from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.pose import N_DOF
+from edgemocap.skeleton.standard import standard_skeleton
+
+
+def _ry(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@pytest.fixture(scope="module")
+def database():
+    """Markers of 1500 body poses (no heading) on the standard skeleton: 30 random poses and
+    small variations of each, so that near neighbours exist as in a real database."""
+    rng = np.random.default_rng(7)
+    sk = standard_skeleton()
+    base = np.zeros((30, N_DOF))
+    base[:, 1] = 0.9 + rng.normal(scale=0.03, size=30)
+    base[:, 3:6] = rng.normal(scale=0.1, size=(30, 3))
+    base[:, 6:] = rng.normal(scale=0.35, size=(30, 30))
+    poses = base[rng.integers(0, 30, size=1500)] + rng.normal(scale=0.04, size=(1500, N_DOF))
+    markers = PointKinematics(sk, anchor_points(sk)).positions(poses)
+    return markers.astype(np.float32), poses.astype(np.float32)
+
+
+def _observe(markers, n, rng, yaw=2.4, shift=(1.5, 0.05, -3.0), noise=0.01):
+    obs = markers[n].astype(np.float64) @ _ry(yaw).T + np.asarray(shift)
+    return obs + rng.normal(scale=noise, size=obs.shape)
+
+
+@pytest.mark.parametrize("missing", [(), (0, 6, 13), (1, 2, 3, 4, 5, 6, 7, 8)])
+@pytest.mark.parametrize("smooth", [False, True])
+def test_topk_matches_full_sort(database, missing, smooth):
+    markers, poses = database
+    rng = np.random.default_rng(len(missing) + 10 * smooth)
+    obs = _observe(markers, 321, rng)
+    present = np.ones(15, dtype=bool)
+    present[list(missing)] = False
+    obs[~present] = np.nan
+    prev = (poses[320, 6:].astype(float), poses[319, 6:].astype(float)) if smooth else (None, None)
+    ref_idx, ref_d, ref_yaw, ref_t = knn_reference(markers, poses[:, 6:], obs, present, *prev,
+                                                   k=30)
+    stats = {}
+    got = knn_search(markers, poses, obs, present, *prev, k=30, stats=stats)
+    np.testing.assert_array_equal(got.indices, ref_idx)
+    np.testing.assert_allclose(got.distances, ref_d, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got.yaw, ref_yaw, atol=1e-5)
+    np.testing.assert_allclose(got.translation, ref_t, atol=1e-5)
+    assert np.all(np.diff(got.distances) >= 0)
+    assert stats["n_exact"] <= markers.shape[0]
+
+
+def test_seed_and_blocks_do_not_change_result(database):
+    markers, poses = database
+    rng = np.random.default_rng(3)
+    obs = _observe(markers, 77, rng)
+    present = np.ones(15, dtype=bool)
+    db = prepare_database(markers, poses)
+    base = knn_search(db, None, obs, present, k=20)
+    off = knn_search(db, None, obs, present, k=20, seed=np.arange(0, 1500, 7))
+    np.testing.assert_array_equal(off.indices, base.indices)
+    stats = {}
+    seeded = knn_search(db, None, obs, present, k=20, seed=base.indices[::-1], stats=stats)
+    np.testing.assert_array_equal(seeded.indices, base.indices)
+    for blocks in (1, 3, 17):
+        np.testing.assert_array_equal(knn_search(db, None, obs, present, k=20,
+                                                 n_blocks=blocks).indices, base.indices)
+    assert stats["n_exact"] < markers.shape[0] // 2  # the bound rejects most of the database
+
+
+def test_alignment_recovers_rigid_motion(database):
+    markers, poses = database
+    obs = _observe(markers, 5, np.random.default_rng(0), yaw=-1.1, shift=(0.4, 0.2, 2.0),
+                   noise=0.0)
+    got = knn_search(markers, poses, obs, np.ones(15, dtype=bool), k=1)
+    assert got.indices[0] == 5
+    assert got.distances[0] < 1e-6
+    assert abs(got.yaw[0] - (-1.1)) < 1e-5
+    np.testing.assert_allclose(got.translation[0], [0.4, 0.2, 2.0], atol=1e-5)
+
+
+def test_k_edge_cases(database):
+    markers, poses = database
+    small_m, small_q = markers[:40], poses[:40]
+    obs = _observe(small_m, 3, np.random.default_rng(1))
+    present = np.ones(15, dtype=bool)
+    ref_idx = knn_reference(small_m, small_q[:, 6:], obs, present, k=40)[0]
+    np.testing.assert_array_equal(knn_search(small_m, small_q, obs, present, k=40).indices,
+                                  ref_idx)
+    with pytest.raises(ValueError):
+        knn_search(small_m, small_q, obs, present, k=41)
+    present[:14] = False
+    with pytest.raises(ValueError):
+        knn_search(small_m, small_q, obs, present, k=3)

@@ -1,0 +1,79 @@
+"""Tracking a held-out CMU motion through KNN + local prior + LM (noisy, partly missing markers)."""
+
+import numpy as np
+import pytest
+from mocap_fixtures import HELD_OUT, database, motion, require_cmu, subject
+
+from edgemocap.frames import Markers
+from edgemocap.markerset import anchor_points
+from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
+from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.solver import SolverParams
+
+
+@pytest.fixture(scope="module")
+def setup():
+    require_cmu()
+    _, sk = subject()
+    db_poses, _ = database(step=2)
+    truth = motion(HELD_OUT, 4)[:60]
+    anchors = PointKinematics(sk, anchor_points(sk)).positions(truth)
+    return sk, db_poses, truth, anchors
+
+
+def _frames(anchors, seed, noise=0.015, n_missing=2):
+    rng = np.random.default_rng(seed)
+    for a in anchors:
+        pos = a + rng.normal(scale=noise, size=a.shape)
+        present = np.ones(15, dtype=bool)
+        present[rng.choice(15, n_missing, replace=False)] = False
+        pos[~present] = np.nan
+        yield Markers(pos, present, present.astype(float))
+
+
+def _track(est, anchors, truth, seed=0):
+    kin = PointKinematics(est.skeleton, anchor_points(est.skeleton))
+    angle_err, marker_err, iters, states = [], [], [], []
+    for f, m in enumerate(_frames(anchors, seed)):
+        r = est.estimate(m)
+        states.append(r.state)
+        iters.append(r.n_iterations)
+        assert set(r.timings_ms) == {"knn", "prior", "solve"}
+        if r.ok:
+            angle_err.append(np.degrees(np.abs(r.pose[6:] - truth[f, 6:])).mean())
+            marker_err.append(np.linalg.norm(kin.positions(r.pose) - anchors[f], axis=1).mean())
+    return np.mean(angle_err), np.mean(marker_err), np.mean(iters[1:]), states
+
+
+def test_tracks_held_out_motion(setup):
+    sk, db_poses, truth, anchors = setup
+    est = PoseEstimator(sk, db_poses)
+    est.warmup()
+    angle, marker, iters, states = _track(est, anchors, truth)
+    assert states[0] == "init" and states.count("ok") == len(states) - 1
+    assert angle < 12.0, angle  # degrees, mean over the 30 body angles
+    assert marker < 0.03, marker  # metres, mean anchor error against the true anchors
+    assert iters <= 6.0, iters
+    ik = PoseEstimator(sk, db_poses, params=EstimatorParams(
+        solver=SolverParams(use_prior=False, use_smooth=False)))
+    ik_angle, _, _, _ = _track(ik, anchors, truth)
+    assert angle < ik_angle  # the prior and smoothness terms help (paper, Fig. 9)
+
+
+def test_lost_and_recovery(setup):
+    sk, db_poses, _, anchors = setup
+    est = PoseEstimator(sk, db_poses)
+    frames = list(_frames(anchors[:6], 1))
+    assert est.estimate(frames[0]).state == "init"
+    assert est.estimate(frames[1]).state == "ok"
+    few = Markers(frames[2].positions, np.arange(15) < 5, frames[2].confidence)
+    lost = est.estimate(few)
+    assert not lost.ok and lost.state == "lost"
+    assert np.isfinite(lost.pose).all()  # the last good pose is reported
+    scatter = anchors[3].mean(axis=0) + np.random.default_rng(2).uniform(-1, 1, size=(15, 3))
+    far = Markers(scatter, np.ones(15, bool), np.ones(15))  # no body looks like this
+    assert est.estimate(far).state == "lost"
+    again = est.estimate(frames[4])
+    assert again.ok and again.state == "init"
+    est.reset()
+    assert est.estimate(frames[5]).state == "init"

@@ -1,0 +1,137 @@
+import numpy as np
+import pytest
+from reference_scenes import SECOND_PERSON, Camera, Scene, living_room
+from reference_segmentation import components, same_partition
+
+from edgemocap import segmentation as seg_mod
+from edgemocap.errors import ConfigError
+from edgemocap.frames import CameraIntrinsics
+from edgemocap.segmentation import (
+    SegmentationParams,
+    segment_person,
+    world_from_camera_transform,
+)
+
+INTR = CameraIntrinsics.kinect_default()
+
+
+@pytest.fixture(scope="module")
+def room():
+    seg_mod.warmup()
+    scene = living_room(INTR, arm_abduction_deg=(40, 15), elbow_deg=(60, 10))
+    depth, labels = scene.render(noise_m=0.004, seed=3)
+    return scene, depth, labels
+
+
+def _person(labels):
+    return (labels >= 1) & (labels <= 15)
+
+
+def test_person_found_second_person_and_clutter_excluded(room):
+    _scene, depth, labels = room
+    seg = segment_person(depth, INTR)
+    truth = _person(labels)
+    iou = (seg.mask & truth).sum() / (seg.mask | truth).sum()
+    assert iou > 0.98
+    assert not (seg.mask & (labels == SECOND_PERSON)).any()
+    assert seg.n_pixels == seg.mask.sum()
+    rr, cc = np.nonzero(seg.mask)
+    assert seg.bbox == (rr.min(), cc.min(), rr.max() + 1, cc.max() + 1)
+
+
+def test_floor_plane_and_world_frame(room):
+    scene, depth, _ = room
+    seg = segment_person(depth, INTR)
+    truth = scene.camera.floor_plane_camera()
+    assert seg.floor_plane is not None
+    angle = np.degrees(np.arccos(np.clip(seg.floor_plane[:3] @ truth[:3], -1, 1)))
+    assert angle < 1.0
+    assert abs(seg.floor_plane[3] - truth[3]) < 0.02
+    assert abs(np.linalg.norm(seg.floor_plane[:3]) - 1) < 1e-9
+    # the scene's own world frame follows the same convention (X = camera x on the floor)
+    np.testing.assert_allclose(seg.world_from_camera, scene.camera.world_from_camera(), atol=0.02)
+    r = seg.world_from_camera[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+def test_previous_frame_reuse_and_camera_move(room):
+    _scene, depth, _ = room
+    first = segment_person(depth, INTR)
+    again = segment_person(depth, INTR, previous=first)
+    np.testing.assert_allclose(again.floor_plane, first.floor_plane, atol=1e-6)
+    assert np.array_equal(again.mask, first.mask)
+    # the camera tilts further down: the old plane no longer fits, a new one is found
+    moved = living_room(INTR, pitch_deg=22.0, camera_height=1.0)
+    d2, _ = moved.render(noise_m=0.004)
+    seg2 = segment_person(d2, INTR, previous=first)
+    truth = moved.camera.floor_plane_camera()
+    assert np.degrees(np.arccos(seg2.floor_plane[:3] @ truth[:3])) < 1.0
+    assert abs(seg2.floor_plane[3] - 1.0) < 0.02
+
+
+def test_no_person_gives_empty_mask():
+    scene = living_room(INTR, second_person=False)
+    scene.spheres.clear()
+    scene.capsules.clear()
+    depth, _ = scene.render(noise_m=0.004)
+    seg = segment_person(depth, INTR)
+    assert seg.n_pixels == 0 and not seg.mask.any() and seg.bbox == (0, 0, 0, 0)
+    assert seg.floor_plane is not None
+
+
+def test_person_behind_is_not_picked_when_alone_front_is_picked():
+    """Two people side by side in depth order: the one in front near the centre line wins."""
+    scene = living_room(INTR, person_x=0.1, boxes=False, wall=0)
+    depth, labels = scene.render()
+    seg = segment_person(depth, INTR)
+    assert (seg.mask & _person(labels)).sum() > 0.97 * _person(labels).sum()
+    assert not (seg.mask & (labels == SECOND_PERSON)).any()
+
+
+def test_without_floor():
+    # a floor that returns no depth (black carpet, far out of range): no plane to find
+    scene = Scene(Camera(INTR, height=1.2, pitch_deg=10.0)).add_back_wall(6.0)
+    scene.add_person(z=-2.8)
+    depth, labels = scene.render(max_range=5.5)
+    seg = segment_person(depth, INTR)
+    assert seg.floor_plane is None
+    np.testing.assert_array_equal(seg.world_from_camera, np.diag([1.0, -1.0, -1.0, 1.0]))
+    truth = labels > 0
+    assert (seg.mask & truth).sum() > 0.97 * truth.sum()
+    assert (seg.mask & ~truth).sum() < 0.01 * truth.sum()
+
+
+def test_world_from_camera_transform_convention():
+    n = np.array([0.0, -np.cos(0.3), -np.sin(0.3)])
+    t = world_from_camera_transform(np.array([*n, 1.5]))
+    foot = -1.5 * n
+    np.testing.assert_allclose(t[:3, :3] @ foot + t[:3, 3], 0, atol=1e-12)  # origin
+    np.testing.assert_allclose(t[:3, 3], [0, 1.5, 0], atol=1e-12)  # camera 1.5 m up
+    np.testing.assert_allclose(t[1, :3], n)  # world Y = floor normal
+    assert t[2, 2] < 0  # world Z points back towards the camera
+
+
+@pytest.mark.parametrize("eight", [False, True])
+def test_components_match_flood_fill(eight):
+    rng = np.random.default_rng(5)
+    z = rng.choice([0.0, 2.0, 2.03, 2.2, 3.0], size=(30, 41)).astype(np.float32)
+    z += rng.normal(0, 0.004, z.shape).astype(np.float32) * (z > 0)
+    comp = np.empty(z.shape, np.int32)
+    parent = np.empty(z.size, np.int64)
+    n = seg_mod._components(z, 0.05, 0.01, eight, parent, comp)
+    ref = components(z, 0.05, 0.01, eight)
+    assert n == ref.max() + 1
+    assert same_partition(comp, ref)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="depth must be"):
+        segment_person(np.zeros((10, 10), np.float32), INTR)
+    with pytest.raises(ConfigError, match="floor_margin_m"):
+        SegmentationParams(floor_margin_m=-1.0)
+    with pytest.raises(ConfigError, match="min_height_m"):
+        SegmentationParams(min_height_m=3.0)
+    # an empty frame is not an error
+    seg = segment_person(np.zeros((480, 640), np.float32), INTR)
+    assert seg.n_pixels == 0 and seg.floor_plane is None

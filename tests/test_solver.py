@@ -1,0 +1,119 @@
+"""LM solver: exact gradient, recovery of database poses, missing markers, limits, options."""
+
+import numpy as np
+import pytest
+from mocap_fixtures import database, require_cmu, subject
+
+from edgemocap.markerset import anchor_points
+from edgemocap.prior import fit_local_model
+from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.pose import N_DOF
+from edgemocap.skeleton.standard import standard_skeleton
+from edgemocap.solver import PoseSolver, SolverParams
+
+
+@pytest.fixture(scope="module")
+def standard():
+    sk = standard_skeleton()
+    return sk, PoseSolver(sk), PointKinematics(sk, anchor_points(sk))
+
+
+def _pose(rng, scale=0.3):
+    q = np.zeros(N_DOF)
+    q[:3] = [0.2, 0.95, -0.3]
+    q[3:] = rng.normal(scale=scale, size=N_DOF - 3)
+    return q
+
+
+@pytest.mark.parametrize("terms", ["markers", "prior", "all"])
+def test_gradient_matches_central_differences(standard, terms):
+    _, solver, kin = standard
+    rng = np.random.default_rng(1)
+    q = _pose(rng)
+    observed = kin.positions(_pose(rng, 0.2)) + rng.normal(scale=0.03, size=(15, 3))
+    present = np.ones(15, dtype=bool)
+    present[[2, 11]] = False
+    observed[~present] = np.nan
+    prior = fit_local_model(q + rng.normal(scale=0.1, size=(30, N_DOF))) if terms != "markers" \
+        else None
+    prev = (q + 0.05, q - 0.02) if terms == "all" else (None, None)
+    e, g = solver.energy_and_gradient(q, observed, present, prior, *prev)
+    eps = 1e-6
+    fd = np.empty(N_DOF)
+    for j in range(N_DOF):
+        d = np.zeros(N_DOF)
+        d[j] = eps
+        fd[j] = (solver.energy(q + d, observed, present, prior, *prev)
+                 - solver.energy(q - d, observed, present, prior, *prev)) / (2 * eps)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * np.abs(g).max())
+    assert np.isfinite(e) and e > 0
+
+
+@pytest.fixture(scope="module")
+def cmu():
+    require_cmu()
+    _, sk = subject()
+    poses, markers = database()
+    return sk, poses.astype(np.float64), markers.astype(np.float64)
+
+
+def _prior_around(poses, n, k=30):
+    d = np.abs(poses[:, 6:] - poses[n, 6:]).sum(axis=1)
+    return fit_local_model(poses[np.argsort(d)[:k]])
+
+
+@pytest.mark.parametrize("n", [10, 400, 800])
+def test_recovers_database_pose_from_clean_markers(cmu, n):
+    sk, poses, markers = cmu
+    solver = PoseSolver(sk)
+    rng = np.random.default_rng(n)
+    truth = poses[n]
+    start = truth + rng.normal(scale=0.08, size=N_DOF)
+    start[:3] = truth[:3] + [0.05, -0.03, 0.04]
+    present = np.ones(15, dtype=bool)
+    ik = solver.solve(start, markers[n], present, max_iterations=30)
+    assert np.nanmax(ik.marker_error) < 1e-3
+    full = solver.solve(start, markers[n], present, _prior_around(poses, n), max_iterations=30)
+    assert np.nanmax(full.marker_error) < 2e-3
+    assert np.degrees(np.abs(full.pose[3:] - truth[3:])).mean() < 2.0
+    assert np.abs(full.pose[:3] - truth[:3]).max() < 0.01
+
+
+def test_converges_with_missing_markers(cmu):
+    sk, poses, markers = cmu
+    solver = PoseSolver(sk)
+    rng = np.random.default_rng(5)
+    n = 600
+    truth = poses[n]
+    present = np.ones(15, dtype=bool)
+    present[[0, 6, 13, 9]] = False
+    observed = np.where(present[:, None], markers[n], np.nan)
+    start = truth + rng.normal(scale=0.05, size=N_DOF)
+    prior = _prior_around(poses, n)
+    result = solver.solve(start, observed, present, prior, max_iterations=30)
+    assert result.converged
+    assert np.nanmax(result.marker_error) < 3e-3
+    assert np.isnan(result.marker_error[~present]).all()
+    assert np.degrees(np.abs(result.pose[6:] - truth[6:])).mean() < 3.0
+    e_start = solver.energy(start, observed, present, prior)
+    assert result.energy < e_start
+
+
+def test_limits_and_options(standard):
+    sk, solver, kin = standard
+    rng = np.random.default_rng(3)
+    q = _pose(rng, 0.6)
+    observed = kin.positions(q)
+    present = np.ones(15, dtype=bool)
+    result = solver.solve(np.zeros(N_DOF), observed, present)
+    assert np.all(result.pose >= solver.lower - 1e-12)
+    assert np.all(result.pose <= solver.upper + 1e-12)
+    free = PoseSolver(sk, params=SolverParams(use_limits=False, use_prior=False,
+                                              use_smooth=False))
+    q_in = np.clip(q, solver.lower, solver.upper)
+    observed = kin.positions(q_in)
+    r = free.solve(q_in + 0.02, observed, present, prior=(np.zeros(N_DOF), np.eye(N_DOF)),
+                   prev1=np.zeros(N_DOF), prev2=np.zeros(N_DOF), max_iterations=30)
+    assert np.nanmax(r.marker_error) < 1e-3  # prior and smoothness really switched off
+    with pytest.raises(ValueError):
+        SolverParams(lambda_prior=-1.0)
