@@ -30,14 +30,15 @@ ABLATIONS = {
 }
 
 
-def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 4.3,
+def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 4.2,
                  height: float = 1.0, intrinsics: CameraIntrinsics | None = None) -> Camera:
     """A camera that keeps the whole motion in view, the performer facing it as much as possible.
 
-    Tries headings around the trajectory's centre, scoring how much the performer faces the
-    camera (mean cosine) minus how far (metres) root positions fall beyond max_depth or outside
-    the horizontal field of view (0.5 m margin for the arms); the nearest root is at min_depth.
-    A long walk is therefore seen at an angle rather than head-on (it would leave the range).
+    Tries headings around the trajectory's centre with the nearest root at min_depth. A view is
+    feasible when no root lies beyond max_depth (the sensor stops at 4.5 m) or outside the
+    horizontal field of view (0.5 m margin for the arms); among feasible views the one the
+    performer faces most wins, else the one overshooting least. A long walk is therefore seen
+    at an angle rather than head-on.
     """
     intrinsics = intrinsics or CameraIntrinsics.kinect_default()
     half_fov = math.atan2(intrinsics.width / 2, intrinsics.fx)
@@ -59,7 +60,8 @@ def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 
         lateral = np.abs(rel @ right)
         overshoot = max(0.0, depth.max() - max_depth) + float(
             np.max(np.maximum(0.0, lateral + 0.5 - depth * math.tan(half_fov))))
-        score = float(np.mean(face_dirs @ back)) - overshoot
+        # feasible views (no overshoot) by facing; otherwise the least overshoot wins
+        score = float(np.mean(face_dirs @ back)) if overshoot == 0 else -10.0 - overshoot
         if score > best_score:
             best, best_score = (math.degrees(yaw), distance), score
     yaw_deg, distance = best

@@ -176,33 +176,62 @@ def pose_scale(translation_scale_m: float = TRANSLATION_SCALE_M) -> np.ndarray:
 
 
 @jit_fast
-def _secular_root(lam, u2, m_count, gamma, lo, hi):
+def _secular_root(lam, u2, m_count, gamma, idx, lo, hi):
     """Root mu in (lo, hi) of 1 = gamma sum_i u2_i / (lam_i - mu), and sum_i u2_i/(lam_i-mu)^2.
 
-    Newton on phi(mu) = 1 / s1(mu) - gamma (nearly linear between the poles), kept inside the
-    bracket, bisection where Newton leaves it. s1 is increasing on the interval."""
+    The bracket is (lam[idx+1], lam[idx]) (lo below the last pole for idx = m_count - 1).
+    Rational iteration of Bunch, Nielsen and Sorensen (1978): the poles at and above lam[idx]
+    (psi) and below it (phi) are each modelled as c + e / (pole - mu), matching value and
+    slope at mu, and the model's root is taken (quadratic convergence, typically 3-5 steps
+    instead of ~30 for bisection); the bracket is kept and bisection used if a step leaves it."""
     target = 1.0 / gamma
+    upper_pole = lam[idx]
+    has_lower = idx + 1 < m_count
+    lower_pole = lam[idx + 1] if has_lower else lo
     mu = 0.5 * (lo + hi)
-    s2 = 0.0
     for _ in range(_BISECT_ITERS):
-        s1 = 0.0
-        s2 = 0.0
+        psi = 0.0
+        dpsi = 0.0
+        phi = 0.0
+        dphi = 0.0
         for i in range(m_count):
             t = 1.0 / (lam[i] - mu)
             w = u2[i] * t
-            s1 += w
-            s2 += w * t
+            if i <= idx:
+                psi += w
+                dpsi += w * t
+            else:
+                phi += w
+                dphi += w * t
+        s1 = psi + phi
         if s1 < target:
             lo = mu
         else:
             hi = mu
-        if s1 > 0.0 and s2 > 0.0:
-            nxt = mu + (1.0 / s1 - gamma) * s1 * s1 / s2
-        else:
-            nxt = 0.5 * (lo + hi)
+        da = upper_pole - mu  # > 0
+        bcoef = dpsi * da * da
+        q = target - (psi - bcoef / da)
+        nxt = 0.5 * (lo + hi)
+        if has_lower:
+            db = mu - lower_pole  # > 0
+            ecoef = dphi * db * db
+            q -= phi + ecoef / db
+            delta = upper_pole - lower_pole
+            p = bcoef + ecoef - q * delta
+            disc = p * p + 4.0 * q * ecoef * delta
+            if disc >= 0.0:
+                root = np.sqrt(disc)
+                if p > 0.0:
+                    nxt = lower_pole + 2.0 * ecoef * delta / (p + root)
+                elif q != 0.0:
+                    nxt = lower_pole + (root - p) / (2.0 * q)
+        elif q > 0.0:
+            nxt = upper_pole - bcoef / q
+        if abs(nxt - mu) <= 1e-14 * (abs(mu) + 1e-300):
+            break  # converged (checked before the bracket: the step may land on lo or hi)
         if not (lo < nxt < hi):
             nxt = 0.5 * (lo + hi)
-        if abs(nxt - mu) <= 1e-13 * (abs(mu) + 1e-300) or hi - lo <= 1e-15 * abs(hi):
+        if hi - lo <= 1e-15 * abs(hi):
             mu = nxt
             break
         mu = nxt
@@ -255,7 +284,7 @@ def _loo_errors(d, lam, vecs, gamma, b_max, err):
                     lo = lam_nd[r_idx + 1]
                 else:
                     lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
-                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, lo, hi)
+                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, r_idx, lo, hi)
                 root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
                 root_proj = min(root_proj, norm2)
                 have_root = True
@@ -274,6 +303,117 @@ def _loo_errors(d, lam, vecs, gamma, b_max, err):
             taken += 1
 
 
+@jit_fast
+def _loo_errors_gram(lam, w, gdiag, gamma, b_max, err):
+    """`_loo_errors` from the K x K Gram matrix G = d d^T = W diag(lam) W^T (lam descending).
+
+    The scatter d^T d has the same non-zero eigenvalues, with eigenvectors d^T w_i / sqrt(lam_i),
+    so the projection of sample k on eigenvector i is u_i = sqrt(lam_i) W[k, i] and
+    ||d_k||^2 = G[k, k]: no D-dimensional work at all."""
+    n_samples = lam.shape[0]
+    lam_nd = np.empty(n_samples)
+    u2_nd = np.empty(n_samples)
+    lam_df = np.empty(n_samples)
+    for k in range(n_samples):
+        norm2 = gdiag[k]
+        m_nd = 0
+        m_df = 0
+        for i in range(n_samples):
+            u2 = max(lam[i], 0.0) * w[k, i] * w[k, i]
+            if u2 > _DEFLATE * norm2:
+                lam_nd[m_nd] = lam[i]
+                u2_nd[m_nd] = u2
+                m_nd += 1
+            else:
+                lam_df[m_df] = lam[i]
+                m_df += 1
+        taken = 0
+        proj_total = 0.0
+        r_idx = 0
+        f_idx = 0
+        root = 0.0
+        root_proj = 0.0
+        have_root = False
+        while taken < b_max:
+            if not have_root and r_idx < m_nd:
+                hi = lam_nd[r_idx]
+                if r_idx + 1 < m_nd:
+                    lo = lam_nd[r_idx + 1]
+                else:
+                    lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
+                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, r_idx, lo, hi)
+                root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
+                root_proj = min(root_proj, norm2)
+                have_root = True
+            if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
+                proj_total += root_proj
+                have_root = False
+                r_idx += 1
+            elif f_idx < m_df:
+                f_idx += 1
+            else:
+                break
+            err[taken] += norm2 - proj_total
+            taken += 1
+        while taken < b_max:
+            err[taken] += norm2 - proj_total
+            taken += 1
+
+
+@jit
+def _fit_one_k(z, kk, b_max, do_cv, mean, basis, err):
+    """Mean (D,), leading b_max principal directions basis (D, b_max) (scaled units, zero
+    columns beyond the rank) and, if do_cv, the leave-one-out errors err (b_max,) of the
+    nearest kk samples of z. Eigendecomposition of the kk x kk Gram matrix when kk <= D (K=10:
+    10 x 10 instead of 36 x 36), of the D x D scatter otherwise; float64 (LAPACK syevd)."""
+    dim = z.shape[1]
+    for j in range(dim):
+        acc = 0.0
+        for r in range(kk):
+            acc += z[r, j]
+        mean[j] = acc / kk
+    d = np.empty((kk, dim))
+    for r in range(kk):
+        for j in range(dim):
+            d[r, j] = z[r, j] - mean[j]
+    gamma = kk / (kk - 1.0)
+    for i in range(b_max):
+        err[i] = 0.0
+        for j in range(dim):
+            basis[j, i] = 0.0
+    if kk <= dim:
+        g = d @ d.T
+        lam_a, w_a = np.linalg.eigh(g)
+        lam = np.ascontiguousarray(lam_a[::-1])
+        w = np.ascontiguousarray(w_a[:, ::-1])
+        for i in range(min(b_max, kk)):
+            if lam[i] <= 1e-300:
+                break
+            inv = 1.0 / np.sqrt(lam[i])
+            for j in range(dim):
+                acc = 0.0
+                for r in range(kk):
+                    acc += d[r, j] * w[r, i]
+                basis[j, i] = acc * inv
+        if do_cv:
+            gdiag = np.empty(kk)
+            for r in range(kk):
+                gdiag[r] = g[r, r]
+            _loo_errors_gram(lam, w, gdiag, gamma, b_max, err)
+    else:
+        lam_a, v_a = np.linalg.eigh(d.T @ d)
+        lam = np.ascontiguousarray(lam_a[::-1])
+        vecs = np.ascontiguousarray(v_a[:, ::-1])
+        for i in range(b_max):
+            for j in range(dim):
+                basis[j, i] = vecs[j, i]
+        if do_cv:
+            _loo_errors(d, lam, vecs, gamma, b_max, err)
+    scale_err = gamma * gamma / kk
+    for i in range(b_max):
+        err[i] *= scale_err
+
+
 def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
                     translation_scale_m: float = TRANSLATION_SCALE_M,
                     fixed: tuple[int, int] | None = None) -> LocalPoseModel:
@@ -287,27 +427,18 @@ def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
     if q.ndim != 2 or q.shape[1] != N_DOF or q.shape[0] < 3:
         raise ValueError(f"neighbours must be (K>=3, {N_DOF}), got {q.shape}")
     scale = pose_scale(translation_scale_m)
-    z = q * scale
+    z = np.ascontiguousarray(q * scale)
     if fixed is not None:
         grid = (int(fixed[0]),)
+        b_max = max(b_max, int(fixed[1]))
     else:
         grid = tuple(int(k) for k in k_grid if 3 <= k <= z.shape[0]) or (z.shape[0],)
     cv = np.full((len(grid), b_max), np.inf)
-    fits = []
+    means = np.empty((len(grid), N_DOF))
+    bases = np.empty((len(grid), N_DOF, b_max))
+    err = np.empty(b_max)
     for gi, kk in enumerate(grid):
-        x = z[:kk]
-        mean = x.mean(axis=0)
-        d = np.ascontiguousarray(x - mean)
-        lam, vecs = np.linalg.eigh(d.T @ d)
-        lam = np.ascontiguousarray(lam[::-1])
-        vecs = np.ascontiguousarray(vecs[:, ::-1])
-        fits.append((mean, vecs))
-        if fixed is not None:
-            continue
-        err = np.zeros(b_max)
-        gamma = kk / (kk - 1.0)
-        _loo_errors(d, lam, vecs, gamma, b_max, err)
-        err *= gamma * gamma / kk
+        _fit_one_k(z, kk, b_max, fixed is None, means[gi], bases[gi], err)
         usable = min(b_max, kk - 2)
         cv[gi, :usable] = err[:usable]
     if fixed is not None:
@@ -315,8 +446,7 @@ def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
     else:
         gi, bi = np.unravel_index(int(np.argmin(cv)), cv.shape)
         b = int(bi) + 1
-    mean, vecs = fits[gi]
-    return LocalPoseModel(mean / scale, np.ascontiguousarray(vecs[:, :b]), scale,
+    return LocalPoseModel(means[gi] / scale, np.ascontiguousarray(bases[gi][:, :b]), scale,
                           int(grid[gi]), b, cv, grid)
 
 

@@ -54,12 +54,15 @@ class SegmentationParams:
     floor_ransac_iterations: int = 80
     floor_reuse_fraction: float = 0.7  # reuse previous plane if it keeps this share of inliers
     floor_margin_m: float = 0.05  # points closer to the floor than this are floor
-    connect_dz_m: float = 0.05  # depth step that still connects neighbouring grid cells ...
-    connect_dz_per_m: float = 0.01  # ... plus this much per metre of depth (slanted surfaces)
+    # depth step that still connects neighbouring grid cells: loose enough that sensor noise at
+    # 3-4 m (2 cm) and self-occlusion steps (an arm before the torso) do not split the person,
+    # tight enough to keep a second person 0.5 m or more behind apart
+    connect_dz_m: float = 0.12
+    connect_dz_per_m: float = 0.03  # ... plus this much per metre of depth (slanted surfaces)
     eight_connected: bool = False  # 4-connectivity is ~1.5x cheaper; limbs are cells wide
     min_height_m: float = 0.8  # person-like vertical extent
     max_height_m: float = 2.3
-    max_width_m: float = 2.0  # across the view; 2.0 rather than 1.5 so a T-pose still passes
+    max_width_m: float = 2.4  # across the view: the T-pose arm span of a 1.95 m performer
     max_depth_extent_m: float = 1.5  # along the view (rejects side walls)
     min_cells: int = 60  # components smaller than this (on the 2x grid) are ignored
     max_center_offset: float = 0.85  # |column centroid - cx| / (width / 2)

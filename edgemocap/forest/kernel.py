@@ -75,56 +75,54 @@ def _pixel_list(mask, r0, r1, c0, c1, stride, rows, cols):
     return n
 
 
-@pjit
-def _classify(img, rows, cols, n, nodes_f, nodes_i, roots, leaves, scale, background, clip, out):
-    n_trees = roots.shape[0]
-    n_parts = out.shape[1]
-    for i in prange(n):
-        r = rows[i]
-        c = cols[i]
-        z = img[r, c]
-        for k in range(n_parts):
-            out[i, k] = 0.0
-        for t in range(n_trees):
-            node = roots[t]
-            while nodes_i[node, 0] >= 0:
-                f = _feature(img, r, c, z, nodes_f[node, 2], nodes_f[node, 3], nodes_f[node, 4],
-                             nodes_f[node, 5], background, clip)
-                if f <= nodes_f[node, 6]:
-                    node = nodes_i[node, 0]
-                else:
-                    node = nodes_i[node, 1]
-            leaf = nodes_i[node, 1]
-            for k in range(n_parts):
-                out[i, k] += np.float32(leaves[leaf, k + 1])
-        for k in range(n_parts):
-            out[i, k] *= scale
+@jit
+def _leaf_of(img, r, c, z, nodes, info, offsets, node, bits, background, clip):
+    """Walk one tree of the compact layout from `node`; returns the leaf row."""
+    low = (1 << bits) - 1
+    while True:
+        q = info[node, 1]
+        if q < 0:
+            return -q - 1
+        o = q & low
+        f = _feature(img, r, c, z, offsets[o, 0], offsets[o, 1], offsets[o, 2], offsets[o, 3],
+                     background, clip)
+        if f <= nodes[node, 0]:
+            node += 1  # preorder: the left child follows its parent
+        else:
+            node += q >> bits
 
 
 @jit
-def _classify_serial(img, rows, cols, n, nodes_f, nodes_i, roots, leaves, scale, background, clip, out):
-    n_trees = roots.shape[0]
+def _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale, background,
+                  clip, out):
+    r = rows[i]
+    c = cols[i]
+    z = img[r, c]
     n_parts = out.shape[1]
+    for k in range(n_parts):
+        out[i, k] = 0.0
+    for t in range(roots.shape[0]):
+        leaf = _leaf_of(img, r, c, z, nodes, info, offsets, roots[t], bits, background, clip)
+        for k in range(n_parts):
+            out[i, k] += np.float32(leaves[leaf, k + 1])
+    for k in range(n_parts):
+        out[i, k] *= scale
+
+
+@pjit
+def _classify(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale, background,
+              clip, out):
+    for i in prange(n):
+        _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
+                      background, clip, out)
+
+
+@jit
+def _classify_serial(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale,
+                     background, clip, out):
     for i in range(n):
-        r = rows[i]
-        c = cols[i]
-        z = img[r, c]
-        for k in range(n_parts):
-            out[i, k] = 0.0
-        for t in range(n_trees):
-            node = roots[t]
-            while nodes_i[node, 0] >= 0:
-                f = _feature(img, r, c, z, nodes_f[node, 2], nodes_f[node, 3], nodes_f[node, 4],
-                             nodes_f[node, 5], background, clip)
-                if f <= nodes_f[node, 6]:
-                    node = nodes_i[node, 0]
-                else:
-                    node = nodes_i[node, 1]
-            leaf = nodes_i[node, 1]
-            for k in range(n_parts):
-                out[i, k] += np.float32(leaves[leaf, k + 1])
-        for k in range(n_parts):
-            out[i, k] *= scale
+        _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
+                      background, clip, out)
 
 
 @pjit
@@ -181,8 +179,9 @@ def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
     ws._probe_box = (top, left, bottom, right)
     n = _pixel_list(mask, top, bottom, left, right, ws.stride, ws.rows, ws.cols)
     kernel = _classify if ws.parallel else _classify_serial
-    kernel(ws.probe, ws.rows, ws.cols, n, forest.nodes, forest.nodes_i, forest.roots,
-              forest.leaves, scale, background, np.float32(forest.feature_clip), ws.probs)
+    cf = forest.compact
+    kernel(ws.probe, ws.rows, ws.cols, n, cf.nodes, cf.info, cf.offsets, cf.feature_bits, cf.roots,
+           cf.leaves, scale, background, np.float32(forest.feature_clip), ws.probs)
     return PartProbabilities(ws.rows[:n], ws.cols[:n], ws.probs[:n], ws.stride)
 
 

@@ -16,6 +16,16 @@ probability) or float32 (leaf_scale 1). The forest's probability = mean over tre
 File (.npz, no pickle): format "edgemocap-forest", version 1, part_names, the node fields as
 separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the candidate
 feature table (feature_u, feature_v) and a JSON `meta` string (training settings).
+
+What the pixel kernel walks is `Forest.compact` (`CompactForest`, built once per loaded forest,
+~0.1 s; the file format is unchanged): 8-byte nodes in depth-first preorder, so a node's left
+child is the next node and a whole tree of ~220k nodes (1.7 MB) fits in this machine's 2 MB L2
+where the 32-byte table (7 MB a tree) did not:
+    word 0 threshold (float32, the same rounded-down value as above: traversal stays exact)
+    word 1 info (int32): leaf -> -(leaf row) - 1; internal -> (right - node) << feature_bits
+           | offset row, the offsets (ux, uy, vx, vy) living in a small (n_offsets, 4) table.
+Measured with the shipped forest (3 trees, 655k nodes, tools/bench_stage1.py): the traversal
+got ~2x faster than on the 32-byte table, same probabilities bit for bit.
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -84,6 +95,11 @@ class Forest:
     def threshold(self):
         return self.nodes[:, 6]
 
+    @cached_property
+    def compact(self) -> CompactForest:
+        """The 8-byte-node layout the pixel kernel walks (built on first use, then kept)."""
+        return compact_forest(self)
+
     def depth(self) -> int:
         """Largest root-to-leaf depth (edges)."""
         left, right = self.left, self.right
@@ -97,6 +113,86 @@ class Forest:
                 else:
                     stack += [(int(left[n]), d + 1), (int(right[n]), d + 1)]
         return best
+
+
+@dataclass(frozen=True)
+class CompactForest:
+    """A forest in the kernel's compact layout (see the module doc).
+
+    nodes: (n_nodes, 2) float32 [threshold, info bits]; info: the int32 view of the same memory.
+    offsets: (n_offsets, 4) float32 ux, uy, vx, vy (px*m) of the features the nodes use.
+    feature_bits: low bits of info holding the offset row. roots: (n_trees,) int32, preorder
+    indices. leaves: the Forest's leaves (same rows, dtype and leaf_scale).
+    """
+
+    nodes: np.ndarray
+    offsets: np.ndarray
+    feature_bits: int
+    roots: np.ndarray
+    leaves: np.ndarray
+
+    @property
+    def info(self) -> np.ndarray:
+        return self.nodes.view(np.int32)
+
+
+def _preorder(left, right, roots):
+    """Node indices in depth-first preorder (left subtree first) per tree, trees in root order."""
+    order = []
+    for root in roots:
+        stack = [int(root)]
+        while stack:
+            n = stack.pop()
+            order.append(n)
+            if left[n] != LEAF:
+                stack += [int(right[n]), int(left[n])]
+    return np.array(order, np.int64)
+
+
+def _offset_rows(forest: Forest, internal: np.ndarray):
+    """(offsets (k, 4) float32, row per node) with offsets[row[n]] == (u[n], v[n])."""
+    uv = np.ascontiguousarray(np.concatenate([forest.u, forest.v], axis=1), dtype=np.float32)
+    table, fidx = forest.feature_table, forest.feature_index
+    if table is not None and fidx is not None and fidx.shape == (forest.n_nodes,) \
+            and np.all((fidx >= 0) & (fidx < len(table))):
+        offsets = np.concatenate([table.u, table.v], axis=1).astype(np.float32)
+        if np.array_equal(offsets[fidx[internal]], uv[internal]):
+            return offsets, np.where(internal, fidx, 0)
+    keys = uv.view(np.dtype((np.void, 16))).ravel()  # one 16-byte key per node: a 1-D sort
+    uniq, row = np.unique(keys[internal], return_inverse=True)
+    rows = np.zeros(forest.n_nodes, np.int64)
+    rows[internal] = row.ravel()
+    offsets = np.frombuffer(uniq.tobytes(), np.float32).reshape(-1, 4)
+    return (offsets.copy() if offsets.size else np.zeros((1, 4), np.float32)), rows
+
+
+def compact_forest(forest: Forest) -> CompactForest:
+    """Re-lay a forest into 8-byte preorder nodes (see the module doc). Raises ValueError when a
+    right-child offset does not fit in 31 - feature_bits bits (trees of > ~4M nodes)."""
+    left, right, thr = forest.left, forest.right, forest.threshold
+    n = forest.n_nodes
+    idx = np.arange(n)
+    internal = left != LEAF
+    if np.all(left[internal] == idx[internal] + 1):  # sklearn's depth-first builder order
+        order = idx
+    else:
+        order = _preorder(left, right, forest.roots)
+    new_index = np.full(n, -1, np.int64)
+    new_index[order] = np.arange(order.size)
+    offsets, rows = _offset_rows(forest, internal)
+    bits = max(1, int(offsets.shape[0] - 1).bit_length())
+    internal_o = internal[order]
+    pos = np.arange(order.size)
+    right_off = np.where(internal_o, new_index[right[order]] - pos, 0)
+    if np.any(internal_o & (right_off <= 0)) or right_off.max(initial=0) >= 1 << (31 - bits):
+        raise ValueError(f"forest too large for the compact layout ({n} nodes, "
+                         f"{offsets.shape[0]} distinct features)")
+    info = np.where(internal_o, (right_off << bits) | rows[order], -right[order].astype(np.int64) - 1)
+    nodes = np.empty((order.size, 2), np.float32)
+    nodes[:, 0] = thr[order]
+    nodes.view(np.int32)[:, 1] = info.astype(np.int32)
+    return CompactForest(nodes, offsets, bits, new_index[forest.roots].astype(np.int32),
+                         np.ascontiguousarray(forest.leaves))
 
 
 def _pack(left, right, u, v, threshold) -> np.ndarray:

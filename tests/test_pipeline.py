@@ -1,0 +1,136 @@
+"""End-to-end: render -> record -> `edgemocap track` -> JSONL + BVH, and the tracker itself.
+
+Uses only files inside the package (the bundled CMU walk), so it runs on a fresh clone.
+"""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+import bvhio
+import numpy as np
+import pytest
+
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.errors import BadFileError
+from edgemocap.evaluation import frame_camera
+from edgemocap.frames import DepthFrame
+from edgemocap.recording import RecordingWriter
+from edgemocap.skeleton.joints import JOINT_NAMES
+from edgemocap.tracker import Tracker, TrackerOptions
+
+DATA = Path(str(resources.files("edgemocap") / "data"))
+WALK, SUBJECT = DATA / "demo_walk.amc", DATA / "demo_subject.asf"
+N_FRAMES = 24
+
+
+@pytest.fixture(scope="module")
+def walk_scene():
+    scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=N_FRAMES)
+    return replace(scene, camera=frame_camera(scene))
+
+
+@pytest.fixture(scope="module")
+def walk_frames(walk_scene):
+    return list(render_scene(walk_scene, "kinect", seed=3))
+
+
+@pytest.fixture(scope="module")
+def tracker(walk_scene):
+    t = Tracker.load(options=TrackerOptions(exclude_motions=("cmu/02/02_01.amc",)),
+                     skeleton=walk_scene.skeleton)
+    t.warmup()
+    return t
+
+
+def test_tracker_follows_a_held_out_walk(tracker, walk_scene, walk_frames):
+    tracker.reset()
+    errors, states = [], []
+    for i, (depth, _labels, truth, t) in enumerate(walk_frames):
+        result = tracker.process(DepthFrame(depth, walk_scene.camera.intrinsics, i, t))
+        states.append(result.state)
+        assert set(result.timings_ms) >= {"segment", "forest", "markers", "knn", "prior",
+                                          "solve", "total"}
+        if result.ok:
+            errors.append([np.linalg.norm(np.subtract(result.joints[n], truth["joints"][n]))
+                           for n in JOINT_NAMES])
+    errors = np.array(errors)
+    assert len(errors) >= 0.8 * N_FRAMES, states
+    assert states[0] in ("init", "lost")
+    assert np.median(errors) < 0.15  # a broken stage (mirrored, wrong frame) is metres off
+    assert np.mean(errors < 0.3) > 0.8
+
+
+def test_tracker_frames_without_a_person(tracker, walk_scene):
+    intr = walk_scene.camera.intrinsics
+    empty = np.zeros((intr.height, intr.width), np.float32)
+    result = tracker.process(DepthFrame(empty, intr, 0, 0.0))
+    assert not result.ok and result.state == "no_person" and result.joints is None
+    nan_frame = np.full((intr.height, intr.width), np.nan, np.float32)
+    assert not tracker.process(DepthFrame(nan_frame, intr, 1, 0.1)).ok
+    with pytest.raises(BadFileError, match="does not match"):
+        tracker.process(DepthFrame(empty[:100], intr, 2, 0.2))
+
+
+def bvhio_positions(path, names, frames):
+    root = bvhio.readAsHierarchy(str(path))
+    joints = {j.Name: j for j, _, _ in root.layout()}
+    out = {}
+    for f in frames:
+        root.loadPose(f)
+        out[f] = {n: np.array(joints[n].PositionWorld) for n in names}
+    return out
+
+
+def test_track_command_writes_matching_jsonl_and_bvh(tmp_path, walk_scene, walk_frames):
+    rec = tmp_path / "rec"
+    with RecordingWriter(rec, walk_scene.camera.intrinsics, fps=30.0, device="synthetic") as w:
+        for depth, labels, truth, t in walk_frames:
+            w.write(depth, labels, truth, t)
+    jsonl, bvh = tmp_path / "poses.jsonl", tmp_path / "poses.bvh"
+    run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source", f"replay:{rec}",
+                          "--jsonl", str(jsonl), "--bvh", str(bvh)],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "standard skeleton" in run.stderr + run.stdout  # no actor file: says so
+    lines = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    assert [r["frame"] for r in lines] == list(range(N_FRAMES))
+    ok = [r for r in lines if r["ok"]]
+    assert len(ok) >= 0.7 * N_FRAMES
+    first = ok[0]
+    assert set(first) >= {"frame", "t", "ok", "joints", "angles", "markers",
+                          "world_from_camera", "ms"}
+    assert set(first["joints"]) == set(JOINT_NAMES)
+    assert len(first["angles"]["lclavicle"]) == 2 and len(first["angles"]["lradius"]) == 1
+    # interfaces.md: bvhio's FK of the BVH = JSONL joints (camera -> world, cm), within 1 mm.
+    # The END of bone X is where X's first child joint sits in the BVH.
+    from edgemocap.skeleton.standard import standard_skeleton
+
+    skel = standard_skeleton()
+    child_of = {skel.names[b]: skel.names[skel.children(b)[0]] for b in range(skel.n_bones)
+                if skel.children(b)}
+    names = ["root"] + [child_of[n] for n in JOINT_NAMES[1:] if n in child_of]
+    frames = [r["frame"] for r in ok[:: max(1, len(ok) // 5)]]
+    theirs = bvhio_positions(bvh, names, frames)
+    checked = 0
+    for r in (lines[f] for f in frames):
+        t = np.array(r["world_from_camera"])
+        for joint in JOINT_NAMES:
+            bvh_name = "root" if joint == "root" else child_of.get(joint)
+            if bvh_name is None:
+                continue
+            world = t[:3, :3] @ np.array(r["joints"][joint]) + t[:3, 3]
+            assert np.abs(theirs[r["frame"]][bvh_name] / 100.0 - world).max() < 1e-3, joint
+            checked += 1
+    assert checked > 50
+
+
+def test_track_command_user_errors(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source",
+                          f"replay:{tmp_path / 'nothing'}"], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 1
+    assert "Traceback" not in run.stderr and "nothing" in run.stderr
