@@ -18,7 +18,9 @@ Passes (all in one process, so the figures share the machine's state):
    both sides of a ratio drift together.
 
    - segmentation: scikit-learn `RANSACRegressor` floor, NumPy candidates, `scipy.ndimage.label`
-     (binary 4-connectivity: scipy has no depth-aware connectivity), the largest component.
+     (binary 4-connectivity: scipy has no depth-aware connectivity, so candidates are cut at
+     depth steps first), the largest component off
+     the image's sides and top.
    - forest: the shipped forest cannot be rebuilt as a scikit-learn object, so a scikit-learn
      `ExtraTreesClassifier` with the shipped forest's hyper-parameters (trees, depth,
      min_samples_leaf, max_features) is fitted at start on a small set of synthetic training
@@ -28,7 +30,7 @@ Passes (all in one process, so the figures share the machine's state):
    - mean-shift: `sklearn.cluster.MeanShift` per part on the same back-projected points (flat
      kernel of radius 2 h_k instead of our truncated Gaussian of bandwidth h_k; no weights in
      sklearn, so each point is repeated round(4 w / max w) times), seeded like ours (previous
-     marker, weighted centroid), then the same push-back.
+     marker, weighted centroid), the same iteration cap, then the same push-back.
    - KNN: NumPy brute force of the same distance (yaw + translation alignment, Lorentzian,
      smoothness) over the whole database, then `argpartition`; top-K compared with ours.
    - prior: NumPy SVD per (K, B) grid point with explicit leave-one-out refits.
@@ -77,13 +79,15 @@ INTERLEAVE_NOTE = ("ratios are ours / reference medians measured in the same run
 class BenchOptions:
     """frames: frames of the walk to track. threads: Numba threads (None = the pool size).
     reference: run the stock-library reference. reference_views: synthetic views the reference
-    forest is fitted on. scaling: run the database-size / thread scaling table on
+    forest is fitted on. reference_frames: frames (evenly spaced, the first included) the
+    reference stages are timed on (the stock mean-shift and solver take ~1 s a frame). scaling: run the database-size / thread scaling table on
     `scaling_frames` frames for each of `scaling_sizes`."""
 
     frames: int = 120
     threads: int | None = None
     reference: bool = True
     reference_views: int = 100
+    reference_frames: int = 30
     scaling: bool = False
     scaling_sizes: tuple[int, ...] = SCALING_SIZES
     scaling_frames: int = 30
@@ -95,8 +99,8 @@ class BenchOptions:
             raise ConfigError(f"--frames must be >= 1, got {self.frames}")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"--threads must be >= 1, got {self.threads}")
-        if self.reference_views < 2:
-            raise ConfigError("--reference-views must be >= 2")
+        if self.reference_views < 2 or self.reference_frames < 1:
+            raise ConfigError("--reference-views must be >= 2 and --reference-frames >= 1")
         if self.scaling_frames < 2 or not self.scaling_sizes or min(self.scaling_sizes) < 100:
             raise ConfigError("--scaling-frames must be >= 2 and database sizes >= 100")
 
@@ -292,7 +296,8 @@ def reference_segment(depth: np.ndarray, intr, params=None) -> tuple[np.ndarray,
 
     Floor: sklearn RANSACRegressor of camera y on (x, z) over the same sparse grid of the lower
     image; candidates on the 2x grid (NumPy); scipy.ndimage.label (binary 4-connectivity, not
-    depth-aware); the largest component, brought back to full resolution.
+    depth-aware, so candidates are first cut at depth steps); the largest component not touching the image's sides or top, brought back to
+    full resolution.
     """
     from scipy import ndimage
     from sklearn.linear_model import RANSACRegressor
@@ -327,12 +332,23 @@ def reference_segment(depth: np.ndarray, intr, params=None) -> tuple[np.ndarray,
 
     h, w = depth.shape
     grid = candidates(np.arange(0, h, 2), np.arange(0, w, 2))
+    # binary labels would join the performer to the wall behind: cut the candidates at depth
+    # steps (the same threshold as ours' depth-aware connectivity), then label
+    zg = depth[::2, ::2].astype(np.float64)
+    step = np.zeros_like(zg)
+    step[:, :-1] = np.abs(np.diff(zg, axis=1))
+    step[:-1, :] = np.maximum(step[:-1, :], np.abs(np.diff(zg, axis=0)))
+    grid &= step < p.connect_dz_m + p.connect_dz_per_m * zg
     labels, n = ndimage.label(grid)
     mask = np.zeros((h, w), bool)
     if n == 0:
         return mask, plane is not None
     sizes = np.bincount(labels.ravel())[1:]
-    best = int(np.argmax(sizes)) + 1
+    # walls and clutter reach the image's sides or top; the performer does not
+    slices = ndimage.find_objects(labels)
+    inside = np.array([sl[0].start > 0 and sl[1].start > 0 and sl[1].stop < grid.shape[1]
+                       for sl in slices])
+    best = int(np.argmax(np.where(inside, sizes, -1) if inside.any() else sizes)) + 1
     up = np.repeat(np.repeat(labels == best, 2, axis=0), 2, axis=1)[:h, :w]
     mask = up & candidates(np.arange(h), np.arange(w))
     return mask, plane is not None
@@ -441,7 +457,8 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
         if previous is not None and previous.present[k] and np.all(np.isfinite(previous.positions[k])):
             prev = np.asarray(previous.positions[k], np.float64)
             seeds.append(prev - push[k] * prev / np.linalg.norm(prev))
-        ms = MeanShift(bandwidth=2.0 * bandwidth[k], seeds=np.array(seeds), cluster_all=False)
+        ms = MeanShift(bandwidth=2.0 * bandwidth[k], seeds=np.array(seeds), cluster_all=False,
+                       max_iter=int(p.max_iterations))
         ms.fit(x)
         mode = ms.cluster_centers_[0]
         pos[k] = mode + push[k] * mode / np.linalg.norm(mode)
@@ -629,7 +646,7 @@ def _angle_diff_deg(a, b) -> np.ndarray:
 
 
 def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None,
-                   log=None) -> dict:
+                   log=None, max_frames: int | None = None) -> dict:
     """Each stage, ours vs the stock reference on the recorded inputs, interleaved per frame."""
     from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
     from edgemocap.knn import knn_search
@@ -672,8 +689,12 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
     def ref_solve_all(calls_):
         return [ref_solver.solve(*a_, **k_)[0] for a_, k_ in calls_]
 
-    n_frames = len(calls["segment"])
-    for f in range(n_frames):
+    n_all = len(calls["segment"])
+    chosen = np.arange(n_all)
+    if max_frames is not None and max_frames < n_all:
+        chosen = np.unique(np.linspace(0, n_all - 1, max_frames).round().astype(int))
+    n_frames = len(chosen)
+    for done, f in enumerate(chosen):
         for args, kwargs, _res in calls["segment"][f]:
             seg, (ref_mask, _) = pair("segment", f, (segment_person, args, kwargs),
                                       (reference_segment, (args[0], intr), {}))
@@ -743,8 +764,8 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
                 e_args = (sa["observed"], sa["present"], sa["prior"], sa["prev1"], sa["prev2"])
                 agree["solve_energy_ours"].append(float(est.solver.energy(ro.pose, *e_args)))
                 agree["solve_energy_ref"].append(float(est.solver.energy(rq, *e_args)))
-        if log and (f + 1) % 20 == 0:
-            log(f"  reference: {f + 1}/{n_frames} frames")
+        if log and (done + 1) % 10 == 0:
+            log(f"  reference: {done + 1}/{n_frames} frames")
     stages = {}
     for k, (ours, ref) in t.items():
         so, sr = summary_ms(ours), summary_ms(ref)
@@ -791,7 +812,8 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
         "solve_energy_ref_median": median("solve_energy_ref"),
         "solve_calls": len(agree["solve_angle_deg"]),
     }
-    out = {"stages": stages, "agreement": agreement, "note": INTERLEAVE_NOTE}
+    out = {"stages": stages, "agreement": agreement, "note": INTERLEAVE_NOTE,
+           "frames": [int(x) for x in chosen]}
     if ref_forest is not None:
         out["forest_model"] = {**ref_forest.params, "max_features": str(ref_forest.params["max_features"]),
                                "n_nodes": ref_forest.n_nodes, "fit_pixels": ref_forest.n_pixels_fit,
@@ -956,7 +978,8 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
                                      threads=result["numba"]["threads"])
         log(f"  fitted in {ref_forest.fit_s:.1f} s ({ref_forest.n_nodes} nodes); timing the "
             "reference stages")
-        result["reference"] = reference_pass(tracker, scene, recording, ref_forest, log)
+        result["reference"] = reference_pass(tracker, scene, recording, ref_forest, log,
+                                             options.reference_frames)
     result["memory"]["peak_rss_mb"] = round(peak_rss_mb(), 1)
     if options.scaling:
         import numba
@@ -1014,7 +1037,7 @@ def format_report(result: dict) -> str:
                  f"{_f(fps['wall'], '{:.1f}')} (frames / wall time)")
     ref = result.get("reference")
     if ref:
-        lines += ["", f"reference ({ref['note']}):", "",
+        lines += ["", f"reference on {len(ref['frames'])} frames ({ref['note']}):", "",
                   ("| stage | ours median ms | reference median ms | ours / reference | "
                   "per-frame ratio median | reference |"),
                   "|---|---:|---:|---:|---:|---|"]

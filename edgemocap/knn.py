@@ -10,14 +10,20 @@ sum_i log(1 + |e_i|^2 / (2 sigma^2)) over present markers. The smoothness term u
 angles only (`BODY_ANGLES`, radians), since database poses have no heading. Missing markers are
 dropped from both the alignment and rho.
 
-Speed (exact, no approximation): the squared distance after the least-squares alignment,
-D = sum_i |e_i|^2, is a cheap function of a few dot products, computed for a chunk of poses at
-once on a structure-of-arrays copy of the database (vectorised over poses). Since log(1 + x) is
-subadditive, rho(e) >= log(1 + D / (2 sigma^2)); a pose whose bound (plus its exact smoothness
-term) is not below the current K-th best distance cannot enter the top K and is skipped. Only
-the survivors get the exact Lorentzian, in float64, while their chunk is still in cache. The
-threshold starts from the exact distances of optional `seed` poses (e.g. the previous frame's
-neighbours), so most of the database is rejected by the bound alone.
+Speed (exact, no approximation). The distance of every pose is first computed in float32,
+vectorised over a chunk of poses on a structure-of-arrays copy of the database: the
+least-squares yaw from two dot products S, C (cos = C / |(S, C)|, no atan2), the present-marker
+centroid from the precomputed 15-marker centroid minus the (usually one or two) missing
+markers, and the Lorentzian in product form P = prod_i (1 + x_i), rho = log P, so that no
+logarithm is taken per pose: P > exp(thr / alpha + slack) rejects the pose. The candidates left
+get a smoothness bound ||U^T (q_n - p)||^2 <= ||q_n - p||^2 (U: the 6 leading principal
+directions of the database's body angles, projections precomputed), the exact smoothness, and
+finally the exact float64 d on a pose-major copy (one pose's markers in three cache lines).
+A first version bounded rho by log(1 + D / (2 sigma^2)) with D the squared residual
+(subadditivity): exact but weak when the error is spread over many markers; for a dance motion
+missing from the database it rejected almost nothing (35k exact evaluations out of 39k).
+The threshold starts from the exact distances of `seed` poses (e.g. the previous frame's
+neighbours) and of a strided sample of the database, and follows the K-th best found so far.
 
 Parallel: the database is split into contiguous blocks, one bounded max-heap per block
 (`prange` over blocks), heaps merged at the end.
@@ -30,7 +36,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from edgemocap._numba import jit, jit_fast, pjit, prange
+from edgemocap._numba import jit, pjit, prange
 from edgemocap.frames import N_PARTS
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
 
@@ -38,22 +44,34 @@ ALPHA = 0.75
 BETA = 0.25
 SIGMA_M = 0.05
 N_BODY = BODY_ANGLES.stop - BODY_ANGLES.start  # 30
+N_ANGLE_PROJ = 6  # principal directions of the body angles used by the smoothness bound
 CHUNK = 256  # poses per vectorised chunk: 15 * 3 * 256 float32 = 46 KB, stays in L2
-_BOUND_SLACK = 1e-6  # m^2, absorbs float32 rounding of the bound (keeps the search exact)
+N_PROBE = 256  # strided database sample that seeds the threshold
+# Slack (in rho units) of the float32 Lorentzian used as the bound: its rounding (float32 yaw,
+# centroid and residuals of ~0.5 m coordinates, 15 factors) stays below 1e-4; 1e-2 keeps the
+# search exact with a wide margin and costs a handful of extra exact evaluations.
+_LOG_SLACK = 1e-2
+_PROD_RESCALE = 1e250  # fold the product of (1 + x_i) into a logarithm above this
 
 
 @dataclass(frozen=True)
 class KnnDatabase:
-    """The database in the layout the kernel reads (built once per actor by `prepare_database`).
+    """The database in the layouts the kernel reads (built once per actor by `prepare_database`).
 
     markers_soa: (15, 3, N) float32 metres, each pose's markers minus `centroids[n]`.
+    markers_aos: (N, 15, 3) float32, the same values pose-major (exact distances).
     centroids: (N, 3) float64 metres, the mean of all 15 markers of pose n (canonical frame).
-    angles_soa: (30, N) float32 radians, body angles q_n[6:36].
+    angles: (N, 30) float32 radians, body angles q_n[6:36].
+    angle_basis: (30, 6) float64 orthonormal, leading principal directions of `angles`.
+    angle_proj: (6, N) float32 radians, angle_basis^T q_n[6:36].
     """
 
     markers_soa: np.ndarray
+    markers_aos: np.ndarray
     centroids: np.ndarray
-    angles_soa: np.ndarray
+    angles: np.ndarray
+    angle_basis: np.ndarray
+    angle_proj: np.ndarray
 
     @property
     def n_poses(self) -> int:
@@ -86,13 +104,18 @@ def prepare_database(db_markers, db_angles) -> KnnDatabase:
         angles = angles[:, BODY_ANGLES]
     if angles.shape != (markers.shape[0], N_BODY):
         raise ValueError(f"db_angles must be (N, {N_BODY}) or (N, {N_DOF}), got {angles.shape}")
-    if not np.isfinite(markers).all():
-        raise ValueError("db_markers must be finite")
+    if not np.isfinite(markers).all() or not np.isfinite(angles).all():
+        raise ValueError("db_markers and db_angles must be finite")
     centroids = markers.mean(axis=1)
-    centred = markers - centroids[:, None, :]
-    soa = np.ascontiguousarray(centred.transpose(1, 2, 0), dtype=np.float32)
-    return KnnDatabase(soa, np.ascontiguousarray(centroids),
-                       np.ascontiguousarray(angles.T, dtype=np.float32))
+    aos = np.ascontiguousarray(markers - centroids[:, None, :], dtype=np.float32)
+    soa = np.ascontiguousarray(aos.transpose(1, 2, 0))
+    angles32 = np.ascontiguousarray(angles, dtype=np.float32)
+    a64 = angles32.astype(np.float64)
+    centred = a64 - a64.mean(axis=0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    basis = np.ascontiguousarray(vecs[:, ::-1][:, :N_ANGLE_PROJ])
+    proj = np.ascontiguousarray((a64 @ basis).T, dtype=np.float32)
+    return KnnDatabase(soa, aos, np.ascontiguousarray(centroids), angles32, basis, proj)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,10 +160,11 @@ def _heap_push(heap_d, heap_i, size, d, idx):
 
 
 @jit
-def _exact_one(soa, n, obs_c, present, two_sigma2, out_rt):
-    """Exact Lorentzian of pose n (float64) against centred observed markers obs_c.
+def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt):
+    """Exact Lorentzian rho of pose n (float64) against centred observed markers obs_c.
 
-    Writes yaw, then the centred-frame translation (3,) into out_rt[0:4]; returns rho."""
+    If want_rt, writes yaw, then the centred-frame translation (3,) into out_rt[0:4]."""
+    b = aos[n]
     n_present = 0
     cbx = 0.0
     cby = 0.0
@@ -151,9 +175,9 @@ def _exact_one(soa, n, obs_c, present, two_sigma2, out_rt):
         if not present[i]:
             continue
         n_present += 1
-        bx = np.float64(soa[i, 0, n])
-        by = np.float64(soa[i, 1, n])
-        bz = np.float64(soa[i, 2, n])
+        bx = np.float64(b[i, 0])
+        by = np.float64(b[i, 1])
+        bz = np.float64(b[i, 2])
         cbx += bx
         cby += by
         cbz += bz
@@ -162,153 +186,200 @@ def _exact_one(soa, n, obs_c, present, two_sigma2, out_rt):
     cbx /= n_present
     cby /= n_present
     cbz /= n_present
-    theta = np.arctan2(s, c)
-    ct = np.cos(theta)
-    st = np.sin(theta)
+    r = np.sqrt(s * s + c * c)
+    ct = 1.0
+    st = 0.0
+    if r > 0.0:  # cos and sin of atan2(s, c)
+        ct = c / r
+        st = s / r
+    prod = 1.0
     rho = 0.0
     for i in range(obs_c.shape[0]):
         if not present[i]:
             continue
-        bx = np.float64(soa[i, 0, n]) - cbx
-        by = np.float64(soa[i, 1, n]) - cby
-        bz = np.float64(soa[i, 2, n]) - cbz
+        bx = np.float64(b[i, 0]) - cbx
+        by = np.float64(b[i, 1]) - cby
+        bz = np.float64(b[i, 2]) - cbz
         ex = obs_c[i, 0] - (ct * bx + st * bz)
         ey = obs_c[i, 1] - by
         ez = obs_c[i, 2] - (-st * bx + ct * bz)
-        rho += np.log(1.0 + (ex * ex + ey * ey + ez * ez) / two_sigma2)
-    out_rt[0] = theta
-    # observed centroid is 0 here: t = -R cb (the caller adds the observed centroid back)
-    out_rt[1] = -(ct * cbx + st * cbz)
-    out_rt[2] = -cby
-    out_rt[3] = -(-st * cbx + ct * cbz)
+        prod *= 1.0 + (ex * ex + ey * ey + ez * ez) / two_sigma2
+        if prod > _PROD_RESCALE:
+            rho += np.log(prod)
+            prod = 1.0
+    rho += np.log(prod)
+    if want_rt:
+        out_rt[0] = np.arctan2(s, c)
+        # observed centroid is 0 here: t = -R cb (the caller adds the observed centroid back)
+        out_rt[1] = -(ct * cbx + st * cbz)
+        out_rt[2] = -cby
+        out_rt[3] = -(-st * cbx + ct * cbz)
     return rho
 
 
-@jit_fast
-def _accumulate(ax, ay, az, bxs, bys, bzs, acc_s, acc_c, acc_y, acc_x1, acc_y1, acc_z1, acc_ss):
-    """One marker's contribution to the per-pose dot products of a chunk (vectorised)."""
-    for j in range(bxs.shape[0]):
-        x = bxs[j]
-        y = bys[j]
-        z = bzs[j]
-        acc_s[j] += ax * z - az * x
-        acc_c[j] += ax * x + az * z
-        acc_y[j] += ay * y
-        acc_x1[j] += x
-        acc_y1[j] += y
-        acc_z1[j] += z
-        acc_ss[j] += x * x + y * y + z * z
-
-
 @jit
-def _smooth_one(angles_soa, n, pred):
+def _smooth_one(angles, n, pred):
+    row = angles[n]
     acc = 0.0
-    for j in range(angles_soa.shape[0]):
-        e = np.float64(angles_soa[j, n]) - pred[j]
+    for j in range(row.shape[0]):
+        e = np.float64(row[j]) - pred[j]
         acc += e * e
     return acc
 
 
+@jit
+def _accumulate_rotation(ax, az, bxs, bzs, acc_s, acc_c):
+    """One present marker's contribution to S and C of a chunk (vectorised over poses)."""
+    for j in range(bxs.shape[0]):
+        x = bxs[j]
+        z = bzs[j]
+        acc_s[j] += ax * z - az * x
+        acc_c[j] += ax * x + az * z
+
+
+@jit
+def _accumulate_missing(bxs, bys, bzs, acc_x, acc_y, acc_z):
+    """One missing marker: its coordinates, to take out of the (zero) 15-marker sum."""
+    for j in range(bxs.shape[0]):
+        acc_x[j] += bxs[j]
+        acc_y[j] += bys[j]
+        acc_z[j] += bzs[j]
+
+
+@jit
+def _accumulate_lorentz(ax, ay, az, bxs, bys, bzs, ct, st, cx, cy, cz, inv_2s2, prod):
+    """prod_j *= 1 + |a - R_j (b_j - c_j)|^2 / (2 sigma^2) for one present marker (vectorised)."""
+    for j in range(bxs.shape[0]):
+        bx = bxs[j] - cx[j]
+        by = bys[j] - cy[j]
+        bz = bzs[j] - cz[j]
+        ex = ax - (ct[j] * bx + st[j] * bz)
+        ey = ay - by
+        ez = az - (ct[j] * bz - st[j] * bx)
+        prod[j] *= 1.0 + (ex * ex + ey * ey + ez * ez) * inv_2s2
+
+
 @pjit
-def _knn_blocks(soa, angles_soa, obs_c, present, pred, use_smooth, alpha, beta, two_sigma2,
-                threshold0, block_start, heap_d, heap_i, heap_size, work, n_exact):
-    """prange over blocks; block b scans poses block_start[b]:block_start[b+1] chunk by chunk."""
+def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
+                alpha, beta, two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size,
+                work, n_exact):
+    """prange over blocks; block b scans poses block_start[b]:block_start[b+1] chunk by chunk.
+
+    Per chunk, vectorised over poses in float32: the least-squares yaw (S, C) and centroid of
+    the present markers, then the Lorentzian in product form P = prod_i (1 + x_i), so that
+    rho = log P needs no logarithm per pose; P <= exp(thr / alpha) (1 + slack) selects the
+    candidates, which then get the smoothness bound, the exact smoothness and the float64
+    Lorentzian."""
     n_blocks = block_start.shape[0] - 1
     n_markers = obs_c.shape[0]
     n_present = 0
-    a2 = 0.0
     for i in range(n_markers):
         if present[i]:
             n_present += 1
-            a2 += obs_c[i, 0] ** 2 + obs_c[i, 1] ** 2 + obs_c[i, 2] ** 2
+    n_missing = n_markers - n_present
     inv_np = np.float32(1.0 / n_present)
-    a2f = np.float32(a2)
     obs32 = obs_c.astype(np.float32)
-    pred32 = pred.astype(np.float32)
+    pp32 = pred_proj.astype(np.float32)
+    inv_2s2 = np.float32(1.0 / two_sigma2)
+    smooth_w = beta / alpha
     for b in prange(n_blocks):
         hd = heap_d[b]
         hi = heap_i[b]
         size = 0
         exact_count = 0
-        acc = work[b]  # (7, CHUNK) float32: S, C, Y, sum x, sum y, sum z, sum |b|^2
-        sm = np.zeros(acc.shape[1], dtype=np.float32)
+        acc = work[b]  # (8, CHUNK) float32
         rt = np.empty(4)
+        thr = threshold0
+        # rho > thr / alpha  <=>  P > exp(thr / alpha); the float32 P gets a relative slack
+        p_thr = np.exp(thr / alpha + _LOG_SLACK)
         n0 = block_start[b]
         end = block_start[b + 1]
         while n0 < end:
             n1 = min(n0 + acc.shape[1], end)
             m = n1 - n0
-            acc_s = acc[0]
-            acc_c = acc[1]
-            acc_y = acc[2]
-            acc_x1 = acc[3]
-            acc_y1 = acc[4]
-            acc_z1 = acc[5]
-            acc_ss = acc[6]
-            acc_s[:] = 0.0
-            acc_c[:] = 0.0
-            acc_y[:] = 0.0
-            acc_x1[:] = 0.0
-            acc_y1[:] = 0.0
-            acc_z1[:] = 0.0
-            acc_ss[:] = 0.0
+            ct = acc[0, :m]  # C, then cos(yaw)
+            st = acc[1, :m]  # S, then sin(yaw)
+            cx = acc[2, :m]
+            cy = acc[3, :m]
+            cz = acc[4, :m]
+            prod = acc[5, :m]
+            smlb = acc[6, :m]
+            ct[:] = 0.0
+            st[:] = 0.0
+            cx[:] = 0.0
+            cy[:] = 0.0
+            cz[:] = 0.0
             for i in range(n_markers):
-                if not present[i]:
-                    continue
-                _accumulate(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
-                            soa[i, 1, n0:n1], soa[i, 2, n0:n1], acc_s, acc_c, acc_y, acc_x1,
-                            acc_y1, acc_z1, acc_ss)
-            if use_smooth:
-                for j in range(m):
-                    sm[j] = 0.0
-                for d in range(angles_soa.shape[0]):
-                    p = pred32[d]
-                    row = angles_soa[d, n0:n1]
+                if present[i]:
+                    _accumulate_rotation(obs32[i, 0], obs32[i, 2], soa[i, 0, n0:n1],
+                                         soa[i, 2, n0:n1], st, ct)
+                elif n_missing:
+                    _accumulate_missing(soa[i, 0, n0:n1], soa[i, 1, n0:n1], soa[i, 2, n0:n1],
+                                        cx, cy, cz)
+            for j in range(m):
+                s_ = st[j]
+                c_ = ct[j]
+                r = np.sqrt(s_ * s_ + c_ * c_)
+                if r > 0.0:  # cos and sin of atan2(S, C)
+                    ct[j] = c_ / r
+                    st[j] = s_ / r
+                else:
+                    ct[j] = 1.0
+                    st[j] = 0.0
+                # centroid of the present markers (the 15-marker centroid is 0)
+                cx[j] = -cx[j] * inv_np
+                cy[j] = -cy[j] * inv_np
+                cz[j] = -cz[j] * inv_np
+                prod[j] = 1.0
+            for i in range(n_markers):
+                if present[i]:
+                    _accumulate_lorentz(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
+                                        soa[i, 1, n0:n1], soa[i, 2, n0:n1], ct, st, cx, cy, cz,
+                                        inv_2s2, prod)
+            if use_smooth:  # projected smoothness bound ||U^T (q_n - p)||^2 (vectorised)
+                smlb[:] = 0.0
+                for r in range(angle_proj.shape[0]):
+                    p = pp32[r]
+                    row = angle_proj[r, n0:n1]
                     for j in range(m):
                         e = row[j] - p
-                        sm[j] += e * e
-            thr = threshold0
-            if size == hd.shape[0] and hd[0] < thr:
-                thr = hd[0]
+                        smlb[j] += e * e
             for j in range(m):
-                cx = acc[3, j] * inv_np
-                cy = acc[4, j] * inv_np
-                cz = acc[5, j] * inv_np
-                rot = np.sqrt(acc[0, j] * acc[0, j] + acc[1, j] * acc[1, j])
-                dsq = (a2f + acc[6, j] - n_present * (cx * cx + cy * cy + cz * cz)
-                       - 2.0 * rot - 2.0 * acc[2, j])
-                smooth = 0.0
-                if use_smooth:
-                    smooth = beta * np.float64(sm[j])
-                bound = smooth
-                dlb = np.float64(dsq) - _BOUND_SLACK
-                if dlb > 0.0:
-                    bound += alpha * np.log(1.0 + dlb / two_sigma2)
-                if bound >= thr:
+                pj = np.float64(prod[j])
+                if pj > p_thr:
                     continue
                 n = n0 + j
-                exact_count += 1
-                d = alpha * _exact_one(soa, n, obs_c, present, two_sigma2, rt)
+                smooth = 0.0
                 if use_smooth:
-                    d += beta * _smooth_one(angles_soa, n, pred)
-                if d > threshold0:
+                    lb = np.log(pj) - _LOG_SLACK
+                    sm_lb = np.float64(smlb[j]) * (1.0 - 1e-5) - 1e-5
+                    if lb + smooth_w * sm_lb > thr / alpha:
+                        continue
+                    smooth = _smooth_one(angles, n, pred)
+                    if alpha * lb + beta * smooth > thr:
+                        continue
+                exact_count += 1
+                d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False)
+                d += beta * smooth
+                if d > thr:
                     continue
                 size = _heap_push(hd, hi, size, d, n)
                 if size == hd.shape[0] and hd[0] < thr:
                     thr = hd[0]
+                    p_thr = np.exp(thr / alpha + _LOG_SLACK)
             n0 = n1
         heap_size[b] = size
         n_exact[b] = exact_count
 
 
 @jit
-def _exact_many(soa, angles_soa, indices, obs_c, present, pred, use_smooth, alpha, beta,
+def _exact_many(aos, angles, indices, obs_c, present, pred, use_smooth, alpha, beta,
                 two_sigma2, out_d, out_rt):
     for r in range(indices.shape[0]):
         n = indices[r]
-        d = alpha * _exact_one(soa, n, obs_c, present, two_sigma2, out_rt[r])
+        d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, out_rt[r], True)
         if use_smooth:
-            d += beta * _smooth_one(angles_soa, n, pred)
+            d += beta * _smooth_one(angles, n, pred)
         out_d[r] = d
 
 
@@ -335,8 +406,8 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     observed (15, 3) metres, present (15,) bool (at least 2 present, NaN rows ignored).
     prev1, prev2: the last two reconstructed poses (36,) or body angles (30,); the smoothness
     term is used only when both are given. seed: optional database rows (e.g. the previous
-    neighbours) whose exact distances initialise the pruning threshold; the result is exact
-    either way. stats: optional dict that receives {"n_exact": poses given the exact distance}.
+    neighbours) whose exact distances, with those of a strided sample of the database,
+    initialise the pruning threshold; the result is exact either way. stats: optional dict that receives {"n_exact": poses given the exact distance}.
     """
     db = db_markers if isinstance(db_markers, KnnDatabase) else prepare_database(db_markers,
                                                                                db_angles)
@@ -348,6 +419,8 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     present = present & np.isfinite(observed).all(axis=1)
     if present.sum() < 2:
         raise ValueError("knn_search needs at least 2 present markers")
+    if not alpha > 0.0 or beta < 0.0 or not sigma > 0.0:
+        raise ValueError("knn_search needs alpha > 0, beta >= 0 and sigma > 0")
     k = int(k)
     if not 1 <= k <= n:
         raise ValueError(f"k must be in 1..{n}, got {k}")
@@ -358,15 +431,19 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     two_sigma2 = 2.0 * sigma * sigma
 
     threshold0 = np.inf
+    # the threshold starts from the k-th best exact distance among the seeds and a strided
+    # sample of the database (exact either way; the sample helps the first frame)
+    probe = np.arange(0, n, max(1, n // N_PROBE), dtype=np.int64)
     if seed is not None:
-        seed = np.unique(np.asarray(seed, dtype=np.int64))
-        seed = seed[(seed >= 0) & (seed < n)]
-        if seed.shape[0] >= k:
-            sd = np.empty(seed.shape[0])
-            srt = np.empty((seed.shape[0], 4))
-            _exact_many(db.markers_soa, db.angles_soa, seed, obs_c, present, pred, use_smooth,
-                        alpha, beta, two_sigma2, sd, srt)
-            threshold0 = float(np.partition(sd, k - 1)[k - 1])
+        seed = np.asarray(seed, dtype=np.int64).ravel()
+        probe = np.concatenate([seed[(seed >= 0) & (seed < n)], probe])
+    probe = np.unique(probe)
+    if probe.shape[0] >= k:
+        sd = np.empty(probe.shape[0])
+        srt = np.empty((probe.shape[0], 4))
+        _exact_many(db.markers_aos, db.angles, probe, obs_c, present, pred, use_smooth,
+                    alpha, beta, two_sigma2, sd, srt)
+        threshold0 = float(np.partition(sd, k - 1)[k - 1])
 
     if n_blocks is None:
         n_blocks = 4 * numba.get_num_threads()
@@ -376,11 +453,14 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     heap_i = np.empty((n_blocks, k), dtype=np.int64)
     heap_size = np.zeros(n_blocks, dtype=np.int64)
     n_exact = np.zeros(n_blocks, dtype=np.int64)
-    work = np.empty((n_blocks, 7, CHUNK), dtype=np.float32)
-    _knn_blocks(db.markers_soa, db.angles_soa, obs_c, present, pred, use_smooth, alpha, beta,
-                two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size, work, n_exact)
-    cand_d = np.concatenate([heap_d[b, :heap_size[b]] for b in range(n_blocks)])
-    cand_i = np.concatenate([heap_i[b, :heap_size[b]] for b in range(n_blocks)])
+    work = np.empty((n_blocks, 8, CHUNK), dtype=np.float32)
+    pred_proj = db.angle_basis.T @ pred
+    _knn_blocks(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, pred,
+                pred_proj, use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
+                heap_i, heap_size, work, n_exact)
+    sizes = heap_size.tolist()
+    cand_d = np.concatenate([heap_d[b, :sizes[b]] for b in range(n_blocks)])
+    cand_i = np.concatenate([heap_i[b, :sizes[b]] for b in range(n_blocks)])
     order = np.lexsort((cand_i, cand_d))[:k]
     idx = cand_i[order]
     if stats is not None:
@@ -388,7 +468,7 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     # yaw and translation of the winners (cheap, serial)
     dist = np.empty(idx.shape[0])
     rt = np.empty((idx.shape[0], 4))
-    _exact_many(db.markers_soa, db.angles_soa, idx, obs_c, present, pred, use_smooth, alpha,
+    _exact_many(db.markers_aos, db.angles, idx, obs_c, present, pred, use_smooth, alpha,
                 beta, two_sigma2, dist, rt)
     yaw = rt[:, 0].copy()
     c, s = np.cos(yaw), np.sin(yaw)

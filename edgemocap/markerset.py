@@ -69,3 +69,25 @@ def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None) 
     if marker_offsets is not None:
         offsets = offsets + np.asarray(marker_offsets, dtype=np.float64).reshape(-1, 3)
     return PointSet(bones, offsets)
+
+
+def default_marker_offsets(tpose: bool = False) -> np.ndarray:
+    """(15, 3) metres: where mean-shift markers land relative to the anchors on average.
+
+    Measured on synthetic renders by tools/measure_marker_bias.py (data/marker_bias.json): the
+    visible-surface mode, pushed back by the part radius, still sits off the anchor (e.g. the
+    lower-leg mode is pulled towards the thicker calf). The tracker uses it when no actor file
+    is given; calibration pulls the actor's offsets towards the T-pose table (`tpose=True`,
+    data/marker_bias_tpose.json, measured on T-poses only).
+    """
+    import json
+    from importlib import resources
+
+    from edgemocap.errors import BadFileError
+
+    name = "marker_bias_tpose.json" if tpose else "marker_bias.json"
+    path = resources.files("edgemocap") / "data" / name
+    data = json.loads(path.read_text())
+    if data.get("format") != "edgemocap-marker-bias" or data.get("version") != 1:
+        raise BadFileError(f"{path}: not an edgemocap-marker-bias v1 file")
+    return np.array([data["offsets_m"][p] for p in BODY_PARTS], dtype=np.float64)

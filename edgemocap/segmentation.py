@@ -506,16 +506,27 @@ def world_from_camera_transform(floor_plane: np.ndarray | None) -> np.ndarray:
         t[1, 1] = -1.0
         t[2, 2] = -1.0
         return t
-    n = np.asarray(floor_plane[:3], dtype=np.float64)
-    d = float(floor_plane[3])
-    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
-    x /= np.linalg.norm(x)
-    z = np.cross(x, n)
-    rot = np.stack([x, n, z])
-    foot = -d * n  # the camera centre's foot on the floor, camera frame
-    t[:3, :3] = rot
-    t[:3, 3] = -rot @ foot
+    _world_from_plane(np.asarray(floor_plane, dtype=np.float64), t)
     return t
+
+
+@jit
+def _world_from_plane(plane, t):
+    """Rows of t[:3, :3]: X = camera x minus its normal part, Y = n, Z = X x Y; t[:3, 3] moves
+    the camera centre's foot on the floor (-d n) to the origin. (A kernel: the NumPy version
+    of these 3-vectors cost ~0.1 ms a frame.)"""
+    n0, n1, n2, d = plane[0], plane[1], plane[2], plane[3]
+    x0, x1, x2 = 1.0 - n0 * n0, -n0 * n1, -n0 * n2
+    norm = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 / norm, x1 / norm, x2 / norm
+    rot = ((x0, x1, x2), (n0, n1, n2),
+           (x1 * n2 - x2 * n1, x2 * n0 - x0 * n2, x0 * n1 - x1 * n0))
+    for a in range(3):
+        t[a, 0] = rot[a][0]
+        t[a, 1] = rot[a][1]
+        t[a, 2] = rot[a][2]
+        # foot = -d n; t[:3, 3] = -rot @ foot
+        t[a, 3] = d * (rot[a][0] * n0 + rot[a][1] * n1 + rot[a][2] * n2)
 
 
 def find_floor(depth: np.ndarray, intrinsics: CameraIntrinsics, previous: Segmentation | None = None,

@@ -111,8 +111,10 @@ class Tracker:
                                 "(retrain with `edgemocap train-forest`)")
         forest = load_forest(forest_path)
         database = load_pose_database(database_path)
+        from edgemocap.markerset import default_marker_offsets
+
         actor = None
-        offsets = None
+        offsets = default_marker_offsets()
         if actor_path:
             from edgemocap.calibration.fit import load_actor
 

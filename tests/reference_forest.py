@@ -38,3 +38,22 @@ def forest_proba(forest, x):
                 n = left[n] if x[i, fidx[n]] <= thr[n] else right[n]
             out[i] += forest.leaves[right[n], 1:] / forest.leaf_scale
     return out / forest.n_trees
+
+
+def compact_leaf_rows(compact, depth, mask, rows, cols, background, clip):
+    """Leaf row per pixel and tree, walking the compact layout (model.CompactForest) in NumPy:
+    preorder nodes (left child = next node), info < 0 -> leaf -info - 1, else the right child
+    is (info >> feature_bits) nodes ahead and info's low bits pick the row of `offsets`."""
+    off = compact.offsets
+    x = features(depth, mask, rows, cols, off[:, :2], off[:, 2:], background, clip)
+    thr = compact.nodes[:, 0]
+    info = compact.info[:, 1].astype(np.int64)
+    low = (1 << compact.feature_bits) - 1
+    out = np.empty((len(rows), len(compact.roots)), np.int64)
+    for i in range(len(rows)):
+        for t, root in enumerate(compact.roots):
+            n = int(root)
+            while info[n] >= 0:
+                n = n + 1 if x[i, info[n] & low] <= thr[n] else n + (info[n] >> compact.feature_bits)
+            out[i, t] = -info[n] - 1
+    return out

@@ -37,14 +37,24 @@ def markers(points, probs, area, params, previous=None):
             return den, ((kw[:, None] * xs).sum(0) / den if den > 0 else m)
 
         best = (-1.0, None)
+        modes = []  # converged modes of earlier seeds: a seed reaching one of them stops
         for m in seeds:
             m = np.array(m, float)
+            merged = converged = False
             for _ in range(params.max_iterations):
                 _, new = density(m)
                 step = np.linalg.norm(new - m)
                 m = new
                 if step < params.tolerance_m:
+                    converged = True
                     break
+                if any(np.sum((m - q) ** 2) < (params.merge_fraction * h) ** 2 for q in modes):
+                    merged = True
+                    break
+            if merged:
+                continue
+            if converged:
+                modes.append(m)
             den, _ = density(m)
             if den > best[0]:
                 best = (den, m)

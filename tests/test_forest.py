@@ -212,3 +212,66 @@ def test_train_forest_on_geometric_scenes(scenes):
     small = train_forest(scenes[:10], TABLE, n_trees=1, max_depth=5, pixels_per_image=800,
                          max_pixels=1000, algorithm="random")
     assert 990 <= small.meta["n_pixels"] <= 1000 and small.meta["n_images"] <= 3
+
+
+def _breadth_first_copy(forest):
+    """The same trees with nodes renumbered breadth-first (children no longer next to their
+    parent) and no feature table: the compact layout must re-lay and re-index it."""
+    from edgemocap.forest import Forest
+    from edgemocap.forest.model import LEAF, _pack
+
+    left, right = forest.left, forest.right
+    order = []
+    for root in forest.roots:
+        queue = [int(root)]
+        while queue:
+            n = queue.pop(0)
+            order.append(n)
+            if left[n] != LEAF:
+                queue += [int(left[n]), int(right[n])]
+    order = np.array(order)
+    new = np.empty_like(order)
+    new[order] = np.arange(order.size)
+    internal = left[order] != LEAF
+    new_left = np.where(internal, new[np.maximum(left[order], 0)], LEAF)
+    new_right = np.where(internal, new[np.where(internal, right[order], 0)], right[order])
+    nodes = _pack(new_left, new_right, forest.u[order], forest.v[order], forest.threshold[order])
+    return Forest(nodes, new[forest.roots].astype(np.int32), forest.leaves, forest.leaf_scale,
+                  forest.background_depth, forest.feature_clip)
+
+
+def test_compact_layout_walks_like_the_node_table(scenes, fitted):
+    from reference_forest import compact_leaf_rows
+
+    forest = export_sklearn_forest(fitted, TABLE, leaf_dtype="float32")
+    cf = forest.compact
+    assert cf is forest.compact  # built once per forest
+    assert cf.nodes.shape == (forest.n_nodes, 2) and cf.nodes.dtype == np.float32
+    assert cf.nodes.strides == (8, 4)  # 8-byte nodes
+    assert cf.offsets.shape == (len(TABLE), 4) and 1 << cf.feature_bits >= len(TABLE)
+    info = cf.info[:, 1]
+    assert np.all(info[forest.left == -1] < 0) and np.all(info[forest.left != -1] >= 0)
+    d, lab, _ = scenes[12]
+    mask = lab > 0
+    rows, cols = np.nonzero(mask)
+    sel = np.random.default_rng(5).choice(rows.size, 150, replace=False)
+    rows, cols = rows[sel], cols[sel]
+    got = compact_leaf_rows(cf, d, mask, rows, cols, BACKGROUND_DEPTH_M, FEATURE_CLIP_M)
+    x = feature_matrix(probe_image(d, mask), rows, cols, TABLE)
+    for t, est in enumerate(fitted.estimators_):  # same leaves as scikit-learn's own walk
+        leaf_node = est.apply(x)
+        np.testing.assert_array_equal(got[:, t], forest.right[leaf_node + forest.roots[t]])
+    # any node order and no feature table: re-laid into preorder, offsets found from the nodes
+    shuffled = _breadth_first_copy(forest)
+    assert not np.all(shuffled.left[shuffled.left >= 0] == np.flatnonzero(shuffled.left >= 0) + 1)
+    ws = ForestWorkspace(INTR.height, INTR.width, 2)
+    want = classify_pixels(forest, d, mask, ws).probs.copy()
+    np.testing.assert_array_equal(classify_pixels(shuffled, d, mask, ws).probs, want)
+    assert shuffled.compact.offsets.shape[0] == np.unique(fitted_features(fitted)).size
+    # the serial kernel and chunks of pixels give the same bits as the parallel one
+    ws_serial = ForestWorkspace(INTR.height, INTR.width, 2, parallel=False)
+    np.testing.assert_array_equal(classify_pixels(forest, d, mask, ws_serial).probs, want)
+
+
+def fitted_features(clf):
+    return np.concatenate([e.tree_.feature[e.tree_.feature >= 0] for e in clf.estimators_])

@@ -1,114 +1,109 @@
-"""Stage-1 timings: segmentation + forest + markers on 640x480 synthetic frames.
+"""Stage-1 timings: segmentation + forest + markers per 640x480 frame, with the real forest.
 
-    /work/venv/bin/python tools/bench_stage1.py [--frames 200] [--train-images 16]
+    /work/venv/bin/python tools/bench_stage1.py [--forest F] [--frames 60] [--rounds 5]
+        [--strides 2,3] [--modes serial,parallel2]
 
-Renders geometric scenes (tests/reference_scenes.py: floor, wall, boxes, a person of capsules
-~2.7 m away, a second person behind), trains a 3-tree depth-20 forest on similar renders, warms
-every kernel up, then times each stage per frame (median / p90 ms) for several thread settings.
-Also times ExtraTrees vs RandomForest fitting on the same training pixels.
+Frames: the bundled demo walk (edgemocap/data/demo_walk.amc, demo_subject.asf) rendered with the
+Kinect-like sensor model through `frame_camera` (performer 2-4.2 m away, 30 fps). Every kernel is
+warmed up first. Configurations (stride x thread mode) are interleaved: each round runs every
+configuration over all frames in turn, so a neighbour's load on this shared 2-core box hits them
+alike; compare configurations of one run as ratios. Per configuration: per-stage median / p90 ms
+over all rounds, pixels classified, and the load average (os.getloadavg) seen during the run.
+
+Modes: serial (forest kernel on the calling thread), parallel1 / parallel2 (the prange kernel
+with numba.set_num_threads 1 or 2). Segmentation and markers are serial in every mode.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
 import numba
-from reference_scenes import living_room
+import numpy as np
 
 from edgemocap import forest as forest_mod
 from edgemocap import markers, segmentation
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.evaluation import frame_camera
 from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
-from edgemocap.forest.train import train_forest
-from edgemocap.frames import CameraIntrinsics
+from edgemocap.forest.model import load_forest
+
+STAGES = ("segment", "forest", "markers", "total")
 
 
-def random_pose(rng):
-    return {"arm_abduction_deg": tuple(rng.uniform(0, 90, 2)),
-                "arm_flexion_deg": tuple(rng.uniform(-20, 70, 2)),
-                "elbow_deg": tuple(rng.uniform(0, 100, 2)),
-                "hip_flexion_deg": tuple(rng.uniform(-15, 35, 2)),
-                "knee_deg": tuple(rng.uniform(0, 50, 2)), "yaw_deg": rng.uniform(-40, 40)}
+def demo_frames(n_frames: int):
+    data = Path(str(resources.files("edgemocap") / "data"))
+    scene = prepare_motion(data / "demo_walk.amc", data / "demo_subject.asf", fps=30.0,
+                           max_frames=n_frames)
+    scene = replace(scene, camera=frame_camera(scene))
+    frames = [(d, lab) for d, lab, _truth, _t in render_scene(scene, seed=3)]
+    return frames, scene.camera.intrinsics
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--train-images", type=int, default=16)
-    ap.add_argument("--features", type=int, default=400)
-    args = ap.parse_args()
-    intr = CameraIntrinsics.kinect_default()
-    rng = np.random.default_rng(1)
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--forest", default=str(resources.files("edgemocap") / "data" / "forest.npz"))
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--strides", default="2,3")
+    ap.add_argument("--modes", default="serial,parallel2")
+    args = ap.parse_args(argv)
+    forest = load_forest(args.forest)
     t0 = time.perf_counter()
-    train = []
-    for i in range(args.train_images):
-        sc = living_room(intr, person_z=-rng.uniform(2.2, 3.4), person_x=rng.uniform(-0.4, 0.4),
-                         second_person=False, boxes=False, **random_pose(rng))
-        d, lab = sc.render(noise_m=0.004, seed=i)
-        train.append((d, lab, intr))
-    print(f"rendered {len(train)} training frames in {time.perf_counter() - t0:.1f} s")
-    table = forest_mod.make_feature_table(args.features, 250.0, 0)
-    fits = {}
-    for alg in ("random", "extra"):
-        f = train_forest(train, table, n_trees=3, max_depth=20, pixels_per_image=4000,
-                         algorithm=alg, seed=0)
-        fits[alg] = f
-        print(f"train {alg:6s}: {f.meta['n_pixels']} px x {f.meta['n_features']} features, "
-              f"features {f.meta['features_s']:.2f} s, fit {f.meta['fit_s']:.2f} s, "
-              f"{f.n_nodes} nodes, depth {f.depth()}")
-    forest = fits["extra"]
-
-    frames = []
-    for i in range(4):
-        sc = living_room(intr, person_z=-2.5 - 0.15 * i, **random_pose(rng))
-        d, lab = sc.render(noise_m=0.004, seed=100 + i)
-        frames.append((d, lab))
-
+    frames, intr = demo_frames(args.frames)
+    print(f"forest {args.forest}: {forest.n_trees} trees, {forest.n_nodes} nodes, depth "
+          f"{forest.depth()}, leaves {forest.leaves.dtype}; {len(frames)} frames rendered in "
+          f"{time.perf_counter() - t0:.1f} s; numba {numba.__version__}, "
+          f"{numba.config.NUMBA_NUM_THREADS} threads, OMP_WAIT_POLICY="
+          f"{os.environ.get('OMP_WAIT_POLICY', '-')} GOMP_SPINCOUNT="
+          f"{os.environ.get('GOMP_SPINCOUNT', '-')}")
     segmentation.warmup()
     forest_mod.warmup()
     markers.warmup()
-
-    def run(n_threads, parallel, stride):
-        numba.set_num_threads(n_threads)
-        ws = ForestWorkspace(intr.height, intr.width, stride, parallel)
-        times = {"segment": [], "forest": [], "markers": [], "total": []}
-        seg = None
-        mk = None
-        npx = []
-        acc = []
-        for k in range(args.frames):
-            d, lab = frames[k % len(frames)]
-            if k % len(frames) == 0:
-                seg = None  # a new "sequence": no previous mask/floor every 4th frame
-            t_a = time.perf_counter()
-            seg = segmentation.segment_person(d, intr, previous=seg)
-            t_b = time.perf_counter()
-            out = classify_pixels(forest, d, seg.mask, ws, seg.bbox)
-            t_c = time.perf_counter()
-            mk = markers.find_markers(out.rows, out.cols, out.probs, d, intr, stride, previous=mk)
-            t_d = time.perf_counter()
-            times["segment"].append(t_b - t_a)
-            times["forest"].append(t_c - t_b)
-            times["markers"].append(t_d - t_c)
-            times["total"].append(t_d - t_a)
-            npx.append(out.n)
-            acc.append(np.mean(out.probs.argmax(1) + 1 == lab[out.rows, out.cols]))
-        line = "  ".join(f"{k} {np.median(v) * 1e3:5.2f}/{np.percentile(v, 90) * 1e3:5.2f}"
-                         for k, v in times.items())
-        print(f"threads={n_threads} parallel={parallel!s:5s} stride={stride}: {line}  "
-              f"(median/p90 ms; {int(np.mean(npx))} px classified, accuracy {np.mean(acc):.3f}, "
-              f"{int(np.mean([s for s in [seg.n_pixels]]))} px in mask)")
-
-    for stride in (2, 1):
-        run(2, True, stride)
-        run(1, True, stride)
-        run(2, False, stride)
+    strides = [int(s) for s in args.strides.split(",")]
+    modes = args.modes.split(",")
+    threads = {"serial": 1, "parallel1": 1, "parallel2": 2}
+    configs = [(s, m) for s in strides for m in modes]
+    spaces = {(s, m): ForestWorkspace(intr.height, intr.width, s, m != "serial") for s, m in configs}
+    times = {c: {k: [] for k in STAGES} for c in configs}
+    stats = {c: {"px": [], "acc": [], "load": []} for c in configs}
+    for rnd in range(args.rounds + 1):  # round 0 warms caches and the thread pool
+        for c in configs:
+            stride, mode = c
+            numba.set_num_threads(threads[mode])
+            seg = mk = None
+            for d, lab in frames:
+                t_a = time.perf_counter()
+                seg = segmentation.segment_person(d, intr, seg)
+                t_b = time.perf_counter()
+                out = classify_pixels(forest, d, seg.mask, spaces[c], seg.bbox)
+                t_c = time.perf_counter()
+                mk = markers.find_markers(out.rows, out.cols, out.probs, d, intr, stride, mk)
+                t_d = time.perf_counter()
+                if rnd == 0:
+                    continue
+                for k, v in zip(STAGES, (t_b - t_a, t_c - t_b, t_d - t_c, t_d - t_a)):
+                    times[c][k].append(v * 1e3)
+                lab_px = lab[out.rows, out.cols]
+                on = lab_px > 0
+                stats[c]["px"].append(out.n)
+                stats[c]["acc"].append(np.mean(out.probs.argmax(1)[on] + 1 == lab_px[on]))
+            if rnd:
+                stats[c]["load"].append(os.getloadavg()[0])
+    for c in configs:
+        stride, mode = c
+        line = "  ".join(f"{k} {np.median(v):5.2f}/{np.percentile(v, 90):5.2f}"
+                         for k, v in times[c].items())
+        st = stats[c]
+        print(f"stride {stride} {mode:9s}: {line}  (median/p90 ms; {np.mean(st['px']):.0f} px "
+              f"classified, pixel accuracy {np.mean(st['acc']):.3f}, load "
+              f"{np.mean(st['load']):.1f})")
     return 0
 
 

@@ -116,6 +116,13 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
         else None
     from edgemocap.skeleton.standard import standard_skeleton
 
-    fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present,
-                    measured_height=measured, initial_lengths=initial, limb_radii=radii)
+    from edgemocap.calibration.fit import rest_height
+    from edgemocap.markerset import default_marker_offsets
+
+    # the typical offsets were measured on performers around the standard height: scale them
+    standard = standard_skeleton()
+    scale = 1.0 if measured is None else measured / rest_height(standard)
+    fit = fit_actor(standard, bundled_skeleton_prior(), markers, present,
+                    measured_height=measured, initial_lengths=initial, limb_radii=radii,
+                    default_offsets=scale * default_marker_offsets(tpose=True))
     return fit

@@ -129,8 +129,15 @@ class FitResult:
 def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present: np.ndarray,
               measured_height: float | None = None, initial_lengths: dict | None = None,
               limb_radii: dict | None = None, gamma: float = GAMMA,
-              offset_weight: float = 2.0, initial_weight: float = 0.1) -> FitResult:
-    """Fit from T-pose markers in the WORLD frame: markers (T, 15, 3), present (T, 15)."""
+              offset_weight: float = 2.0, initial_weight: float = 2.0,
+              default_offsets: np.ndarray | None = None) -> FitResult:
+    """Fit from T-pose markers in the WORLD frame: markers (T, 15, 3), present (T, 15).
+
+    default_offsets: (15, 3) the typical marker offsets v0 that v is pulled towards (zeros when
+    None: markers at the anchors, as with ideal markers in tests).
+    """
+    offsets_prior = (np.zeros(3 * N_PARTS) if default_offsets is None
+                     else np.asarray(default_offsets, dtype=np.float64).reshape(-1))
     markers = np.asarray(markers, dtype=np.float64)
     present = np.asarray(present, dtype=bool)
     counts = present.sum(axis=0)
@@ -171,11 +178,11 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
             rows.append(row)
             rhs.append(w * projector[j] @ s_mean)
         w = np.sqrt(offset_weight)
-        for j in range(n_v):
+        for j in range(n_v):  # v is pulled towards the typical marker offset v0
             row = np.zeros(n_unknown)
             row[n_s + j] = w
             rows.append(row)
-            rhs.append(0.0)
+            rhs.append(w * offsets_prior[j])
         w = np.sqrt(initial_weight)
         for j in range(n_s):
             if np.isfinite(s0[j]):

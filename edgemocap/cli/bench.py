@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the stock-library reference pipeline")
     parser.add_argument("--reference-views", type=int, default=100,
                         help="synthetic views the reference scikit-learn forest is fitted on")
+    parser.add_argument("--reference-frames", type=int, default=30,
+                        help="frames the reference stages are timed on, evenly spaced (default 30)")
     parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
 
 
@@ -47,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     options = BenchOptions(frames=args.frames, threads=args.threads,
                            reference=not args.no_reference,
-                           reference_views=args.reference_views, scaling=args.scaling,
+                           reference_views=args.reference_views,
+                           reference_frames=args.reference_frames, scaling=args.scaling,
                            scaling_sizes=args.scaling_sizes or SCALING_SIZES,
                            scaling_frames=args.scaling_frames, noise=args.noise)
 

@@ -22,6 +22,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--depth", type=int, default=20)
     parser.add_argument("--min-samples-leaf", type=int, default=5)
     parser.add_argument("--algorithm", choices=("extra", "random"), default="extra")
+    parser.add_argument("--max-features", default="sqrt",
+                        help="candidate features tried per split: sqrt, or a count")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--database", default=None, help="pose database (default: bundled)")
 
@@ -57,6 +59,8 @@ def run(args) -> int:
     forest = train_forest(views, table, n_trees=args.trees, max_depth=args.depth,
                           pixels_per_image=args.pixels_per_view, algorithm=args.algorithm,
                           min_samples_leaf=args.min_samples_leaf, seed=args.seed,
+                          max_features=(args.max_features if args.max_features == "sqrt"
+                                        else int(args.max_features)),
                           max_pixels=args.views * args.pixels_per_view, progress=progress)
     forest.meta.update({"views": args.views, "held_out_motions": list(HELD_OUT_MOTIONS),
                         "total_s": round(time.perf_counter() - t0, 1)})

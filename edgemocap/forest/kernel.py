@@ -19,6 +19,9 @@ from edgemocap.forest.model import Forest
 from edgemocap.frames import N_PARTS
 
 
+CHUNK = 256  # pixels per work item: big enough to reuse a tree's top, small enough for L1
+
+
 class ForestWorkspace:
     """Scratch buffers for one image size and stride (probe image, pixel lists, outputs).
 
@@ -93,36 +96,41 @@ def _leaf_of(img, r, c, z, nodes, info, offsets, node, bits, background, clip):
 
 
 @jit
-def _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale, background,
-                  clip, out):
-    r = rows[i]
-    c = cols[i]
-    z = img[r, c]
+def _classify_chunk(img, i0, i1, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
+                    background, clip, out):
+    """Pixels i0:i1, one tree at a time: the chunk's pixels share that tree's hot nodes in cache
+    (measured ~14% faster than all trees per pixel), and out[i0:i1] stays in L1."""
     n_parts = out.shape[1]
-    for k in range(n_parts):
-        out[i, k] = 0.0
-    for t in range(roots.shape[0]):
-        leaf = _leaf_of(img, r, c, z, nodes, info, offsets, roots[t], bits, background, clip)
+    for i in range(i0, i1):
         for k in range(n_parts):
-            out[i, k] += np.float32(leaves[leaf, k + 1])
-    for k in range(n_parts):
-        out[i, k] *= scale
+            out[i, k] = 0.0
+    for t in range(roots.shape[0]):
+        for i in range(i0, i1):
+            r = rows[i]
+            c = cols[i]
+            leaf = _leaf_of(img, r, c, img[r, c], nodes, info, offsets, roots[t], bits, background,
+                            clip)
+            for k in range(n_parts):
+                out[i, k] += np.float32(leaves[leaf, k + 1])
+    for i in range(i0, i1):
+        for k in range(n_parts):
+            out[i, k] *= scale
 
 
 @pjit
 def _classify(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale, background,
               clip, out):
-    for i in prange(n):
-        _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
-                      background, clip, out)
+    for q in prange((n + CHUNK - 1) // CHUNK):
+        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, nodes, info, offsets,
+                        bits, roots, leaves, scale, background, clip, out)
 
 
 @jit
 def _classify_serial(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale,
                      background, clip, out):
-    for i in range(n):
-        _classify_one(img, i, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
-                      background, clip, out)
+    for q in range((n + CHUNK - 1) // CHUNK):
+        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, nodes, info, offsets,
+                        bits, roots, leaves, scale, background, clip, out)
 
 
 @pjit

@@ -1,0 +1,71 @@
+"""`edgemocap calibrate` on rendered recordings: a T-pose gives an actor file close to the
+performer's true skeleton; walking or a cut-off body gives a clear message, not a bad file."""
+
+import json
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from edgemocap.body.model import BodyShape
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.calibration.fit import load_actor, rest_height
+from edgemocap.recording import RecordingWriter
+
+DATA = Path(str(resources.files("edgemocap") / "data"))
+
+
+def record(folder, tpose_frames, motion_frames, shape=BodyShape(), distance=3.0, height=1.0):
+    scene = prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", distance=distance,
+                           height=height, fps=30.0, tpose_frames=tpose_frames,
+                           max_frames=tpose_frames + motion_frames, shape=shape)
+    with RecordingWriter(folder, scene.camera.intrinsics, fps=30.0, device="synthetic") as w:
+        for depth, labels, truth, t in render_scene(scene, "kinect", seed=5):
+            w.write(depth, labels, truth, t)
+    return scene
+
+
+def calibrate(folder, out):
+    return subprocess.run([sys.executable, "-m", "edgemocap", "calibrate", "--source",
+                           f"replay:{folder}", "-o", str(out), "--timeout", "120"],
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_calibrate_a_short_performer(tmp_path):
+    scene = record(tmp_path / "rec", 12, 0, BodyShape(height_scale=0.95, girth=0.9))
+    out = tmp_path / "actor.json"
+    run = calibrate(tmp_path / "rec", out)
+    assert run.returncode == 0, run.stderr[-2000:]
+    actor = load_actor(out)
+    truth = scene.skeleton
+    assert abs(actor.height_m - rest_height(truth)) < 0.03
+    errors = [abs(actor.bone_lengths[b] - truth.lengths[truth.index(b)])
+              for b in ("lfemur", "ltibia", "lhumerus", "upperback", "lclavicle")]
+    assert sum(errors) / len(errors) < 0.04
+    data = json.loads(out.read_text())
+    assert data["format"] == "edgemocap-actor" and data["version"] == 1
+    assert set(data["marker_offsets_m"]) >= {"head", "l_lower_leg"}
+
+
+def test_walking_is_not_a_tpose(tmp_path):
+    record(tmp_path / "rec", 0, 20)
+    run = calibrate(tmp_path / "rec", tmp_path / "actor.json")
+    assert run.returncode == 1
+    assert "T-pose" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "actor.json").exists()
+
+
+def test_cut_off_body_is_reported(tmp_path):
+    record(tmp_path / "rec", 12, 0, distance=1.6, height=1.3)
+    run = calibrate(tmp_path / "rec", tmp_path / "actor.json")
+    assert run.returncode == 1
+    assert "cut off" in run.stderr or "cannot see" in run.stderr, run.stderr[-500:]
+    assert not (tmp_path / "actor.json").exists()
+
+
+@pytest.mark.parametrize("missing", ["nothing-here"])
+def test_bad_source(tmp_path, missing):
+    run = calibrate(tmp_path / missing, tmp_path / "a.json")
+    assert run.returncode == 1 and "Traceback" not in run.stderr

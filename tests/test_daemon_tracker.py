@@ -1,0 +1,48 @@
+"""The daemon with the real tracker (not a test double) on a rendered recording."""
+
+import json
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.bvh import read_bvh
+from edgemocap.config import load_daemon_config
+from edgemocap.daemon import Daemon
+from edgemocap.evaluation import frame_camera
+from edgemocap.recording import RecordingWriter
+
+DATA = Path(str(resources.files("edgemocap") / "data"))
+
+
+def test_daemon_runs_real_tracker_on_replay(tmp_path):
+    scene = prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", fps=30.0,
+                           max_frames=15)
+    scene = replace(scene, camera=frame_camera(scene))
+    rec = tmp_path / "rec"
+    with RecordingWriter(rec, scene.camera.intrinsics, fps=30.0, device="synthetic") as w:
+        for depth, labels, truth, t in render_scene(scene, "kinect", seed=9):
+            w.write(depth, labels, truth, t)
+    config = tmp_path / "daemon.toml"
+    config.write_text(f"""
+[source]
+spec = "replay:{rec}"
+realtime = false
+
+[sinks.jsonl]
+path = "{tmp_path / 'poses.jsonl'}"
+
+[sinks.bvh]
+path = "{tmp_path / 'poses.bvh'}"
+
+[daemon]
+status_interval_s = 0.5
+max_reconnects = 1
+""")
+    stats = Daemon(load_daemon_config(config)).run()
+    assert stats.frames_processed == 15 and stats.frames_dropped == 0
+    assert stats.frames_ok >= 10
+    lines = [json.loads(x) for x in (tmp_path / "poses.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in lines] == list(range(15))
+    assert sum(r["ok"] for r in lines) == stats.frames_ok
+    assert read_bvh(tmp_path / "poses.bvh").motion.shape[0] == 15
