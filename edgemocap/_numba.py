@@ -33,7 +33,22 @@ def configure_cache() -> None:
             return
 
 
+def configure_openmp() -> None:
+    """OMP_WAIT_POLICY=PASSIVE unless the user chose a policy (or GOMP_SPINCOUNT).
+
+    libgomp reads it when numba's OpenMP layer loads it (first parallel call), so it must be set
+    before. Measured on the shared 2-core box (load 3-4, forest kernel at 2 threads in a frame
+    loop with 3 ms of serial work between calls, 3 interleaved rounds): PASSIVE 5.5-13 ms vs
+    default 12-13 ms; ACTIVE kept workers spinning and made the *serial* kernels 1.6-2.3x
+    slower. Idle workers that spin compete with the camera thread and the sinks; a sleeping
+    worker costs a futex wake per parallel region (one per frame).
+    """
+    if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
 configure_cache()
+configure_openmp()
 
 import numba  # noqa: E402  (after the cache directory is chosen)
 

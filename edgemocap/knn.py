@@ -25,8 +25,13 @@ missing from the database it rejected almost nothing (35k exact evaluations out 
 The threshold starts from the exact distances of `seed` poses (e.g. the previous frame's
 neighbours) and of a strided sample of the database, and follows the K-th best found so far.
 
-Parallel: the database is split into contiguous blocks, one bounded max-heap per block
-(`prange` over blocks), heaps merged at the end.
+Threads: the database is split into contiguous blocks, one bounded max-heap per block, heaps
+merged at the end; the blocks run on numba's threads (`prange`) only for databases of at least
+`PARALLEL_MIN_POSES` poses (or `parallel=True`). Measured on the 2-core box with other jobs
+running (load 5-6), 2 threads against 1 in the same process: 39k poses 2.3-8x slower
+(workqueue, OpenMP passive, OpenMP default spin-wait), 100k tiled poses 0.84-1.13x. A scan of
+about 1 ms does not pay for waking a second thread that the camera thread, the forest and the
+sinks also want.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ N_BODY = BODY_ANGLES.stop - BODY_ANGLES.start  # 30
 N_ANGLE_PROJ = 6  # principal directions of the body angles used by the smoothness bound
 CHUNK = 256  # poses per vectorised chunk: 15 * 3 * 256 float32 = 46 KB, stays in L2
 N_PROBE = 256  # strided database sample that seeds the threshold
+PARALLEL_MIN_POSES = 250_000  # below this the scan runs on the calling thread (docstring)
 # Slack (in rho units) of the float32 Lorentzian used as the bound: its rounding (float32 yaw,
 # centroid and residuals of ~0.5 m coordinates, 15 factors) stays below 1e-4; 1e-2 keeps the
 # search exact with a wide margin and costs a handful of extra exact evaluations.
@@ -259,18 +265,17 @@ def _accumulate_lorentz(ax, ay, az, bxs, bys, bzs, ct, st, cx, cy, cz, inv_2s2, 
         prod[j] *= 1.0 + (ex * ex + ey * ey + ez * ez) * inv_2s2
 
 
-@pjit
-def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
+@jit
+def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
                 alpha, beta, two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size,
                 work, n_exact):
-    """prange over blocks; block b scans poses block_start[b]:block_start[b+1] chunk by chunk.
+    """Block b scans poses block_start[b]:block_start[b+1] chunk by chunk.
 
     Per chunk, vectorised over poses in float32: the least-squares yaw (S, C) and centroid of
     the present markers, then the Lorentzian in product form P = prod_i (1 + x_i), so that
     rho = log P needs no logarithm per pose; P <= exp(thr / alpha) (1 + slack) selects the
     candidates, which then get the smoothness bound, the exact smoothness and the float64
     Lorentzian."""
-    n_blocks = block_start.shape[0] - 1
     n_markers = obs_c.shape[0]
     n_present = 0
     for i in range(n_markers):
@@ -282,94 +287,115 @@ def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, u
     pp32 = pred_proj.astype(np.float32)
     inv_2s2 = np.float32(1.0 / two_sigma2)
     smooth_w = beta / alpha
-    for b in prange(n_blocks):
-        hd = heap_d[b]
-        hi = heap_i[b]
-        size = 0
-        exact_count = 0
-        acc = work[b]  # (8, CHUNK) float32
-        rt = np.empty(4)
-        thr = threshold0
-        # rho > thr / alpha  <=>  P > exp(thr / alpha); the float32 P gets a relative slack
-        p_thr = np.exp(thr / alpha + _LOG_SLACK)
-        n0 = block_start[b]
-        end = block_start[b + 1]
-        while n0 < end:
-            n1 = min(n0 + acc.shape[1], end)
-            m = n1 - n0
-            ct = acc[0, :m]  # C, then cos(yaw)
-            st = acc[1, :m]  # S, then sin(yaw)
-            cx = acc[2, :m]
-            cy = acc[3, :m]
-            cz = acc[4, :m]
-            prod = acc[5, :m]
-            smlb = acc[6, :m]
-            ct[:] = 0.0
-            st[:] = 0.0
-            cx[:] = 0.0
-            cy[:] = 0.0
-            cz[:] = 0.0
-            for i in range(n_markers):
-                if present[i]:
-                    _accumulate_rotation(obs32[i, 0], obs32[i, 2], soa[i, 0, n0:n1],
-                                         soa[i, 2, n0:n1], st, ct)
-                elif n_missing:
-                    _accumulate_missing(soa[i, 0, n0:n1], soa[i, 1, n0:n1], soa[i, 2, n0:n1],
-                                        cx, cy, cz)
-            for j in range(m):
-                s_ = st[j]
-                c_ = ct[j]
-                r = np.sqrt(s_ * s_ + c_ * c_)
-                if r > 0.0:  # cos and sin of atan2(S, C)
-                    ct[j] = c_ / r
-                    st[j] = s_ / r
-                else:
-                    ct[j] = 1.0
-                    st[j] = 0.0
-                # centroid of the present markers (the 15-marker centroid is 0)
-                cx[j] = -cx[j] * inv_np
-                cy[j] = -cy[j] * inv_np
-                cz[j] = -cz[j] * inv_np
-                prod[j] = 1.0
-            for i in range(n_markers):
-                if present[i]:
-                    _accumulate_lorentz(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
-                                        soa[i, 1, n0:n1], soa[i, 2, n0:n1], ct, st, cx, cy, cz,
-                                        inv_2s2, prod)
-            if use_smooth:  # projected smoothness bound ||U^T (q_n - p)||^2 (vectorised)
-                smlb[:] = 0.0
-                for r in range(angle_proj.shape[0]):
-                    p = pp32[r]
-                    row = angle_proj[r, n0:n1]
-                    for j in range(m):
-                        e = row[j] - p
-                        smlb[j] += e * e
-            for j in range(m):
-                pj = np.float64(prod[j])
-                if pj > p_thr:
+    hd = heap_d[b]
+    hi = heap_i[b]
+    size = 0
+    exact_count = 0
+    acc = work[b]  # (8, CHUNK) float32
+    rt = np.empty(4)
+    thr = threshold0
+    # rho > thr / alpha  <=>  P > exp(thr / alpha); the float32 P gets a relative slack
+    p_thr = np.exp(thr / alpha + _LOG_SLACK)
+    n0 = block_start[b]
+    end = block_start[b + 1]
+    while n0 < end:
+        n1 = min(n0 + acc.shape[1], end)
+        m = n1 - n0
+        ct = acc[0, :m]  # C, then cos(yaw)
+        st = acc[1, :m]  # S, then sin(yaw)
+        cx = acc[2, :m]
+        cy = acc[3, :m]
+        cz = acc[4, :m]
+        prod = acc[5, :m]
+        smlb = acc[6, :m]
+        ct[:] = 0.0
+        st[:] = 0.0
+        cx[:] = 0.0
+        cy[:] = 0.0
+        cz[:] = 0.0
+        for i in range(n_markers):
+            if present[i]:
+                _accumulate_rotation(obs32[i, 0], obs32[i, 2], soa[i, 0, n0:n1],
+                                     soa[i, 2, n0:n1], st, ct)
+            elif n_missing:
+                _accumulate_missing(soa[i, 0, n0:n1], soa[i, 1, n0:n1], soa[i, 2, n0:n1],
+                                    cx, cy, cz)
+        for j in range(m):
+            s_ = st[j]
+            c_ = ct[j]
+            r = np.sqrt(s_ * s_ + c_ * c_)
+            if r > 0.0:  # cos and sin of atan2(S, C)
+                ct[j] = c_ / r
+                st[j] = s_ / r
+            else:
+                ct[j] = 1.0
+                st[j] = 0.0
+            # centroid of the present markers (the 15-marker centroid is 0)
+            cx[j] = -cx[j] * inv_np
+            cy[j] = -cy[j] * inv_np
+            cz[j] = -cz[j] * inv_np
+            prod[j] = 1.0
+        for i in range(n_markers):
+            if present[i]:
+                _accumulate_lorentz(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
+                                    soa[i, 1, n0:n1], soa[i, 2, n0:n1], ct, st, cx, cy, cz,
+                                    inv_2s2, prod)
+        if use_smooth:  # projected smoothness bound ||U^T (q_n - p)||^2 (vectorised)
+            smlb[:] = 0.0
+            for r in range(angle_proj.shape[0]):
+                p = pp32[r]
+                row = angle_proj[r, n0:n1]
+                for j in range(m):
+                    e = row[j] - p
+                    smlb[j] += e * e
+        for j in range(m):
+            pj = np.float64(prod[j])
+            if pj > p_thr:
+                continue
+            n = n0 + j
+            smooth = 0.0
+            if use_smooth:
+                lb = np.log(pj) - _LOG_SLACK
+                sm_lb = np.float64(smlb[j]) * (1.0 - 1e-5) - 1e-5
+                if lb + smooth_w * sm_lb > thr / alpha:
                     continue
-                n = n0 + j
-                smooth = 0.0
-                if use_smooth:
-                    lb = np.log(pj) - _LOG_SLACK
-                    sm_lb = np.float64(smlb[j]) * (1.0 - 1e-5) - 1e-5
-                    if lb + smooth_w * sm_lb > thr / alpha:
-                        continue
-                    smooth = _smooth_one(angles, n, pred)
-                    if alpha * lb + beta * smooth > thr:
-                        continue
-                exact_count += 1
-                d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False)
-                d += beta * smooth
-                if d > thr:
+                smooth = _smooth_one(angles, n, pred)
+                if alpha * lb + beta * smooth > thr:
                     continue
-                size = _heap_push(hd, hi, size, d, n)
-                if size == hd.shape[0] and hd[0] < thr:
-                    thr = hd[0]
-                    p_thr = np.exp(thr / alpha + _LOG_SLACK)
-            n0 = n1
-        heap_size[b] = size
-        n_exact[b] = exact_count
+            exact_count += 1
+            d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False)
+            d += beta * smooth
+            if d > thr:
+                continue
+            size = _heap_push(hd, hi, size, d, n)
+            if size == hd.shape[0] and hd[0] < thr:
+                thr = hd[0]
+                p_thr = np.exp(thr / alpha + _LOG_SLACK)
+        n0 = n1
+    heap_size[b] = size
+    n_exact[b] = exact_count
+
+
+@pjit
+def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
+                alpha, beta, two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size,
+                work, n_exact):
+    """The blocks in parallel (prange), one heap each."""
+    for b in prange(block_start.shape[0] - 1):
+        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
+                    use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
+                    heap_i, heap_size, work, n_exact)
+
+
+@jit
+def _knn_blocks_serial(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
+                       use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
+                       heap_i, heap_size, work, n_exact):
+    """The blocks one after the other on the calling thread."""
+    for b in range(block_start.shape[0] - 1):
+        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
+                    use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
+                    heap_i, heap_size, work, n_exact)
 
 
 @jit
@@ -398,7 +424,8 @@ def _body(pose) -> np.ndarray:
 
 def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None, k: int = 50,
                *, seed=None, alpha: float = ALPHA, beta: float = BETA, sigma: float = SIGMA_M,
-               n_blocks: int | None = None, stats: dict | None = None) -> KnnResult:
+               n_blocks: int | None = None, parallel: bool | None = None,
+               stats: dict | None = None) -> KnnResult:
     """The k database poses nearest to the observed markers, nearest first.
 
     db_markers: a `KnnDatabase` (then db_angles is ignored) or (N, 15, 3) canonical-pose markers
@@ -407,7 +434,9 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     prev1, prev2: the last two reconstructed poses (36,) or body angles (30,); the smoothness
     term is used only when both are given. seed: optional database rows (e.g. the previous
     neighbours) whose exact distances, with those of a strided sample of the database,
-    initialise the pruning threshold; the result is exact either way. stats: optional dict that receives {"n_exact": poses given the exact distance}.
+    initialise the pruning threshold; the result is exact either way. parallel: scan the database on numba's threads (None: when
+    numba has more than one thread and the database has at least `PARALLEL_MIN_POSES` poses;
+    module docstring). stats: optional dict that receives {"n_exact": poses given the exact distance}.
     """
     db = db_markers if isinstance(db_markers, KnnDatabase) else prepare_database(db_markers,
                                                                                db_angles)
@@ -445,8 +474,10 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
                     alpha, beta, two_sigma2, sd, srt)
         threshold0 = float(np.partition(sd, k - 1)[k - 1])
 
+    if parallel is None:
+        parallel = numba.get_num_threads() > 1 and n >= PARALLEL_MIN_POSES
     if n_blocks is None:
-        n_blocks = 4 * numba.get_num_threads()
+        n_blocks = 4 * numba.get_num_threads() if parallel else 1
     n_blocks = max(1, min(int(n_blocks), (n + k - 1) // k))
     block_start = np.linspace(0, n, n_blocks + 1).astype(np.int64)
     heap_d = np.empty((n_blocks, k))
@@ -455,9 +486,10 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     n_exact = np.zeros(n_blocks, dtype=np.int64)
     work = np.empty((n_blocks, 8, CHUNK), dtype=np.float32)
     pred_proj = db.angle_basis.T @ pred
-    _knn_blocks(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, pred,
-                pred_proj, use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
-                heap_i, heap_size, work, n_exact)
+    kernel = _knn_blocks if parallel else _knn_blocks_serial
+    kernel(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, pred,
+           pred_proj, use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
+           heap_i, heap_size, work, n_exact)
     sizes = heap_size.tolist()
     cand_d = np.concatenate([heap_d[b, :sizes[b]] for b in range(n_blocks)])
     cand_i = np.concatenate([heap_i[b, :sizes[b]] for b in range(n_blocks)])
@@ -489,4 +521,7 @@ def warmup() -> None:
     present = np.ones(N_PARTS, dtype=bool)
     present[0] = False
     knn_search(db, None, markers[0], present, k=2)
-    knn_search(db, None, markers[0], present, angles[0], angles[1], k=2, seed=np.arange(4))
+    for parallel in (False, True):
+        knn_search(db, None, markers[0], present, k=2, parallel=parallel)
+        knn_search(db, None, markers[0], present, angles[0], angles[1], k=2, seed=np.arange(4),
+                   parallel=parallel)

@@ -14,17 +14,22 @@ Mean-shift with a Gaussian kernel of per-part bandwidth h_k (metres):
     m <- sum_i w_ik K(x_i - m) x_i / sum_i w_ik K(x_i - m),   K(e) = exp(-|e|^2 / (2 h_k^2))
 
 (truncated at 3 h_k), from seeds: the previous frame's marker (pushed forward again by its
-push-back) when given, the part's weighted centroid, then greedily the `n_seeds`
-highest-weight points at least h_k from every seed so far. At most `max_iterations` steps per seed, stopping when a step is under `tolerance_m` (converged), or when the
-point comes within `merge_fraction` * h_k of a converged mode of an earlier seed: it would end
-there too, so that seed is dropped (saves ~15% here; markers move < 5 mm).
+push-back) when given, the part's weighted centroid, then greedily the `n_seeds` (default 0)
+highest-weight points at least h_k from every seed so far. At most `max_iterations` steps per
+seed, stopping when a step is under `tolerance_m` (converged), or when the point comes within
+`merge_fraction` * h_k of a converged mode of an earlier seed: it would end there too, so that
+seed is dropped (~15% less work, markers move < 5 mm).
 The mode of highest density sum_i w_ik K(x_i - m) is the marker; that density (m^2) is its
 confidence. A mode lies on the visible surface; with `push_back` it is moved away from the
 camera along its ray by PUSH_BACK_M[k] (about the limb radius) so it sits near the bone.
 
-The kernel is serial: ~1 ms for a person at 2.7 m on a stride-2 grid (5.6k points), and a
-parallel loop over the 15 parts (dominated by the torso) gained little when idle but cost a
-scheduler time slice (~8 ms) whenever another process held the second core.
+The kernel is serial: a parallel loop over the 15 parts (dominated by the torso) gained little
+when idle but cost a scheduler time slice (~8 ms) whenever another process held the second core.
+Defaults chosen by measurement (tools/eval_forest.py, held-out motions, shipped forest; demo walk
+frames, ~3.7k stride-2 points, loaded 2-core box): n_seeds 1 -> 0 and max_iterations 10 -> 4
+took the stage from 1.18 to 0.67 ms with marker error unchanged (median 4.8 cm, 90th pct
+29.4 -> 28.7 cm, missing 0.6%): tracking seeds from the previous marker, which starts next to
+its mode; a point seed or more iterations mostly refine modes that are not picked.
 """
 
 from __future__ import annotations
@@ -52,8 +57,8 @@ class MarkerParams:
     prob_threshold: float = 0.1
     min_support_m2: float = 0.002  # ~ a 4.5 x 4.5 cm patch of visible surface
     min_points: int = 4
-    n_seeds: int = 1  # point seeds besides the previous marker and the centroid
-    max_iterations: int = 10
+    n_seeds: int = 0  # point seeds besides the previous marker and the centroid (see doc)
+    max_iterations: int = 4
     tolerance_m: float = 1e-3
     merge_fraction: float = 0.1  # a seed coming within this * h of an earlier seed's mode stops
     bandwidth_m: tuple = tuple(BANDWIDTH_M)

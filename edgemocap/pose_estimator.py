@@ -37,10 +37,17 @@ class EstimatorParams:
     """k_grid / b_max: the cross-validation grid of the local model; alpha, beta, sigma_m: the
     KNN distance; min_present: fewer present markers = lost; lost_residual_m: median marker
     residual (metres) above which tracking is declared lost; init_candidates: database matches
-    tried as starting poses when (re)initialising (the best solve is kept). single_thread_blas:
-    limit BLAS/LAPACK to one thread for the whole process (threadpoolctl): the per-frame 36 x 36
-    eigendecompositions are tiny, and OpenBLAS threads spinning against Numba's workers on two
-    cores made the prior stage 5-15x slower (3 ms -> 15-50 ms measured)."""
+    tried as starting poses when (re)initialising (the best solve is kept).
+
+    single_thread_blas: limit BLAS/LAPACK to one thread for the whole process (threadpoolctl),
+    on purpose. The only BLAS work per frame is the local model's eigendecompositions (20 x 20
+    and 30 x 30 Gram matrices, LAPACK syevd through numba); OpenBLAS splits even these over
+    its threads, which then spin against numba's and the camera's on two cores: a 30 x 30 eigh
+    took 1.8 ms with 2 BLAS threads against 0.11 ms with one (same process, load ~4). A scoped
+    limit per frame costs more than the stage (threadpoolctl re-queries the libraries), so
+    the limit is process-wide and set once; a process that also runs large BLAS work (forest
+    training, database builds) should not build a PoseEstimator, or pass False and set
+    OPENBLAS_NUM_THREADS=1 for the tracker process instead."""
 
     k_grid: tuple[int, ...] = prior_mod.K_GRID
     b_max: int = prior_mod.B_MAX
@@ -154,13 +161,19 @@ class PoseEstimator:
                                    self.k_search, seed=seed, alpha=p.alpha,
                                    beta=p.beta if smooth else 0.0, sigma=p.sigma_m)
         t1 = time.perf_counter()
-        world = transform_root(self.db_poses[found.indices], found.yaw, found.translation,
-                               self.root_axis)
-        yaw = float(heading(world[0], self.root_axis)[0])
-        origin = np.array([world[0, 0], 0.0, world[0, 2]])
-        local = self._to_local(world, yaw, origin)
-        model = fit_local_model(local, p.k_grid, p.b_max, p.solver.translation_scale_m)
+        best = transform_root(self.db_poses[found.indices[0]], found.yaw[0],
+                              found.translation[0], self.root_axis)
+        yaw = float(heading(best, self.root_axis)[0])
+        origin = np.array([best[0], 0.0, best[2]])
+        # world -> local composed with each neighbour's alignment in one rigid motion:
+        # Ry(-psi) (Ry(yaw_n) x + t_n - o) = Ry(yaw_n - psi) x + Ry(-psi) (t_n - o)
         c, s = np.cos(-yaw), np.sin(-yaw)
+        dt = found.translation - origin
+        shift = np.stack([c * dt[:, 0] + s * dt[:, 2], dt[:, 1], -s * dt[:, 0] + c * dt[:, 2]],
+                         axis=1)
+        local = transform_root(self.db_poses[found.indices], found.yaw - yaw, shift,
+                               self.root_axis)
+        model = fit_local_model(local, p.k_grid, p.b_max, p.solver.translation_scale_m)
         d = positions - origin
         observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
                             axis=1)

@@ -35,8 +35,17 @@ import numpy as np
 from edgemocap._numba import jit, jit_fast
 from edgemocap.skeleton.pose import N_DOF, ROOT_ROTATION, ROOT_TRANSLATION
 
-K_GRID = (10, 20, 30, 50)
-B_MAX = 7
+# The grid (paper: K <= 50, B <= 7), chosen on tuning motions kept apart from the reported
+# held-out ones (1.5 cm marker noise, 2 missing markers, leave-one-motion-out database):
+# - B: the leave-one-out error decreases with B on real neighbour sets, so the selection always
+#   took b_max (627 of 627 frames, for b_max 3, 5 and 7); b_max is therefore the effective B,
+#   and 5 fits noisy markers better than 7 (body-angle error 5.9 vs 6.4 deg with lambda_prior
+#   5 to 20) while costing less on clean ones than 3.
+# - K: with (10, 20, 30, 50) the picks were 50 % / 29 % / 13 % / 7 %; dropping K = 50 changed
+#   nothing (6.43 vs 6.44 deg) and halves the stage's time; dropping K = 10 (picked often by
+#   the cross-validation, but the worse prior for the query) lowered the error (6.22 -> 6.02).
+K_GRID = (20, 30)
+B_MAX = 5
 TRANSLATION_SCALE_M = 0.5
 _BISECT_ITERS = 60
 _DEFLATE = 1e-13
@@ -83,9 +92,28 @@ def _matrix_euler(m, out):
 
 
 @jit
+def _mat3(a, b, out):
+    """out = a @ b for 3 x 3 matrices."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@jit
+def _mat3t(a, b, out):
+    """out = a^T @ b for 3 x 3 matrices."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[0, i] * b[0, j] + a[1, i] * b[1, j] + a[2, i] * b[2, j]
+
+
+@jit
 def _transform_root(poses, yaw, translation, root_axis, out):
     """out[n] = poses[n] with its root moved by x -> Ry(yaw[n]) x + translation[n]."""
     eul = np.empty(3)
+    tmp = np.empty((3, 3))
+    tmp2 = np.empty((3, 3))
+    m = np.empty((3, 3))
     for n in range(poses.shape[0]):
         c = np.cos(yaw[n])
         s = np.sin(yaw[n])
@@ -103,7 +131,10 @@ def _transform_root(poses, yaw, translation, root_axis, out):
         out[n, 2] = -s * t0 + c * t2 + translation[n, 2]
         e = _euler_matrix(poses[n, 3], poses[n, 4], poses[n, 5])
         # root world rotation W = C E C^T; W' = Ry W  =>  E' = (C^T Ry C) E
-        m = root_axis.T @ ry @ root_axis @ e
+        # (explicit 3 x 3 products: `@` would call BLAS three times per pose)
+        _mat3(ry, root_axis, tmp)
+        _mat3t(root_axis, tmp, tmp2)
+        _mat3(tmp2, e, m)
         _matrix_euler(m, eul)
         out[n, 3] = eul[0]
         out[n, 4] = eul[1]

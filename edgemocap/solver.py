@@ -35,7 +35,16 @@ from edgemocap.skeleton.kinematics import KinematicModel, _points_one, ancestor_
 from edgemocap.skeleton.pose import N_DOF, pose_limits
 from edgemocap.skeleton.skeleton import Skeleton
 
-LAMBDA_PRIOR = 0.2
+# The paper's weights are 0.2, 5, 1 (prior, markers, smoothness) in units the extracted text
+# does not give. With metres / radians and sigma = 0.05 m the marker term outweighs the prior by
+# so much that the solve is plain IK on noisy markers (9.5 deg body-angle error with 1.5 cm
+# noise on the tuning motions). lambda_prior = 5 lowers that to 5.9 deg (with K_GRID (20, 30),
+# B_MAX 5), at a cost on noise-free markers of poses the database lacks (2.8 -> 3.9 deg, the
+# dance motion); 20 is slightly better on noise (5.7) and worse on clean (4.5). A larger
+# lambda_smooth alone makes it worse (with lambda_prior 0.2: 11.8 deg at 10, 22.8 at 100: the
+# constant-velocity prediction 2 q_-1 - q_-2 amplifies the noise of the previous estimates);
+# 0 is worse than 1 (7.0 vs 6.4 deg at lambda_prior 20), so it stays at 1.
+LAMBDA_PRIOR = 5.0
 LAMBDA_MARKERS = 5.0
 LAMBDA_SMOOTH = 1.0
 SIGMA_M = 0.05
@@ -43,7 +52,8 @@ SIGMA_M = 0.05
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1). use_prior / use_smooth switch terms off
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; lambda_prior 5 here, see LAMBDA_PRIOR).
+    use_prior / use_smooth switch terms off
     (ablation: markers only = IK; markers + prior; all three). max_iterations caps the
     linearisations per frame; LM stops when the energy decrease is below tolerance * E or below
     tolerance_abs (E units: 1e-3 is about 0.3 mm of error on every marker)."""

@@ -71,8 +71,10 @@ def test_seed_and_blocks_do_not_change_result(database):
     seeded = knn_search(db, None, obs, present, k=20, seed=base.indices[::-1], stats=stats)
     np.testing.assert_array_equal(seeded.indices, base.indices)
     for blocks in (1, 3, 17):
-        np.testing.assert_array_equal(knn_search(db, None, obs, present, k=20,
-                                                 n_blocks=blocks).indices, base.indices)
+        for parallel in (False, True):
+            np.testing.assert_array_equal(knn_search(db, None, obs, present, k=20,
+                                                     n_blocks=blocks, parallel=parallel).indices,
+                                          base.indices)
     assert stats["n_exact"] < markers.shape[0] // 2  # the bound rejects most of the database
 
 
@@ -100,3 +102,34 @@ def test_k_edge_cases(database):
     present[:14] = False
     with pytest.raises(ValueError):
         knn_search(small_m, small_q, obs, present, k=3)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.015, 0.06])
+def test_real_motion_exact_and_pruned(noise):
+    """Held-out CMU frames against a CMU database: the top-K equals the full sort, and the
+    float32 Lorentzian bound leaves few exact evaluations even when the match is poor (large
+    noise: the old subadditive bound log(1 + D / 2 sigma^2) rejected almost nothing there)."""
+    from mocap_fixtures import HELD_OUT, motion, require_cmu, subject
+    from mocap_fixtures import database as cmu_database
+
+    require_cmu()
+    _, sk = subject()
+    poses, markers = cmu_database()
+    db = prepare_database(markers, poses)
+    truth = motion(HELD_OUT)
+    anchors = PointKinematics(sk, anchor_points(sk)).positions(truth)
+    rng = np.random.default_rng(11)
+    counts = []
+    for f in (5, 40, 90):
+        obs = anchors[f] @ _ry(0.7).T + [0.3, 0.0, 2.0] + rng.normal(scale=noise, size=(15, 3))
+        present = np.ones(15, dtype=bool)
+        present[rng.choice(15, 2, replace=False)] = False
+        obs[~present] = np.nan
+        prev = (truth[f - 1, 6:], truth[f - 2, 6:])
+        ref_idx, ref_d, _, _ = knn_reference(markers, poses[:, 6:], obs, present, *prev, k=30)
+        stats = {}
+        got = knn_search(db, None, obs, present, *prev, k=30, stats=stats)
+        np.testing.assert_array_equal(got.indices, ref_idx)
+        np.testing.assert_allclose(got.distances, ref_d, rtol=1e-6)
+        counts.append(stats["n_exact"])
+    assert max(counts) < markers.shape[0] // 4, counts

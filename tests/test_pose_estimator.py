@@ -51,7 +51,7 @@ def test_tracks_held_out_motion(setup):
     est.warmup()
     angle, marker, iters, states = _track(est, anchors, truth)
     assert states[0] == "init" and states.count("ok") == len(states) - 1
-    assert angle < 12.0, angle  # degrees, mean over the 30 body angles
+    assert angle < 6.0, angle  # degrees, mean over the 30 body angles (4.2 measured)
     assert marker < 0.03, marker  # metres, mean anchor error against the true anchors
     assert iters <= 6.0, iters
     ik = PoseEstimator(sk, db_poses, params=EstimatorParams(
@@ -77,3 +77,33 @@ def test_lost_and_recovery(setup):
     assert again.ok and again.state == "init"
     est.reset()
     assert est.estimate(frames[5]).state == "init"
+
+
+def _dispatchers():
+    import numba
+
+    from edgemocap import knn, prior, solver
+    from edgemocap.skeleton import kinematics
+
+    out = {}
+    for mod in (knn, prior, solver, kinematics):
+        for name, obj in vars(mod).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                out[f"{mod.__name__}.{name}"] = obj
+    return out
+
+
+def test_warmup_compiles_every_kernel(setup):
+    """After warmup(), tracking (init, ok with smoothness, lost, re-init) compiles nothing."""
+    sk, db_poses, _, anchors = setup
+    est = PoseEstimator(sk, db_poses)
+    est.warmup()
+    before = {name: len(d.signatures) for name, d in _dispatchers().items()}
+    frames = list(_frames(anchors[:5], 3))
+    states = [est.estimate(m).state for m in frames[:4]]
+    few = Markers(frames[4].positions, np.arange(15) < 5, frames[4].confidence)
+    states.append(est.estimate(few).state)
+    states.append(est.estimate(frames[4]).state)
+    assert states == ["init", "ok", "ok", "ok", "lost", "init"]
+    after = {name: len(d.signatures) for name, d in _dispatchers().items()}
+    assert after == before

@@ -4,7 +4,9 @@
         [--strides 2,3] [--modes serial,parallel2]
 
 Frames: the bundled demo walk (edgemocap/data/demo_walk.amc, demo_subject.asf) rendered with the
-Kinect-like sensor model through `frame_camera` (performer 2-4.2 m away, 30 fps). Every kernel is
+Kinect-like sensor model through `frame_camera` (performer 2-4.2 m away), 30 fps, all frames
+by default; frames whose mask is under TrackerOptions.min_person_pixels (the performer walking
+in) are skipped as the tracker skips them. Every kernel is
 warmed up first. Configurations (stride x thread mode) are interleaved: each round runs every
 configuration over all frames in turn, so a neighbour's load on this shared 2-core box hits them
 alike; compare configurations of one run as ratios. Per configuration: per-stage median / p90 ms
@@ -33,6 +35,7 @@ from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.evaluation import frame_camera
 from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
 from edgemocap.forest.model import load_forest
+from edgemocap.tracker import TrackerOptions
 
 STAGES = ("segment", "forest", "markers", "total")
 
@@ -40,7 +43,7 @@ STAGES = ("segment", "forest", "markers", "total")
 def demo_frames(n_frames: int):
     data = Path(str(resources.files("edgemocap") / "data"))
     scene = prepare_motion(data / "demo_walk.amc", data / "demo_subject.asf", fps=30.0,
-                           max_frames=n_frames)
+                           max_frames=n_frames or None)
     scene = replace(scene, camera=frame_camera(scene))
     frames = [(d, lab) for d, lab, _truth, _t in render_scene(scene, seed=3)]
     return frames, scene.camera.intrinsics
@@ -49,7 +52,7 @@ def demo_frames(n_frames: int):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--forest", default=str(resources.files("edgemocap") / "data" / "forest.npz"))
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--frames", type=int, default=0, help="frames of the walk (0: all)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--strides", default="2,3")
     ap.add_argument("--modes", default="serial,parallel2")
@@ -66,13 +69,20 @@ def main(argv=None) -> int:
     segmentation.warmup()
     forest_mod.warmup()
     markers.warmup()
+    seg = None
+    keep = []
+    for d, lab in frames:
+        seg = segmentation.segment_person(d, intr, seg)
+        keep.append(seg.n_pixels >= TrackerOptions().min_person_pixels)
+    frames = [f for f, k in zip(frames, keep) if k]
+    print(f"{len(frames)} frames with a person")
     strides = [int(s) for s in args.strides.split(",")]
     modes = args.modes.split(",")
     threads = {"serial": 1, "parallel1": 1, "parallel2": 2}
     configs = [(s, m) for s in strides for m in modes]
     spaces = {(s, m): ForestWorkspace(intr.height, intr.width, s, m != "serial") for s, m in configs}
     times = {c: {k: [] for k in STAGES} for c in configs}
-    stats = {c: {"px": [], "acc": [], "load": []} for c in configs}
+    stats = {c: {"px": [], "mask": [], "correct": 0, "body": 0, "load": []} for c in configs}
     for rnd in range(args.rounds + 1):  # round 0 warms caches and the thread pool
         for c in configs:
             stride, mode = c
@@ -93,7 +103,9 @@ def main(argv=None) -> int:
                 lab_px = lab[out.rows, out.cols]
                 on = lab_px > 0
                 stats[c]["px"].append(out.n)
-                stats[c]["acc"].append(np.mean(out.probs.argmax(1)[on] + 1 == lab_px[on]))
+                stats[c]["mask"].append(seg.n_pixels)
+                stats[c]["correct"] += int(np.sum(out.probs.argmax(1)[on] + 1 == lab_px[on]))
+                stats[c]["body"] += int(on.sum())
             if rnd:
                 stats[c]["load"].append(os.getloadavg()[0])
     for c in configs:
@@ -102,7 +114,8 @@ def main(argv=None) -> int:
                          for k, v in times[c].items())
         st = stats[c]
         print(f"stride {stride} {mode:9s}: {line}  (median/p90 ms; {np.mean(st['px']):.0f} px "
-              f"classified, pixel accuracy {np.mean(st['acc']):.3f}, load "
+              f"classified of {np.mean(st['mask']):.0f} in the mask, pixel accuracy "
+              f"{st['correct'] / max(st['body'], 1):.3f}, load "
               f"{np.mean(st['load']):.1f})")
     return 0
 

@@ -24,6 +24,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--algorithm", choices=("extra", "random"), default="extra")
     parser.add_argument("--max-features", default="sqrt",
                         help="candidate features tried per split: sqrt, or a count")
+    parser.add_argument("--balance", type=float, default=1.0,
+                        help="share of pixels sampled balanced across parts (rest uniform)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--database", default=None, help="pose database (default: bundled)")
 
@@ -61,7 +63,8 @@ def run(args) -> int:
                           min_samples_leaf=args.min_samples_leaf, seed=args.seed,
                           max_features=(args.max_features if args.max_features == "sqrt"
                                         else int(args.max_features)),
-                          max_pixels=args.views * args.pixels_per_view, progress=progress)
+                          max_pixels=args.views * args.pixels_per_view, progress=progress,
+                          balance=args.balance)
     forest.meta.update({"views": args.views, "held_out_motions": list(HELD_OUT_MOTIONS),
                         "total_s": round(time.perf_counter() - t0, 1)})
     save_forest(forest, out)

@@ -5,6 +5,18 @@ Pixels are taken in raster order inside the mask's bounding box (neighbours are 
 together and tend to follow the same branches), optionally on a grid of every `stride`-th row
 and column (rows and columns that are multiples of `stride`, so the grid does not move with the
 bounding box). Buffers live in a `ForestWorkspace` allocated once per stream.
+
+The walk uses the forest's compact layout (`Forest.compact`: 8-byte preorder nodes, see
+`edgemocap.forest.model`) and goes one tree at a time over chunks of CHUNK pixels. Where the
+time goes (shipped forest: 3 trees, depth 20, 655k nodes; demo walk, ~4.2k stride-2 pixels):
+~19.4 node visits per pixel and tree, i.e. ~58 feature evaluations per pixel, each a dependent
+chain of node load, divide, round, probe load and compare. Measured interleaved in one process
+against the previous kernel (32-byte nodes, all trees per pixel), shared 2-core box at load
+~4.5: 13.1 -> 8.1 ms at stride 2 and 8.0 -> 4.0 ms at stride 3, 1 thread; about 0.6x at
+2 threads too. Tried and dropped: uint8 leaves (no gain once nodes are small, accuracy
+unchanged), walking 2-16 pixels in lockstep (1.3-2.8x slower in numba), truncation instead of
+floor in the probe (slower). Cost is ~proportional to pixels x trees x depth: 3 trees of depth
+16 take 0.68x, depth 14 0.54x, 2 trees of depth 20 0.62x (forests trained on 500 views).
 """
 
 from __future__ import annotations
@@ -18,7 +30,6 @@ from edgemocap.forest.features import _feature, _probe_region
 from edgemocap.forest.model import Forest
 from edgemocap.frames import N_PARTS
 
-
 CHUNK = 256  # pixels per work item: big enough to reuse a tree's top, small enough for L1
 
 
@@ -28,7 +39,9 @@ class ForestWorkspace:
     parallel: walk pixels on all numba threads (default) or on the calling thread only. Two
     threads pay when the second core is free; when another process holds it, a parallel region
     waits a scheduler time slice for its worker (measured ~8 ms here), so a box that runs other
-    busy work beside the tracker may prefer parallel=False.
+    busy work beside the tracker may prefer parallel=False. With OMP_WAIT_POLICY=PASSIVE (the
+    default set in `edgemocap._numba`) two threads cost about what one does at load ~5; without
+    it they were up to 2x slower than one.
     """
 
     def __init__(self, height: int, width: int, stride: int = 2, parallel: bool = True):

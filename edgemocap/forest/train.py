@@ -29,10 +29,12 @@ from edgemocap.forest.model import export_sklearn_forest
 from edgemocap.frames import N_PARTS
 
 
-def sample_pixels(labels: np.ndarray, n: int, rng: np.random.Generator, depth: np.ndarray | None = None):
-    """Up to n pixels of labels > 0 (and depth > 0), balanced across the parts present:
-    each part gets n / n_parts_present (all of its pixels if it has fewer). (rows, cols) int32,
-    raster order."""
+def sample_pixels(labels: np.ndarray, n: int, rng: np.random.Generator, depth: np.ndarray | None = None,
+                  balance: float = 1.0):
+    """Up to n pixels of labels > 0 (and depth > 0). A share `balance` of them is balanced
+    across the parts present (each part gets an equal quota, all of its pixels if it has
+    fewer), the rest drawn uniformly over the person (so big parts keep their prior).
+    (rows, cols) int32, raster order."""
     valid = labels > 0
     if depth is not None:
         valid &= depth > 0
@@ -40,24 +42,29 @@ def sample_pixels(labels: np.ndarray, n: int, rng: np.random.Generator, depth: n
     if rr.size == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.int32)
     lab = labels[rr, cc]
-    present = np.unique(lab)
-    per = max(1, n // present.size)
+    n_balanced = int(round(n * balance))
     pick = []
-    for k in present:
-        idx = np.flatnonzero(lab == k)
-        if idx.size > per:
-            idx = rng.choice(idx, per, replace=False)
-        pick.append(idx)
-    pick = np.concatenate(pick)
+    if n_balanced > 0:
+        present = np.unique(lab)
+        per = max(1, n_balanced // present.size)
+        for k in present:
+            idx = np.flatnonzero(lab == k)
+            if idx.size > per:
+                idx = rng.choice(idx, per, replace=False)
+            pick.append(idx)
+    n_uniform = n - n_balanced
+    if n_uniform > 0:
+        pick.append(rng.choice(rr.size, min(n_uniform, rr.size), replace=False))
+    pick = np.unique(np.concatenate(pick))
     if pick.size > n:  # more parts than pixels asked for
-        pick = rng.choice(pick, n, replace=False)
-    pick = np.sort(pick)
+        pick = np.sort(rng.choice(pick, n, replace=False))
     return rr[pick].astype(np.int32), cc[pick].astype(np.int32)
 
 
 def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 3, max_depth: int = 20,
                  pixels_per_image: int = 2000, algorithm: str = "extra", min_samples_leaf: int = 5,
                  max_features="sqrt", max_pixels: int = 1_000_000, leaf_dtype: str = "uint16",
+                 balance: float = 1.0,
                  seed: int = 0, n_jobs: int = 2,
                  progress: Callable[[str, int, int | None], None] | None = None,
                  return_classifier: bool = False):
@@ -92,7 +99,8 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
             raise ValueError(f"labels {labels.shape} and depth {depth.shape} differ in shape")
         if labels.max(initial=0) > N_PARTS:
             raise ValueError(f"labels must be 0..{N_PARTS}")
-        rows, cols = sample_pixels(labels, min(pixels_per_image, max_pixels - n), rng, depth)
+        rows, cols = sample_pixels(labels, min(pixels_per_image, max_pixels - n), rng, depth,
+                                   balance)
         if rows.size == 0:
             continue
         if n + rows.size > x.shape[0]:  # grow geometrically up to the budget
@@ -123,7 +131,7 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
         progress("fit", 1, 1)
     meta = {"algorithm": algorithm, "n_trees": n_trees, "max_depth": max_depth,
             "min_samples_leaf": min_samples_leaf, "max_features": str(max_features),
-            "pixels_per_image": pixels_per_image, "n_images": n_images, "n_pixels": int(n),
+            "pixels_per_image": pixels_per_image, "balance": balance, "n_images": n_images, "n_pixels": int(n),
             "n_features": n_feat, "seed": seed, "features_s": round(t_feat, 3),
             "fit_s": round(t_fit, 3)}
     forest = export_sklearn_forest(clf, feature_table, leaf_dtype=leaf_dtype, meta=meta)

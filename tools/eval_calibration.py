@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Calibration accuracy and its effect on tracking (issue: actor calibration).
+
+Synthetic performers from 150 to 195 cm, thin to heavy (not in forest training: random shapes
+are drawn per training view, these are fixed new ones): a 12-frame T-pose, then a held-out
+motion. Calibrate on the T-pose, then track the motion with the true skeleton, the calibrated
+one and the standard one; print a Markdown table.
+Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60]
+"""
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from edgemocap.body.model import BodyShape
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.calibration.capture import calibrate
+from edgemocap.calibration.fit import rest_height
+from edgemocap.evaluation import frame_camera
+from edgemocap.frames import DepthFrame
+from edgemocap.skeleton.joints import JOINT_NAMES
+from edgemocap.skeleton.standard import standard_skeleton
+from edgemocap.tracker import Tracker, TrackerOptions
+
+BONES = ("lhipjoint", "lfemur", "ltibia", "lowerback", "upperback", "thorax", "lowerneck",
+         "lclavicle", "lhumerus", "lradius")
+# (target height m, girth): the subject-02 skeleton is scaled to the height
+PERFORMERS = ((1.50, 0.8), (1.62, 1.0), (1.75, 1.4), (1.82, 0.85), (1.95, 1.2))
+
+
+def track(frames, skeleton, offsets, intrinsics, motion, truth_frames):
+    from edgemocap.forest.model import load_forest
+    from edgemocap.posedb import load_pose_database
+    from edgemocap.tracker import default_forest_path
+
+    tracker = Tracker(skeleton, load_forest(default_forest_path()), load_pose_database(),
+                      offsets, TrackerOptions(exclude_motions=(motion,)))
+    errors = []
+    for i, (depth, t) in enumerate(frames):
+        r = tracker.process(DepthFrame(depth, intrinsics, i, t))
+        if r.ok:
+            errors.append([np.linalg.norm(np.subtract(r.joints[n], truth_frames[i]["joints"][n]))
+                           for n in JOINT_NAMES])
+    return 1000 * float(np.mean(errors)) if errors else float("nan"), len(errors)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--mocap", default=str(Path(__file__).resolve().parents[2] / "shared/mocap"))
+    ap.add_argument("--motion", default="cmu/135/135_04.amc")
+    ap.add_argument("--frames", type=int, default=60)
+    args = ap.parse_args(argv)
+    from edgemocap.markerset import default_marker_offsets
+
+    amc = Path(args.mocap) / args.motion
+    asf = sorted(amc.parent.glob("*.asf"))[0]
+    base_tracker = Tracker.load()
+    base_tracker.warmup()
+    rows = []
+    for target, girth in PERFORMERS:
+        probe = prepare_motion(amc, asf, max_frames=1)
+        scale = target / rest_height(probe.skeleton)
+        shape = BodyShape(height_scale=scale, girth=girth)
+        scene = prepare_motion(amc, asf, distance=3.0, fps=30.0, tpose_frames=12,
+                               max_frames=12 + args.frames, shape=shape)
+        scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+        rendered = list(render_scene(scene, "kinect", seed=11))
+        intr = scene.camera.intrinsics
+        tpose = [DepthFrame(d, intr, i, t) for i, (d, _, _, t) in enumerate(rendered[:12])]
+        truth = scene.skeleton
+        try:
+            fit = calibrate(tpose, base_tracker, log=lambda _m: None)
+        except Exception as exc:  # report, keep going
+            print(f"{target:.2f} m: calibration failed: {exc}")
+            continue
+        err = np.array([abs(fit.skeleton.lengths[truth.index(b)] - truth.lengths[truth.index(b)])
+                        for b in BONES])
+        motion = [(d, t) for d, _, _, t in rendered[12:]]
+        truths = [tr for _, _, tr, _ in rendered[12:]]
+        mp_true, _ = track(motion, truth, default_marker_offsets(), intr, args.motion, truths)
+        mp_cal, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr, args.motion,
+                          truths)
+        mp_std, _ = track(motion, standard_skeleton(), default_marker_offsets(), intr,
+                          args.motion, truths)
+        rows.append((100 * rest_height(truth), girth, 100 * (fit.actor.height_m - rest_height(truth)),
+                     100 * err.mean(), 100 * err.max(), BONES[int(err.argmax())], mp_true, mp_cal,
+                     mp_std))
+        print(rows[-1], flush=True)
+    print("\n| performer height (cm) | girth | height error (cm) | mean bone error (cm) | "
+          "worst bone (cm) | MPJPE true skeleton (mm) | MPJPE calibrated (mm) | "
+          "MPJPE standard (mm) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for h, g, dh, me, mx, mb, a, b, c in rows:
+        print(f"| {h:.0f} | {g:.2f} | {dh:+.1f} | {me:.1f} | {mx:.1f} ({mb}) | {a:.0f} | {b:.0f} "
+              f"| {c:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
