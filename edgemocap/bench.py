@@ -80,8 +80,9 @@ class BenchOptions:
     """frames: frames of the walk to track. threads: Numba threads (None = the pool size).
     reference: run the stock-library reference. reference_views: synthetic views the reference
     forest is fitted on. reference_frames: frames (evenly spaced, the first included) the
-    reference stages are timed on (the stock mean-shift and solver take ~1 s a frame). scaling: run the database-size / thread scaling table on
-    `scaling_frames` frames for each of `scaling_sizes`."""
+    reference stages are timed on (the stock mean-shift and solver take ~1 s a frame).
+    scaling: run the database-size / thread scaling table on `scaling_frames` frames for each
+    of `scaling_sizes`."""
 
     frames: int = 120
     threads: int | None = None
@@ -296,8 +297,8 @@ def reference_segment(depth: np.ndarray, intr, params=None) -> tuple[np.ndarray,
 
     Floor: sklearn RANSACRegressor of camera y on (x, z) over the same sparse grid of the lower
     image; candidates on the 2x grid (NumPy); scipy.ndimage.label (binary 4-connectivity, not
-    depth-aware, so candidates are first cut at depth steps); the largest component not touching the image's sides or top, brought back to
-    full resolution.
+    depth-aware, so candidates are first cut at depth steps); the largest component not
+    touching the image's sides or top, brought back to full resolution.
     """
     from scipy import ndimage
     from sklearn.linear_model import RANSACRegressor

@@ -47,7 +47,7 @@ class BvhLayout:
     units: str = "cm"
 
     @staticmethod
-    def from_skeleton(skeleton: Skeleton, units: str = "cm") -> "BvhLayout":
+    def from_skeleton(skeleton: Skeleton, units: str = "cm") -> BvhLayout:
         if units not in UNIT_SCALE:
             raise ValueError(f"units must be one of {sorted(UNIT_SCALE)}, got {units!r}")
         return BvhLayout(skeleton, units)
@@ -306,7 +306,7 @@ def read_bvh(path) -> BvhFile:
         n_frames = int(header[0].split(":")[1])
         frame_time = float(header[1].split(":")[1])
     except (IndexError, ValueError):
-        raise BadFileError(f"{path}:{motion_line + 1}: expected 'Frames:' and 'Frame Time:'")
+        raise BadFileError(f"{path}:{motion_line + 1}: expected 'Frames:' and 'Frame Time:'") from None
     n_channels = sum(len(c) for c in channels)
     rows = []
     for k, line in enumerate(lines[motion_line + 2:motion_line + 2 + n_frames]):

@@ -35,7 +35,7 @@ class CameraIntrinsics:
     cy: float
 
     @staticmethod
-    def kinect_default() -> "CameraIntrinsics":
+    def kinect_default() -> CameraIntrinsics:
         return CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
 
     def as_array(self) -> np.ndarray:

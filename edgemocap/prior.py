@@ -20,10 +20,17 @@ where mean^(-k), P_B^(-k) are refitted without sample k. No refits are made: wit
 S = V diag(lambda) V^T of the K samples, removing sample k is the rank-one downdate
 S - gamma d d^T (d = z_k - mean, gamma = K / (K - 1)), and z_k - mean^(-k) = gamma d. In the
 eigenbasis (u = V^T d) the downdated eigenvalues mu are the roots of the secular equation
-1 = gamma sum_i u_i^2 / (lambda_i - mu) (one in each interval between consecutive lambda_i,
-found by bisection), each eigenvector is (diag(lambda) - mu)^-1 u, so the squared projection of
-d on it is 1 / (gamma^2 sum_i u_i^2 / (lambda_i - mu)^2). That is exact (up to the bisection
-tolerance) and costs one symmetric eigendecomposition per K plus O(K B D) per K.
+1 = gamma sum_i u_i^2 / (lambda_i - mu) (one in each interval between consecutive lambda_i),
+each eigenvector is (diag(lambda) - mu)^-1 u, so the squared projection of d on it is
+1 / (gamma^2 sum_i u_i^2 / (lambda_i - mu)^2). That is exact (to 1e-14 in mu).
+
+Cost. For K <= 36 the eigendecomposition is of the K x K Gram matrix G = D D^T (10 x 10 to
+30 x 30 instead of 36 x 36): the scatter has the same non-zero eigenvalues, and u_i =
+sqrt(lambda_i) W[k, i], ||d||^2 = G[k, k], so the leave-one-out needs no 36-dimensional work.
+The secular roots use the rational iteration of Bunch, Nielsen and Sorensen (3-5 steps); a
+first version took ~40 (Newton steps that landed on the bracket's end were replaced by
+bisection), which made this stage 2.1 ms of the 2.4; now 0.3 ms for K in (10, 20, 30) and 0.6
+with K = 50 (B <= 7, one thread).
 """
 
 from __future__ import annotations

@@ -24,6 +24,9 @@ Without a floor: Y = camera up (-y), X = camera x, Z = -z, origin at the camera.
 All kernels here are serial: each pass is well under a millisecond, and on a 2-core box shared
 with the camera thread a parallel region waits for a descheduled worker (measured: 1.3 ms serial
 vs 16 ms with 2 OpenMP threads while another process kept one core busy).
+Per 640x480 frame (demo walk, performer 2-4 m, floor re-used, shared 2-core box at load ~5):
+~1.2 ms, of which floor 0.15, grid candidates 0.15, labelling 0.27, component stats 0.19, full
+mask ~0.4; the camera -> world transform is a kernel (the NumPy version cost 0.1 ms).
 """
 
 from __future__ import annotations

@@ -31,11 +31,12 @@ def default_forest_path() -> Path:
 
 @dataclass(frozen=True)
 class TrackerOptions:
-    """stride: forest pixel grid (2 = every 2nd row and column). exclude_motions: database
+    """stride: forest pixel grid (3 = every 3rd row and column: half the forest time of 2 at
+    the same marker accuracy, measured with tools/bench_stage1.py and tools/eval_forest.py). exclude_motions: database
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy. min_person_pixels: smaller masks are "no person"."""
 
-    stride: int = 2
+    stride: int = 3
     exclude_motions: tuple[str, ...] = ()
     use_prior: bool = True
     use_smoothness: bool = True
@@ -95,7 +96,7 @@ class Tracker:
     @staticmethod
     def load(actor_path=None, forest_path=None, database_path=None,
              options: TrackerOptions = TrackerOptions(), skeleton: Skeleton | None = None,
-             log=None) -> "Tracker":
+             log=None) -> Tracker:
         """Build a tracker from model files (defaults: the bundled forest and database).
 
         actor_path: an actor.json from `edgemocap calibrate`; without it the standard skeleton

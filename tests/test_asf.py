@@ -1,12 +1,17 @@
 import numpy as np
 import pytest
+from conftest import DATA
 from numpy.testing import assert_allclose
 
-from conftest import DATA
 from edgemocap.errors import BadFileError
 from edgemocap.skeleton.asf import read_amc, read_asf
 from edgemocap.skeleton.pose import (
-    N_DOF, POSE_DOFS, amc_frame_from_pose, angles_by_bone, pose_from_amc, pose_limits,
+    N_DOF,
+    POSE_DOFS,
+    amc_frame_from_pose,
+    angles_by_bone,
+    pose_from_amc,
+    pose_limits,
 )
 from edgemocap.skeleton.skeleton import Skeleton
 

@@ -4,11 +4,15 @@ import sys
 import bvhio
 import numpy as np
 import pytest
+from conftest import DATA
 from numpy.testing import assert_allclose
 
-from conftest import DATA
 from edgemocap.bvh import (
-    BvhLayout, amc_local_rotations, fk_from_local, read_bvh, write_bvh,
+    BvhLayout,
+    amc_local_rotations,
+    fk_from_local,
+    read_bvh,
+    write_bvh,
 )
 from edgemocap.errors import BadFileError
 from edgemocap.skeleton.asf import read_amc, read_asf

@@ -3,7 +3,10 @@ import pytest
 
 from edgemocap.calibration.fit import Actor, fit_actor, load_actor, rest_height
 from edgemocap.calibration.skeleton_prior import (
-    SYMMETRIC_BONES, bundled_skeleton_prior, expand_lengths, symmetric_lengths,
+    SYMMETRIC_BONES,
+    bundled_skeleton_prior,
+    expand_lengths,
+    symmetric_lengths,
 )
 from edgemocap.errors import BadFileError
 from edgemocap.markerset import anchor_points
@@ -77,3 +80,30 @@ def test_too_few_parts_is_an_error():
     present[:, :7] = False
     with pytest.raises(ValueError, match="body parts seen"):
         fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present)
+
+
+def test_tpose_detector_on_ideal_markers():
+    from edgemocap.calibration.tpose import tpose_problem
+    from edgemocap.frames import PART_INDEX, Markers
+
+    skel = standard_skeleton()
+    kin = PointKinematics(skel, anchor_points(skel))
+    q = np.zeros(N_DOF)
+    q[1] = 0.95
+    tpose_pts = kin.positions(q)
+    ones = np.ones(15, bool)
+    assert tpose_problem(Markers(tpose_pts, ones, np.ones(15))) is None
+    # arms down: humerus rotated by 80 degrees about the body's forward axis
+    from edgemocap.skeleton.pose import dof_index
+    arms_down = q.copy()
+    arms_down[dof_index("lhumerus", "rz")] = np.radians(-80)
+    arms_down[dof_index("rhumerus", "rz")] = np.radians(80)
+    problem = tpose_problem(Markers(kin.positions(arms_down), ones, np.ones(15)))
+    assert problem is not None and "arms" in problem
+    # a forearm not seen is tolerated, a leg is not
+    no_forearm = ones.copy()
+    no_forearm[PART_INDEX["r_lower_arm"]] = False
+    assert tpose_problem(Markers(tpose_pts, no_forearm, np.ones(15))) is None
+    no_leg = ones.copy()
+    no_leg[PART_INDEX["l_lower_leg"]] = False
+    assert "cannot see l_lower_leg" in tpose_problem(Markers(tpose_pts, no_leg, np.ones(15)))

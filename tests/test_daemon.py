@@ -220,7 +220,7 @@ def test_sigterm_stops_the_daemon_and_finalises_files(tmp_path, skeleton):
 def test_daemon_from_config_with_a_replay(tmp_path, skeleton):
     rec = tmp_path / "rec"
     with RecordingWriter(rec, INTR, fps=30.0) as writer:
-        for i in range(12):
+        for _ in range(12):
             writer.write(np.full((6, 8), 2.0, np.float32))
     cfg_path = tmp_path / "daemon.toml"
     cfg_path.write_text('[source]\nspec = "replay:rec"\nrealtime = false\n'

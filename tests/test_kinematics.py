@@ -3,12 +3,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
+from reference_kinematics import reference_fk
 
 from edgemocap.markerset import anchor_points
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet, forward_kinematics
 from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.standard import standard_skeleton
-from reference_kinematics import reference_fk
 
 
 def random_poses(rng, n, scale=0.8):

@@ -1,13 +1,17 @@
 import numpy as np
 import pytest
+from conftest import DATA
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
-from conftest import DATA
 from edgemocap.errors import BadFileError
 from edgemocap.npzio import save_npz
 from edgemocap.posedb import (
-    apply_heading, build_pose_database, canonicalise, heading_of, load_pose_database,
+    apply_heading,
+    build_pose_database,
+    canonicalise,
+    heading_of,
+    load_pose_database,
     save_pose_database,
 )
 from edgemocap.skeleton.pose import N_DOF

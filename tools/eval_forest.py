@@ -50,7 +50,7 @@ def main(argv=None):
         scene = replace(scene, camera=frame_camera(scene))
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
         tracker.reset()
-        for i, (depth, labels, truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
+        for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
             obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))
             if obs.parts is None:
                 continue

@@ -186,7 +186,7 @@ def _build_templates(skeleton: Skeleton, shape: BodyShape) -> _Templates:
             p1 = v - top_cut * size * v / np.linalg.norm(v)
             add(bone, np.zeros(3), p1, half_w * trunk, half_d * trunk * depth, X)
     # Pelvis halves: lateral elliptic cylinders from the midline to each hip joint.
-    for bone, side in (("lhipjoint", 1.0), ("rhipjoint", -1.0)):
+    for bone in ("lhipjoint", "rhipjoint"):
         if bone in names:
             hip = vec(bone)
             centre = np.array([0.0, 0.55 * hip[1], 0.2 * hip[2] - 0.01 * size])

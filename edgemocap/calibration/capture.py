@@ -114,10 +114,9 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     heights = cam @ world_from_camera[1, :3] + world_from_camera[1, 3]
     measured = float(np.percentile(heights, 99.8)) if first.segmentation.floor_plane is not None \
         else None
-    from edgemocap.skeleton.standard import standard_skeleton
-
     from edgemocap.calibration.fit import rest_height
     from edgemocap.markerset import default_marker_offsets
+    from edgemocap.skeleton.standard import standard_skeleton
 
     # the typical offsets were measured on performers around the standard height: scale them
     standard = standard_skeleton()

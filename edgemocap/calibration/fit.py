@@ -19,7 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.calibration.skeleton_prior import (
-    SYMMETRIC_BONES, SkeletonPrior, expand_lengths, expansion_matrix, symmetric_lengths,
+    SYMMETRIC_BONES,
+    SkeletonPrior,
+    expand_lengths,
+    expansion_matrix,
+    symmetric_lengths,
 )
 from edgemocap.errors import BadFileError
 from edgemocap.frames import BODY_PARTS, N_PARTS
@@ -30,7 +34,7 @@ ACTOR_FORMAT = "edgemocap-actor"
 ACTOR_VERSION = 1
 GAMMA = 0.5
 SOLE_HEIGHT_M = 0.02  # the toes' bone end sits this far above the floor
-SCALP_M = 0.0  # head top above the head bone's end
+SCALP_M = 0.015  # head top above the head bone's end (measured on renders)
 
 
 @dataclass(frozen=True)

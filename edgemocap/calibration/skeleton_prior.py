@@ -74,7 +74,7 @@ class SkeletonPrior:
                 "explained": self.explained.tolist()}
 
     @staticmethod
-    def from_json(data: dict, source="prior") -> "SkeletonPrior":
+    def from_json(data: dict, source="prior") -> SkeletonPrior:
         if data.get("format") != FORMAT or data.get("version") != VERSION:
             raise BadFileError(f"{source}: not an {FORMAT} v{VERSION} file")
         if tuple(data["bones"]) != SYMMETRIC_BONES:

@@ -6,14 +6,19 @@ import numpy as np
 
 from edgemocap.frames import PART_INDEX, Markers
 
-REQUIRED = ("head", "torso", "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm",
-            "l_upper_leg", "r_upper_leg", "l_lower_leg", "r_lower_leg")
+REQUIRED = ("head", "torso", "l_upper_leg", "r_upper_leg", "l_lower_leg", "r_lower_leg")
 
 
 def tpose_problem(markers: Markers) -> str | None:
-    """None when the markers look like a T-pose, else what is wrong, in words for the user."""
+    """None when the markers look like a T-pose, else what is wrong, in words for the user.
+
+    Each arm needs its upper or its lower marker (a thin forearm far away may be missed).
+    """
     p, ok = markers.positions, markers.present
     missing = [name for name in REQUIRED if not ok[PART_INDEX[name]]]
+    for side, word in (("l", "left"), ("r", "right")):
+        if not (ok[PART_INDEX[f"{side}_upper_arm"]] or ok[PART_INDEX[f"{side}_lower_arm"]]):
+            missing.append(f"the {word} arm")
     if missing:
         return f"cannot see {', '.join(missing)}: stand fully in view, facing the camera"
 
@@ -21,14 +26,19 @@ def tpose_problem(markers: Markers) -> str | None:
         return p[PART_INDEX[name]]
 
     torso = at("torso")
-    for side in ("l", "r"):
-        upper, lower = at(f"{side}_upper_arm"), at(f"{side}_lower_arm")
-        shoulder_y = torso[1] + 0.5 * (at("head")[1] - torso[1])
-        if abs(lower[1] - upper[1]) > 0.15 or abs(upper[1] - shoulder_y) > 0.22:
-            return "arms are not horizontal: hold both arms straight out to the sides"
-    span = np.linalg.norm((at("l_lower_arm") - at("r_lower_arm"))[[0, 2]])
     height = at("head")[1]
-    if span < 0.55 * height:
+    shoulder_y = torso[1] + 0.5 * (at("head")[1] - torso[1])
+    ends = {}
+    for side in ("l", "r"):
+        arm = [at(f"{side}_{seg}") for seg in ("upper_arm", "lower_arm")
+               if ok[PART_INDEX[f"{side}_{seg}"]]]
+        if any(abs(a[1] - shoulder_y) > 0.22 for a in arm) or (
+                len(arm) == 2 and abs(arm[1][1] - arm[0][1]) > 0.15):
+            return "arms are not horizontal: hold both arms straight out to the sides"
+        ends[side] = (arm[-1], len(arm) == 2 or ok[PART_INDEX[f"{side}_lower_arm"]])
+    span = np.linalg.norm((ends["l"][0] - ends["r"][0])[[0, 2]])
+    both_lower = ends["l"][1] and ends["r"][1]
+    if span < (0.55 if both_lower else 0.35) * height:
         return "arms are not spread: hold both arms straight out to the sides"
     for side in ("l", "r"):
         upper, lower = at(f"{side}_upper_leg"), at(f"{side}_lower_leg")

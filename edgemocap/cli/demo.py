@@ -23,9 +23,9 @@ def run(args) -> int:
 
     import numpy as np
 
+    from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.bvh import BvhLayout
     from edgemocap.evaluation import frame_camera, wrap_deg
-    from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
     from edgemocap.sinks.bvh_file import BvhFileSink

@@ -51,8 +51,15 @@ def parse_host_port(text: str, option: str) -> tuple[str, int]:
 
 def run(args: argparse.Namespace) -> int:
     from edgemocap.config import (
-        BvhSinkConfig, BvhStreamSinkConfig, DaemonConfig, DaemonSettings, JsonlSinkConfig,
-        SinksConfig, SourceConfig, TrackerConfig, VmcSinkConfig,
+        BvhSinkConfig,
+        BvhStreamSinkConfig,
+        DaemonConfig,
+        DaemonSettings,
+        JsonlSinkConfig,
+        SinksConfig,
+        SourceConfig,
+        TrackerConfig,
+        VmcSinkConfig,
     )
     from edgemocap.daemon import Daemon
 

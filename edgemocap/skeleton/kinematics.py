@@ -30,7 +30,7 @@ class KinematicModel:
     dof_index: np.ndarray  # (B, 3) int32 index into q for rx/ry/rz, -1 = fixed
 
     @staticmethod
-    def of(skeleton: Skeleton) -> "KinematicModel":
+    def of(skeleton: Skeleton) -> KinematicModel:
         return KinematicModel(
             np.ascontiguousarray(skeleton.parents, dtype=np.int32),
             np.ascontiguousarray(skeleton.offsets(), dtype=np.float64),

@@ -75,21 +75,21 @@ class Skeleton:
         """(B, 3) rest bone vectors length * direction, metres."""
         return self.directions * self.lengths[:, None]
 
-    def with_lengths(self, lengths_by_name: dict[str, float]) -> "Skeleton":
+    def with_lengths(self, lengths_by_name: dict[str, float]) -> Skeleton:
         """A copy with some bone lengths replaced (metres), e.g. from a calibration."""
         lengths = self.lengths.copy()
         for bone, value in lengths_by_name.items():
             lengths[self.index(bone)] = float(value)
         return replace(self, lengths=lengths)
 
-    def scaled(self, factor: float) -> "Skeleton":
+    def scaled(self, factor: float) -> Skeleton:
         return replace(self, lengths=self.lengths * float(factor))
 
     def lengths_by_name(self) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.lengths)}
 
     @staticmethod
-    def from_asf(asf: AsfSkeleton | str) -> "Skeleton":
+    def from_asf(asf: AsfSkeleton | str) -> Skeleton:
         if not isinstance(asf, AsfSkeleton):
             asf = read_asf(asf)
         order = asf.bone_order()
