@@ -212,6 +212,33 @@ def bench_sequence(n_frames: int, noise: str = "kinect", seed: int = 1):
     return scene, frames
 
 
+def renderer_speed(scene, n_frames: int = 60) -> dict:
+    """Frames per second of the synthetic depth renderer (body + room, 640x480) and of the
+    Kinect-like sensor model, on the bench scene's poses after one warm-up frame."""
+    from edgemocap.body.model import BodyModel
+    from edgemocap.body.render import Renderer
+    from edgemocap.body.sensor import SensorModel
+
+    body = BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))
+    renderer = Renderer(scene.camera)
+    sensor = SensorModel.kinect()
+    poses = scene.poses[np.arange(n_frames) % len(scene.poses)]
+    depth, _ = renderer.render(body.primitives(poses[0]))
+    sensor.apply(depth)
+    render_ms, sensor_ms = [], []
+    for pose in poses:
+        t0 = time.perf_counter()
+        depth, _ = renderer.render(body.primitives(pose))
+        t1 = time.perf_counter()
+        sensor.apply(depth)
+        t2 = time.perf_counter()
+        render_ms.append((t1 - t0) * 1e3)
+        sensor_ms.append((t2 - t1) * 1e3)
+    r, s = float(np.median(render_ms)), float(np.median(sensor_ms))
+    return {"render_median_ms": r, "sensor_median_ms": s, "render_fps": 1000.0 / r,
+            "render_and_sensor_fps": 1000.0 / (r + s)}
+
+
 # ---------------------------------------------------------------------------------------------
 # recording a stage's inputs
 
@@ -936,6 +963,7 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
     scene, frames = bench_sequence(options.frames, options.noise, options.seed)
     render_s = time.perf_counter() - t0
     log(f"rendered {len(frames)} frames of the bundled walk in {render_s:.1f} s")
+    renderer = renderer_speed(scene)
     rss_before = rss_mb()
     t1 = time.perf_counter()
     tracker = Tracker.load(options=TrackerOptions(exclude_motions=(HELD_OUT_MOTIONS[0],)),
@@ -964,6 +992,7 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
         "setup_s": {"render": round(render_s, 2), "load": round(load_s, 2),
                     "warmup": round(warmup_s, 2)},
         "numba": numba_threading(),
+        "renderer": renderer,
         "database_poses": tracker.n_database_poses,
         "forest": {"n_trees": tracker.forest.n_trees, "n_nodes": tracker.forest.n_nodes,
                    "leaf_dtype": tracker.forest.leaves.dtype.name},
@@ -1036,6 +1065,10 @@ def format_report(result: dict) -> str:
     fps = result["fps"]
     lines.append(f"\nfps: {_f(fps['from_median_total'], '{:.1f}')} (1000 / median total), "
                  f"{_f(fps['wall'], '{:.1f}')} (frames / wall time)")
+    rend = result.get("renderer")
+    if rend:
+        lines.append(f"synthetic renderer (640x480, body + room): {_f(rend['render_fps'], '{:.0f}')} "
+                     f"fps; with the Kinect sensor model {_f(rend['render_and_sensor_fps'], '{:.0f}')} fps")
     ref = result.get("reference")
     if ref:
         lines += ["", f"reference on {len(ref['frames'])} frames ({ref['note']}):", "",

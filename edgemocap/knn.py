@@ -434,9 +434,10 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     prev1, prev2: the last two reconstructed poses (36,) or body angles (30,); the smoothness
     term is used only when both are given. seed: optional database rows (e.g. the previous
     neighbours) whose exact distances, with those of a strided sample of the database,
-    initialise the pruning threshold; the result is exact either way. parallel: scan the database on numba's threads (None: when
-    numba has more than one thread and the database has at least `PARALLEL_MIN_POSES` poses;
-    module docstring). stats: optional dict that receives {"n_exact": poses given the exact distance}.
+    initialise the pruning threshold; the result is exact either way. parallel: scan the
+    database on numba's threads (None: when numba has more than one thread and the database has
+    at least `PARALLEL_MIN_POSES` poses; module docstring). stats: optional dict that receives
+    {"n_exact": poses given the exact distance}.
     """
     db = db_markers if isinstance(db_markers, KnnDatabase) else prepare_database(db_markers,
                                                                                db_angles)

@@ -168,32 +168,32 @@ def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_
 
 
 @jit
-def _cholesky_solve(a, rhs, l, out):
+def _cholesky_solve(a, rhs, chol, out):
     """Solve a x = rhs for SPD a (n, n) by Cholesky into out; False if not positive definite."""
     n = a.shape[0]
     for j in range(n):
         s = a[j, j]
         for k in range(j):
-            s -= l[j, k] * l[j, k]
+            s -= chol[j, k] * chol[j, k]
         if s <= 0.0:
             return False
         d = np.sqrt(s)
-        l[j, j] = d
+        chol[j, j] = d
         for i in range(j + 1, n):
             t = a[i, j]
             for k in range(j):
-                t -= l[i, k] * l[j, k]
-            l[i, j] = t / d
+                t -= chol[i, k] * chol[j, k]
+            chol[i, j] = t / d
     for i in range(n):
         t = rhs[i]
         for k in range(i):
-            t -= l[i, k] * out[k]
-        out[i] = t / l[i, i]
+            t -= chol[i, k] * out[k]
+        out[i] = t / chol[i, i]
     for i in range(n - 1, -1, -1):
         t = out[i]
         for k in range(i + 1, n):
-            t -= l[k, i] * out[k]
-        out[i] = t / l[i, i]
+            t -= chol[k, i] * out[k]
+        out[i] = t / chol[i, i]
     return True
 
 
