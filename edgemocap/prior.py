@@ -281,6 +281,43 @@ def _secular_root(lam, u2, m_count, gamma, idx, lo, hi):
 
 
 @jit_fast
+def _merge_roots(lam_nd, u2_nd, m_nd, lam_df, m_df, norm2, gamma, b_max, err):
+    """One left-out sample: merge the secular roots (descending) with the deflated eigenvalues,
+    take the b_max largest, and add the residual ||d_k||^2 - sum of projections to err[B-1]."""
+    taken = 0
+    proj_total = 0.0
+    r_idx = 0  # next secular root
+    f_idx = 0  # next deflated eigenvalue
+    root = 0.0
+    root_proj = 0.0
+    have_root = False
+    while taken < b_max:
+        if not have_root and r_idx < m_nd:
+            hi = lam_nd[r_idx]
+            if r_idx + 1 < m_nd:
+                lo = lam_nd[r_idx + 1]
+            else:
+                lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
+            root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, r_idx, lo, hi)
+            root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
+            root_proj = min(root_proj, norm2)
+            have_root = True
+        if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
+            proj_total += root_proj
+            have_root = False
+            r_idx += 1
+        elif f_idx < m_df:
+            f_idx += 1
+        else:
+            break
+        err[taken] += norm2 - proj_total
+        taken += 1
+    while taken < b_max:  # fewer eigenvalues than b_max: the residual stays
+        err[taken] += norm2 - proj_total
+        taken += 1
+
+
+@jit_fast
 def _loo_errors(d, lam, vecs, gamma, b_max, err):
     """Adds, for each B = 1..b_max, sum over samples k of ||d_k||^2 - sum_{j<B} proj_j^2
     (downdated eigenvectors) to err[B-1]. d: (K, D) centred samples; lam descending."""
@@ -307,38 +344,7 @@ def _loo_errors(d, lam, vecs, gamma, b_max, err):
             else:
                 lam_df[m_df] = lam[i]
                 m_df += 1
-        # merge the secular roots (descending) with the deflated eigenvalues, take b_max
-        taken = 0
-        proj_total = 0.0
-        r_idx = 0  # next secular root
-        f_idx = 0  # next deflated eigenvalue
-        root = 0.0
-        root_proj = 0.0
-        have_root = False
-        while taken < b_max:
-            if not have_root and r_idx < m_nd:
-                hi = lam_nd[r_idx]
-                if r_idx + 1 < m_nd:
-                    lo = lam_nd[r_idx + 1]
-                else:
-                    lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
-                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, r_idx, lo, hi)
-                root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
-                root_proj = min(root_proj, norm2)
-                have_root = True
-            if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
-                proj_total += root_proj
-                have_root = False
-                r_idx += 1
-            elif f_idx < m_df:
-                f_idx += 1
-            else:
-                break
-            err[taken] += norm2 - proj_total
-            taken += 1
-        while taken < b_max:  # fewer eigenvalues than b_max: residual stays
-            err[taken] += norm2 - proj_total
-            taken += 1
+        _merge_roots(lam_nd, u2_nd, m_nd, lam_df, m_df, norm2, gamma, b_max, err)
 
 
 @jit_fast
@@ -365,37 +371,7 @@ def _loo_errors_gram(lam, w, gdiag, gamma, b_max, err):
             else:
                 lam_df[m_df] = lam[i]
                 m_df += 1
-        taken = 0
-        proj_total = 0.0
-        r_idx = 0
-        f_idx = 0
-        root = 0.0
-        root_proj = 0.0
-        have_root = False
-        while taken < b_max:
-            if not have_root and r_idx < m_nd:
-                hi = lam_nd[r_idx]
-                if r_idx + 1 < m_nd:
-                    lo = lam_nd[r_idx + 1]
-                else:
-                    lo = lam_nd[r_idx] - gamma * norm2 - 1e-300
-                root, g = _secular_root(lam_nd, u2_nd, m_nd, gamma, r_idx, lo, hi)
-                root_proj = 1.0 / (gamma * gamma * g) if g > 0.0 else 0.0
-                root_proj = min(root_proj, norm2)
-                have_root = True
-            if have_root and (f_idx >= m_df or root >= lam_df[f_idx]):
-                proj_total += root_proj
-                have_root = False
-                r_idx += 1
-            elif f_idx < m_df:
-                f_idx += 1
-            else:
-                break
-            err[taken] += norm2 - proj_total
-            taken += 1
-        while taken < b_max:
-            err[taken] += norm2 - proj_total
-            taken += 1
+        _merge_roots(lam_nd, u2_nd, m_nd, lam_df, m_df, norm2, gamma, b_max, err)
 
 
 @jit

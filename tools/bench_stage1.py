@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     markers.warmup()
     seg = None
     keep = []
-    for d, lab in frames:
+    for d, _lab in frames:
         seg = segmentation.segment_person(d, intr, seg)
         keep.append(seg.n_pixels >= TrackerOptions().min_person_pixels)
     frames = [f for f, k in zip(frames, keep) if k]
