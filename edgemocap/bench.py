@@ -487,7 +487,10 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
             seeds.append(prev - push[k] * prev / np.linalg.norm(prev))
         ms = MeanShift(bandwidth=2.0 * bandwidth[k], seeds=np.array(seeds), cluster_all=False,
                        max_iter=int(p.max_iterations))
-        ms.fit(x)
+        try:
+            ms.fit(x)
+        except ValueError:  # sklearn: no point within the bandwidth of any seed -> missing
+            continue
         mode = ms.cluster_centers_[0]
         pos[k] = mode + push[k] * mode / np.linalg.norm(mode)
         present[k] = True
