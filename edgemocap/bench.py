@@ -202,12 +202,12 @@ def _ratio(ours, ref) -> float:
 def bench_sequence(n_frames: int, noise: str = "kinect", seed: int = 1):
     """The bundled walk rendered in memory: (scene, [(depth, truth, t)])."""
     from edgemocap.body.scene import prepare_motion, render_scene
-    from edgemocap.evaluation import frame_camera
+    from edgemocap.evaluation import frame_camera, on_treadmill
 
     data = resources.files("edgemocap") / "data"
     amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
-    scene = prepare_motion(amc, asf, fps=30.0, max_frames=n_frames)
-    scene = replace(scene, camera=frame_camera(scene))
+    scene = on_treadmill(prepare_motion(amc, asf, fps=30.0, max_frames=n_frames))
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     frames = [(depth, truth, t) for depth, _labels, truth, t in render_scene(scene, noise, seed=seed)]
     return scene, frames
 
@@ -983,7 +983,7 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
     total_med = stages["total"]["median_ms"]
     result = {
         "benchmark": "edgemocap bench",
-        "sequence": {"motion": "CMU 02_01 walk (bundled), left out of the database",
+        "sequence": {"motion": "CMU 02_01 walk (bundled, on a treadmill), left out of the database",
                      "frames": len(frames), "tracked": pipe["tracked"], "noise": options.noise,
                      "resolution": [scene.camera.intrinsics.width, scene.camera.intrinsics.height],
                      "stride": tracker.options.stride, "warmup_frames": WARMUP_FRAMES},

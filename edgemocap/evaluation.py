@@ -69,6 +69,21 @@ def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 
                              intrinsics=intrinsics)
 
 
+def on_treadmill(scene: MotionScene, window_s: float = 1.0) -> MotionScene:
+    """The motion with its horizontal travel removed, as on a treadmill: the root's x/z minus
+    their moving average over `window_s` (sway and steps stay, the distance covered goes), so
+    a static camera keeps a walk or run within the sensor's 4.5 m range and field of view."""
+    poses = scene.poses.copy()
+    n = len(poses)
+    half = max(1, int(round(window_s * scene.fps / 2)))
+    for axis in (0, 2):
+        path = poses[:, axis]
+        padded = np.concatenate([np.full(half, path[0]), path, np.full(half, path[-1])])
+        kernel = np.ones(2 * half + 1) / (2 * half + 1)
+        poses[:, axis] = path - np.convolve(padded, kernel, mode="valid")[:n] + path[0]
+    return replace(scene, poses=poses)
+
+
 @dataclass
 class RunResult:
     motion: str
@@ -112,12 +127,16 @@ def wrap_deg(delta: np.ndarray) -> np.ndarray:
 def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                tracker: Tracker | None = None, max_frames: int | None = 150, seed: int = 0,
                noise: str = "kinect", motion_name: str | None = None,
-               skeleton_mode: str = "true", shape=None, progress=None) -> RunResult:
+               skeleton_mode: str = "true", shape=None, progress=None,
+               treadmill: bool = True) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
-    "standard" (uncalibrated). The motion is left out of the database (leave-one-out)."""
+    "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
+    treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view."""
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
     scene = prepare_motion(amc, asf, fps=30.0, shape=shape, max_frames=max_frames)
-    scene = replace(scene, camera=frame_camera(scene))
+    if treadmill:
+        scene = on_treadmill(scene)
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     if tracker is None:
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",), **ABLATIONS[condition])
         skeleton = scene.skeleton if skeleton_mode == "true" else None

@@ -19,7 +19,7 @@ from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import pose_from_amc
 from edgemocap.skeleton.skeleton import Skeleton
 
-CMU = Path("/work/shared/mocap/cmu")
+CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu"
 SUBJECT = "16"
 DB_MOTIONS = ("16_16", "16_17", "16_18", "16_11", "16_08", "16_43", "16_57", "16_32")
 HELD_OUT = "16_20"  # walk, 90-degree right turn

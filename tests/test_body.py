@@ -19,7 +19,7 @@ from edgemocap.skeleton.pose import dof_index
 from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.skeleton.standard import standard_skeleton
 
-CMU = Path("/work/shared/mocap/cmu")
+CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu"
 ASF = CMU / "02" / "02.asf"
 AMC = CMU / "02" / "02_01.amc"
 needs_cmu = pytest.mark.skipif(not ASF.is_file(), reason="CMU data not available")

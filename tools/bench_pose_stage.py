@@ -24,8 +24,6 @@ from pathlib import Path
 import numpy as np
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap"
-if not MOCAP.exists():
-    MOCAP = Path("/work/shared/mocap")
 DEFAULT_MOTION = "cmu/16/16_16.amc"  # walk, in edgemocap.heldout.HELD_OUT_MOTIONS
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-CMU = Path("/work/shared/mocap/cmu/02")
+CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu" / "02"
 
 
 def _poses(args, n):

@@ -17,7 +17,7 @@ from PIL import Image, ImageDraw
 from edgemocap.frames import BODY_PARTS
 
 ROOT = Path(__file__).resolve().parents[1]
-CMU = Path("/work/shared/mocap/cmu/02")
+CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu" / "02"
 PALETTE = np.array([
     (0, 0, 0), (230, 25, 75), (255, 225, 25), (245, 130, 48), (70, 240, 240),
     (60, 180, 75), (0, 130, 200), (145, 30, 180), (240, 50, 230), (250, 190, 212),

@@ -25,7 +25,7 @@ def run(args) -> int:
 
     from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.bvh import BvhLayout
-    from edgemocap.evaluation import frame_camera, wrap_deg
+    from edgemocap.evaluation import frame_camera, on_treadmill, wrap_deg
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
     from edgemocap.sinks.bvh_file import BvhFileSink
@@ -38,11 +38,12 @@ def run(args) -> int:
     amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    print("edgemocap demo: CMU subject 02, motion 01 (walk), rendered as a Kinect-like depth "
-          f"camera with {args.noise} noise")
+    print("edgemocap demo: CMU subject 02, motion 01 (walk, on a treadmill), rendered as a "
+          f"Kinect-like depth camera with {args.noise} noise")
     t0 = time.perf_counter()
-    scene = prepare_motion(amc, asf, fps=30.0, max_frames=args.frames)
-    scene = replace(scene, camera=frame_camera(scene))
+    # walking in place (on a treadmill) keeps the performer in the camera's range
+    scene = on_treadmill(prepare_motion(amc, asf, fps=30.0, max_frames=args.frames))
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     options = TrackerOptions(exclude_motions=(HELD_OUT_MOTIONS[0],))
     tracker = Tracker.load(options=options,
                            skeleton=None if args.standard_skeleton else scene.skeleton, log=print)

@@ -24,6 +24,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="frames per motion (30 fps)")
     parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
     parser.add_argument("-o", "--output", default="eval-results")
+    parser.add_argument("--travel", action="store_true",
+                        help="keep the motions' horizontal travel (default: on a treadmill, so a "
+                             "static camera keeps walks and runs in range)")
 
 
 def run(args) -> int:
@@ -48,7 +51,7 @@ def run(args) -> int:
             raise BadFileError(f"{amc}: motion or its .asf not found (pass --mocap)")
         name = rel.removeprefix("cmu/")
         result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
-                            motion_name=name)
+                            motion_name=name, treadmill=not args.travel)
         results.append(result)
         rows.append(result.summary())
         r = rows[-1]
