@@ -253,16 +253,24 @@ class Daemon:
         source.open()
         return source
 
+    def _back_off(self, exc, failures: int, delay: float) -> float | None:
+        """After a failure: give up (None) past max_reconnects or when stopped while waiting,
+        else wait `delay` and return the next, longer delay."""
+        settings = self.settings
+        if settings.max_reconnects and failures > settings.max_reconnects:
+            self._give_up(exc, failures)
+            return None
+        if self.stop_event.wait(delay):
+            return None
+        return min(delay * settings.reconnect_factor, settings.reconnect_max_s)
+
     def _capture(self, source, failures: int = 0) -> None:
         settings = self.settings
         delay = settings.reconnect_initial_s
         if failures:  # the first open (in run) failed: back off before the next attempt
-            if settings.max_reconnects and failures > settings.max_reconnects:
-                self._give_up(self._first_error, failures)
+            delay = self._back_off(self._first_error, failures, delay)
+            if delay is None:
                 return
-            if self.stop_event.wait(delay):
-                return
-            delay = min(delay * settings.reconnect_factor, settings.reconnect_max_s)
         while not self.stop_event.is_set():
             if source is None:
                 try:
@@ -274,12 +282,9 @@ class Daemon:
                         self.stats.source_faults += 1
                     failures += 1
                     self._fault("source", "cannot open the source: %s", exc)
-                    if settings.max_reconnects and failures > settings.max_reconnects:
-                        self._give_up(exc, failures)
+                    delay = self._back_off(exc, failures, delay)
+                    if delay is None:
                         return
-                    if self.stop_event.wait(delay):
-                        return
-                    delay = min(delay * settings.reconnect_factor, settings.reconnect_max_s)
                     continue
             try:
                 for frame in source.frames():
@@ -307,12 +312,9 @@ class Daemon:
                             source.name, type(exc).__name__, exc, delay)
                 self._close_source(source)
                 source = None
-                if settings.max_reconnects and failures > settings.max_reconnects:
-                    self._give_up(exc, failures)
+                delay = self._back_off(exc, failures, delay)
+                if delay is None:
                     return
-                if self.stop_event.wait(delay):
-                    return
-                delay = min(delay * settings.reconnect_factor, settings.reconnect_max_s)
                 continue
             break  # stop requested inside the for loop
         if source is not None:

@@ -42,7 +42,8 @@ def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 
     """
     intrinsics = intrinsics or CameraIntrinsics.kinect_default()
     half_fov = math.atan2(intrinsics.width / 2, intrinsics.fx)
-    xz = scene.poses[~scene.tpose][:, [0, 2]]
+    moving = scene.poses[~scene.tpose] if (~scene.tpose).any() else scene.poses
+    xz = moving[:, [0, 2]]
     centre = 0.5 * (xz.min(axis=0) + xz.max(axis=0))
     from edgemocap.body.scene import heading_of
 

@@ -85,7 +85,9 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
         raise ValueError("n_trees, max_depth, pixels_per_image and max_pixels must be >= 1")
     rng = np.random.default_rng(seed)
     n_feat = len(feature_table)
-    x = np.empty((min(max_pixels, 4 * pixels_per_image), n_feat), np.float32)
+    # the whole budget at once: np.empty pages are only committed when written, and growing by
+    # copies would need twice the memory at the largest step
+    x = np.empty((max_pixels, n_feat), np.float32)
     y = np.empty(x.shape[0], np.uint8)
     n = 0
     n_images = 0
@@ -103,10 +105,6 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
                                    balance)
         if rows.size == 0:
             continue
-        if n + rows.size > x.shape[0]:  # grow geometrically up to the budget
-            cap = min(max_pixels, max(2 * x.shape[0], n + rows.size))
-            x = np.resize(x, (cap, n_feat))
-            y = np.resize(y, cap)
         probe = probe_image(depth, (labels > 0) & (depth > 0), background=BACKGROUND_DEPTH_M)
         feature_matrix(probe, rows, cols, feature_table, BACKGROUND_DEPTH_M, FEATURE_CLIP_M,
                        out=x[n:n + rows.size])
