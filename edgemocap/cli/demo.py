@@ -48,10 +48,11 @@ def run(args) -> int:
     tracker = Tracker.load(options=options,
                            skeleton=None if args.standard_skeleton else scene.skeleton, log=print)
     print(f"loaded models ({tracker.n_database_poses} database poses, walk left out) in "
-          f"{time.perf_counter() - t0:.1f} s; compiling kernels (cached after the first run)...")
+          f"{time.perf_counter() - t0:.1f} s")
     t1 = time.perf_counter()
     tracker.warmup()
-    print(f"warm-up {time.perf_counter() - t1:.1f} s; tracking {len(scene)} frames")
+    print(f"compiled kernels in {time.perf_counter() - t1:.1f} s (numba caches them: the next "
+          f"run starts in seconds); tracking {len(scene)} frames")
     frames = list(render_scene(scene, args.noise, seed=1))
     layout = BvhLayout.from_skeleton(tracker.skeleton, "cm")
     angle_err, joint_err, totals, ok = [], [], [], 0
