@@ -32,11 +32,18 @@ def run(args) -> int:
     skeleton_files = sorted(glob.glob(str(mocap / "skeletons" / "*.asf")))
     if not skeleton_files:
         raise BadFileError(f"{mocap / 'skeletons'}: no .asf files")
-    standard = build_standard_skeleton([Skeleton.from_asf(p) for p in skeleton_files])
+    subjects = [Skeleton.from_asf(p) for p in skeleton_files]
+    standard = build_standard_skeleton(subjects)
     out = Path(args.output) if args.output else default_database_path()
     skeleton_out = (Path(args.skeleton_output) if args.skeleton_output
                     else out.parent / "standard_skeleton.json")
     write_skeleton(standard, skeleton_out)
+    import json
+
+    from edgemocap.calibration.skeleton_prior import fit_skeleton_prior
+
+    prior_out = skeleton_out.parent / "skeleton_prior.json"
+    prior_out.write_text(json.dumps(fit_skeleton_prior(subjects).to_json(), indent=1) + "\n")
 
     def progress(done, total, name):
         sys.stderr.write(f"\r[{done}/{total}] {name:<40}")
@@ -45,7 +52,8 @@ def run(args) -> int:
     db, report = build_pose_database(mocap, standard, fps=args.fps, progress=progress)
     sys.stderr.write("\n")
     save_pose_database(out, db)
-    print(f"standard skeleton: {skeleton_out} ({len(skeleton_files)} subjects)")
+    print(f"standard skeleton: {skeleton_out}, bone-length prior: {prior_out} "
+          f"({len(skeleton_files)} subjects)")
     print(f"pose database: {out}: {report['poses']} poses from {report['motions']} motions "
           f"({report['poses_before_dedup']} at {args.fps:g} fps before near-duplicate removal), "
           f"{out.stat().st_size / 1e6:.1f} MB, built in {report['seconds']:.1f} s")

@@ -1,6 +1,8 @@
 """`edgemocap train-forest`: retrain the bundled body-part forest from synthetic renders.
 
-Seeded and reproducible: the same options on the same machine give the same forest.
+Seeded and reproducible: the same options on the same machine give the same forest. The
+defaults are those of the shipped forest (about 15 minutes and 15 GB of memory on 2 cores:
+5.8 M pixels x 600 features in float32); `--views 800` gives a quick one for experiments.
 """
 
 from __future__ import annotations
@@ -13,18 +15,18 @@ from pathlib import Path
 def add_arguments(parser) -> None:
     parser.add_argument("-o", "--output", default=None,
                         help="forest file (default: the bundled edgemocap/data/forest.npz)")
-    parser.add_argument("--views", type=int, default=1200, help="synthetic views to render")
-    parser.add_argument("--pixels-per-view", type=int, default=1200)
-    parser.add_argument("--features", type=int, default=400, help="candidate features")
-    parser.add_argument("--max-offset", type=float, default=160.0,
+    parser.add_argument("--views", type=int, default=6000, help="synthetic views to render")
+    parser.add_argument("--pixels-per-view", type=int, default=1000)
+    parser.add_argument("--features", type=int, default=600, help="candidate features")
+    parser.add_argument("--max-offset", type=float, default=250.0,
                         help="largest probe offset, pixel*metres")
     parser.add_argument("--trees", type=int, default=3)
-    parser.add_argument("--depth", type=int, default=20)
+    parser.add_argument("--depth", type=int, default=22)
     parser.add_argument("--min-samples-leaf", type=int, default=5)
     parser.add_argument("--algorithm", choices=("extra", "random"), default="extra")
-    parser.add_argument("--max-features", default="sqrt",
+    parser.add_argument("--max-features", default="100",
                         help="candidate features tried per split: sqrt, or a count")
-    parser.add_argument("--balance", type=float, default=1.0,
+    parser.add_argument("--balance", type=float, default=0.3,
                         help="share of pixels sampled balanced across parts (rest uniform)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--database", default=None, help="pose database (default: bundled)")
