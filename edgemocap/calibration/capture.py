@@ -54,6 +54,18 @@ def _part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
     return {name: world[(label == k) & sure & (z > 0)] for k, name in enumerate(BODY_PARTS)}
 
 
+def knee_heights(points: dict) -> dict:
+    """{femur: knee height}: where the upper-leg labels end and the lower-leg labels begin
+    (mean of the lowest upper-leg and the highest lower-leg points), per side."""
+    out = {}
+    for side in ("l", "r"):
+        upper, lower = points[f"{side}_upper_leg"], points[f"{side}_lower_leg"]
+        if len(upper) >= 50 and len(lower) >= 50:
+            out[f"{side}femur"] = 0.5 * (float(np.percentile(upper[:, 1], 3))
+                                         + float(np.percentile(lower[:, 1], 97)))
+    return out
+
+
 def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
               log: Callable[[str], None] = print, seed: int = 0) -> FitResult:
     """Run on frames until N_FRAMES still T-pose frames are seen; returns the fit.
@@ -123,5 +135,6 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     scale = 1.0 if measured is None else measured / rest_height(standard)
     fit = fit_actor(standard, bundled_skeleton_prior(), markers, present,
                     measured_height=measured, initial_lengths=initial, limb_radii=radii,
-                    default_offsets=scale * default_marker_offsets(tpose=True))
+                    default_offsets=scale * default_marker_offsets(tpose=True),
+                    joint_heights=knee_heights(points))
     return fit

@@ -93,20 +93,24 @@ def load_actor(path) -> Actor:
     return Actor(lengths, offsets, radii, height, data.get("info", {}))
 
 
+def _chain_to(skeleton: Skeleton, bone: int, fraction: float) -> np.ndarray:
+    """(3, B): the rest position (T-pose, root at the origin) of the point `fraction` along
+    `bone`, as a linear map of the bone lengths."""
+    g = np.zeros((3, skeleton.n_bones))
+    g[:, bone] = fraction * skeleton.directions[bone]
+    a = skeleton.parents[bone]
+    while a >= 0:
+        g[:, a] = skeleton.directions[a]
+        a = skeleton.parents[a]
+    return g
+
+
 def _rest_design(skeleton: Skeleton):
     """Linear maps from bone lengths (B,) to rest positions at the T-pose, root at the origin:
     anchors (15, 3, B), head end (3, B), toes end (3, B)."""
-    n = skeleton.n_bones
-    dirs = skeleton.directions
 
     def chain_to(bone: int, fraction: float) -> np.ndarray:
-        g = np.zeros((3, n))
-        g[:, bone] = fraction * dirs[bone]
-        a = skeleton.parents[bone]
-        while a >= 0:
-            g[:, a] = dirs[a]
-            a = skeleton.parents[a]
-        return g
+        return _chain_to(skeleton, bone, fraction)
 
     anchors = np.stack([chain_to(skeleton.index(PART_ANCHORS[p][0]), PART_ANCHORS[p][1])
                         for p in BODY_PARTS])
@@ -134,11 +138,15 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
               measured_height: float | None = None, initial_lengths: dict | None = None,
               limb_radii: dict | None = None, gamma: float = GAMMA,
               offset_weight: float = 2.0, initial_weight: float = 2.0,
-              default_offsets: np.ndarray | None = None) -> FitResult:
+              default_offsets: np.ndarray | None = None,
+              joint_heights: dict | None = None) -> FitResult:
     """Fit from T-pose markers in the WORLD frame: markers (T, 15, 3), present (T, 15).
 
     default_offsets: (15, 3) the typical marker offsets v0 that v is pulled towards (zeros when
     None: markers at the anchors, as with ideal markers in tests).
+    joint_heights: {bone: measured height (m) of that bone's END above the floor}, e.g. the
+    knees where upper- and lower-leg labels meet: they split femur and tibia, which the
+    markers alone leave loose.
     """
     offsets_prior = (np.zeros(3 * N_PARTS) if default_offsets is None
                      else np.asarray(default_offsets, dtype=np.float64).reshape(-1))
@@ -205,6 +213,12 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
             row[n_s + n_v + 1] = 10.0
             rows.append(row)
             rhs.append(10.0 * (measured_height - SCALP_M))
+        for bone, height in (joint_heights or {}).items():
+            row = np.zeros(n_unknown)
+            row[:n_s] = 5.0 * _chain_to(base, base.index(bone), 1.0)[1] @ expand
+            row[n_s + n_v + 1] = 5.0
+            rows.append(row)
+            rhs.append(5.0 * height)
         solution, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
         # re-estimate the heading by yaw Procrustes of the model points onto the markers
         s_full = expand @ solution[:n_s]
