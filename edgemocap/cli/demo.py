@@ -51,8 +51,8 @@ def run(args) -> int:
           f"{time.perf_counter() - t0:.1f} s")
     t1 = time.perf_counter()
     tracker.warmup()
-    print(f"compiled kernels in {time.perf_counter() - t1:.1f} s (numba caches them: the next "
-          f"run starts in seconds); tracking {len(scene)} frames")
+    print(f"kernels ready in {time.perf_counter() - t1:.1f} s (compiled on the first run, then "
+          f"cached by numba); tracking {len(scene)} frames")
     frames = list(render_scene(scene, args.noise, seed=1))
     layout = BvhLayout.from_skeleton(tracker.skeleton, "cm")
     angle_err, joint_err, totals, ok = [], [], [], 0
