@@ -1,0 +1,23 @@
+"""The paper's cross-validation and ablation on one held-out CMU walk (slow: --runslow).
+
+Bounds are loose against the measured figures (README: 16_16 MPJPE 25 mm), so a regression in
+any stage (forest, markers, KNN, prior, solver) fails it, noise does not.
+"""
+
+import pytest
+
+from edgemocap.evaluation import run_motion
+
+pytestmark = pytest.mark.slow
+
+
+def test_crossval_and_ablation_on_a_held_out_walk(shared_mocap):
+    amc = shared_mocap / "cmu" / "16" / "16_16.amc"
+    asf = shared_mocap / "cmu" / "16" / "16.asf"
+    full = run_motion(amc, asf, "all three terms", max_frames=60, motion_name="16/16_16.amc")
+    ik = run_motion(amc, asf, "markers only (IK)", max_frames=60, motion_name="16/16_16.amc")
+    s_full, s_ik = full.summary(), ik.summary()
+    assert s_full["tracked_pct"] >= 95
+    assert s_full["mpjpe_mm"] < 50
+    assert s_full["map10_pct"] > 85
+    assert s_full["angle_err_deg"] < s_ik["angle_err_deg"]  # the prior helps, as in the paper
