@@ -64,8 +64,12 @@ class MarkerParams:
     bandwidth_m: tuple = tuple(BANDWIDTH_M)
     push_back: bool = True
     push_back_m: tuple = tuple(PUSH_BACK_M)
+    # the previous marker's mode wins unless another mode is this many times denser
+    previous_stickiness: float = 1.5  # chosen on tuning motions, not the held-out ones
 
     def __post_init__(self):
+        if not (np.isfinite(self.previous_stickiness) and self.previous_stickiness >= 1.0):
+            raise ConfigError("markers.previous_stickiness must be a finite number >= 1")
         for name in ("prob_threshold", "min_support_m2", "tolerance_m", "merge_fraction"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -124,8 +128,10 @@ def _density_step(xs, ws, m, inv2h2, cut2, new_m):
 
 @jit
 def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, prev, has_prev, push,
-              min_support, min_points, out_pos):
-    """Marker of part k; returns (present, confidence) and writes out_pos[k]."""
+              min_support, min_points, stick, out_pos):
+    """Marker of part k; returns (present, confidence) and writes out_pos[k]. The mode reached
+    from the previous marker wins unless another is `stick` times denser (temporal stickiness:
+    a forest that labels both legs "left" for a frame should not make the marker jump)."""
     n = points.shape[0]
     m_k = 0
     for i in range(n):
@@ -181,6 +187,7 @@ def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, pre
     inv2h2 = 0.5 / h2
     cut2 = (_CUTOFF_SIGMAS * h) ** 2
     best_den = -1.0
+    best_score = -1.0
     best_m = np.zeros(3)
     m = np.empty(3)
     new_m = np.empty(3)
@@ -212,7 +219,9 @@ def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, pre
             modes[n_modes] = m
             n_modes += 1
         den = _density_step(xs, ws, m, inv2h2, cut2, new_m)
-        if den > best_den:
+        score = den * stick if (has_prev and s == 0) else den
+        if score > best_score:
+            best_score = score
             best_den = den
             best_m[:] = m
     if best_den <= 0.0:
@@ -225,10 +234,11 @@ def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, pre
 
 @jit
 def _markers(points, probs, area, thr, bandwidth, n_seeds, max_iter, tol, merge, prev_pos, prev_ok,
-             push, min_support, min_points, out_pos, out_present, out_conf):
+             push, min_support, min_points, stick, out_pos, out_present, out_conf):
     for k in range(bandwidth.shape[0]):
         ok, conf = _one_part(points, probs, area, k, thr, bandwidth[k], n_seeds, max_iter, tol,
-                             merge, prev_pos[k], prev_ok[k], push[k], min_support, min_points, out_pos)
+                             merge, prev_pos[k], prev_ok[k], push[k], min_support, min_points,
+                             stick, out_pos)
         out_present[k] = ok
         out_conf[k] = conf
         if not ok:
@@ -267,7 +277,8 @@ def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
     _markers(points, probs, area, np.float32(p.prob_threshold), np.asarray(p.bandwidth_m, np.float64),
              int(p.n_seeds), int(p.max_iterations), float(p.tolerance_m), float(p.merge_fraction),
              prev_pos, prev_ok, push,
-             float(p.min_support_m2), int(p.min_points), pos, present, conf)
+             float(p.min_support_m2), int(p.min_points), float(p.previous_stickiness), pos,
+             present, conf)
     return Markers(pos, present, conf)
 
 

@@ -36,9 +36,10 @@ def markers(points, probs, area, params, previous=None):
             den = kw.sum()
             return den, ((kw[:, None] * xs).sum(0) / den if den > 0 else m)
 
-        best = (-1.0, None)
+        best = (-1.0, None, -1.0)  # (density, mode, score)
         modes = []  # converged modes of earlier seeds: a seed reaching one of them stops
-        for m in seeds:
+        from_previous = previous is not None and previous.present[k]
+        for s_index, m in enumerate(seeds):
             m = np.array(m, float)
             merged = converged = False
             for _ in range(params.max_iterations):
@@ -56,8 +57,10 @@ def markers(points, probs, area, params, previous=None):
             if converged:
                 modes.append(m)
             den, _ = density(m)
-            if den > best[0]:
-                best = (den, m)
+            # the previous marker's mode (seed 0) is preferred unless another is much denser
+            score = den * params.previous_stickiness if (from_previous and s_index == 0) else den
+            if score > best[2]:
+                best = (den, m, score)
         m = best[1]
         pos[k] = m + push * m / np.linalg.norm(m)
         present[k] = True
