@@ -66,6 +66,29 @@ def knee_heights(points: dict) -> dict:
     return out
 
 
+def elbow_points(points: dict) -> dict:
+    """{humerus: elbow point}: midway between the outer end of the upper-arm labels and the
+    inner end of the lower-arm labels, along the line from one shoulder to the other."""
+    out = {}
+    ls, rs = points["l_shoulder"], points["r_shoulder"]
+    if len(ls) < 20 or len(rs) < 20:
+        return out
+    axis = ls.mean(axis=0) - rs.mean(axis=0)  # towards the performer's left
+    axis[1] = 0.0
+    if np.linalg.norm(axis) < 0.1:
+        return out
+    axis /= np.linalg.norm(axis)
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        upper, lower = points[f"{side}_upper_arm"], points[f"{side}_lower_arm"]
+        if len(upper) < 30 or len(lower) < 30:
+            continue
+        pu, pl = sign * (upper @ axis), sign * (lower @ axis)
+        outer = upper[pu >= np.percentile(pu, 90)].mean(axis=0)
+        inner = lower[pl <= np.percentile(pl, 10)].mean(axis=0)
+        out[f"{side}humerus"] = 0.5 * (outer + inner)
+    return out
+
+
 def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
               log: Callable[[str], None] = print, seed: int = 0) -> FitResult:
     """Run on frames until N_FRAMES still T-pose frames are seen; returns the fit.
@@ -136,5 +159,5 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     fit = fit_actor(standard, bundled_skeleton_prior(), markers, present,
                     measured_height=measured, initial_lengths=initial, limb_radii=radii,
                     default_offsets=scale * default_marker_offsets(tpose=True),
-                    joint_heights=knee_heights(points))
+                    joint_heights=knee_heights(points), joint_spans=elbow_points(points))
     return fit

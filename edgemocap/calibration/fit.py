@@ -139,7 +139,8 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
               limb_radii: dict | None = None, gamma: float = GAMMA,
               offset_weight: float = 2.0, initial_weight: float = 2.0,
               default_offsets: np.ndarray | None = None,
-              joint_heights: dict | None = None) -> FitResult:
+              joint_heights: dict | None = None,
+              joint_spans: dict | None = None) -> FitResult:
     """Fit from T-pose markers in the WORLD frame: markers (T, 15, 3), present (T, 15).
 
     default_offsets: (15, 3) the typical marker offsets v0 that v is pulled towards (zeros when
@@ -147,6 +148,9 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
     joint_heights: {bone: measured height (m) of that bone's END above the floor}, e.g. the
     knees where upper- and lower-leg labels meet: they split femur and tibia, which the
     markers alone leave loose.
+    joint_spans: {bone: measured world point of that bone's END}, used only along the T-pose's
+    arm axis (the performer's left, from the current heading), e.g. the elbows where upper-
+    and lower-arm labels meet: they split humerus and radius.
     """
     offsets_prior = (np.zeros(3 * N_PARTS) if default_offsets is None
                      else np.asarray(default_offsets, dtype=np.float64).reshape(-1))
@@ -219,6 +223,13 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
             row[n_s + n_v + 1] = 5.0
             rows.append(row)
             rhs.append(5.0 * height)
+        left_axis = rot[:, 0]  # the body's +x (its left) in the world at heading theta
+        for bone, point in (joint_spans or {}).items():
+            row = np.zeros(n_unknown)
+            row[:n_s] = 5.0 * _chain_to(base, base.index(bone), 1.0)[0] @ expand
+            row[n_s + n_v:n_s + n_v + 3] = 5.0 * left_axis
+            rows.append(row)
+            rhs.append(5.0 * float(left_axis @ np.asarray(point, dtype=np.float64)))
         solution, *_ = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)
         # re-estimate the heading by yaw Procrustes of the model points onto the markers
         s_full = expand @ solution[:n_s]
