@@ -456,3 +456,12 @@ class Daemon:
         if self.fatal_error is not None:
             raise self.fatal_error
         return self.stats
+
+
+def run_in_foreground(config: DaemonConfig, log_level: str) -> DaemonStats:
+    """What `edgemocap daemon` and `edgemocap track` share: log to stderr, stop on SIGINT or
+    SIGTERM, run until the stream ends; returns the statistics."""
+    logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    daemon = Daemon(config)
+    daemon.install_signal_handlers()
+    return daemon.run()

@@ -205,18 +205,19 @@ def save_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
     ax.axhline(2.5, color="k", ls="--", lw=0.8, label="paper: 2.5 deg")
     ax.set_ylabel("mean angle error (deg)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out_dir / "per_joint_angle_error.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out_dir / "per_joint_angle_error.png"))
     fig, ax = plt.subplots(figsize=(10, 4))
     for r in results:
         ax.plot(np.nanmean(r.angle_err_deg, axis=1), lw=0.9, label=f"{r.motion} / {r.condition}")
     ax.set_xlabel("frame")
     ax.set_ylabel("mean angle error (deg)")
     ax.legend(fontsize=6)
-    fig.tight_layout()
-    paths.append(out_dir / "angle_error_over_time.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(plt, fig, out_dir / "angle_error_over_time.png"))
     return paths
+
+
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 
 from edgemocap.config import load_daemon_config
 
@@ -16,14 +15,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edgemocap.daemon import Daemon
+    from edgemocap.daemon import run_in_foreground
 
     config = load_daemon_config(args.config)
-    logging.basicConfig(level=args.log_level or config.daemon.log_level,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    daemon = Daemon(config)
-    daemon.install_signal_handlers()
-    stats = daemon.run()
+    stats = run_in_foreground(config, args.log_level or config.daemon.log_level)
     print(f"processed {stats.frames_processed} frames ({stats.frames_ok} ok), "
           f"dropped {stats.frames_dropped}, bad {stats.bad_frames}")
     return 0

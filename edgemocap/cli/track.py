@@ -7,7 +7,6 @@ Ctrl-C), configured from the command line instead of a TOML file.
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 from edgemocap.errors import ConfigError
@@ -61,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         TrackerConfig,
         VmcSinkConfig,
     )
-    from edgemocap.daemon import Daemon
+    from edgemocap.daemon import run_in_foreground
 
     sinks = SinksConfig(
         jsonl=JsonlSinkConfig(Path(args.jsonl)) if args.jsonl else None,
@@ -83,11 +82,7 @@ def run(args: argparse.Namespace) -> int:
         sinks=sinks,
         daemon=DaemonSettings(status_interval_s=5.0, max_reconnects=3, log_level=args.log_level),
     )
-    logging.basicConfig(level=args.log_level,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    daemon = Daemon(config)
-    daemon.install_signal_handlers()
-    stats = daemon.run()
+    stats = run_in_foreground(config, args.log_level)
     print(f"tracked {stats.frames_ok} of {stats.frames_processed} frames "
           f"(dropped {stats.frames_dropped}, bad {stats.bad_frames})")
     for path in (args.jsonl, args.bvh):
