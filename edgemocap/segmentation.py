@@ -14,7 +14,12 @@ Steps, all in the camera frame (OpenCV: x right, y down, z forward, metres):
    behind the performer stays separate. Each component's extent is measured in the world frame
    (height, width across, depth along); person-sized components near the image's centre line
    are scored by pixel count, with a bonus for overlap with the previous frame's mask.
-4. The winning component is brought back to full resolution (each pixel checked against its
+4. Components split off the winner by self-occlusion (a raised leg in front of the hips) are
+   merged back: touching it in the image (within 2 cells, across holes at the depth edge)
+   with a step under `merge_dz_m`, not behind its depth span by more than
+   `merge_depth_margin_m`, and the union still person-sized. A second person 0.5 m or more
+   behind fails the step or the span.
+5. The kept components are brought back to full resolution (each pixel checked against its
    grid cell's depth).
 
 World frame (`world_from_camera`): Y = floor normal (up), X = camera x projected onto the floor,
@@ -71,6 +76,12 @@ class SegmentationParams:
     max_center_offset: float = 0.85  # |column centroid - cx| / (width / 2)
     max_fill: float = 0.8  # components covering more of their image bounding box are boxes
     previous_bonus: float = 4.0  # score multiplier for full overlap with the previous mask
+    # self-occlusion can split the person (a kick: the raised leg in front of the hips cuts the
+    # upper body off); a component touching the chosen one across a step under merge_dz_m, not
+    # behind its depth span by more than merge_depth_margin_m, the union person-sized, joins it
+    merge_dz_m: float = 0.45
+    merge_depth_margin_m: float = 0.3
+    merge_min_cells: int = 12
 
     def __post_init__(self):
         for f in fields(self):
@@ -353,24 +364,31 @@ def _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask,
 
 
 @jit
-def _pixel_joins(z, i, j, label, zgrid, comp, dz0, dz1):
+def _kept(comp, keep, i, j):
+    k = comp[i, j]
+    return k >= 0 and keep[k]
+
+
+@jit
+def _pixel_joins(z, i, j, keep, zgrid, comp, dz0, dz1):
     h2, w2 = zgrid.shape
     for q in range(5):
         ii = i + _NEIGHBOUR_DI[q]
         jj = j + _NEIGHBOUR_DJ[q]
         if ii < 0 or jj < 0 or ii >= h2 or jj >= w2:
             continue
-        if comp[ii, jj] == label and _connected(z, zgrid[ii, jj], dz0, dz1):
+        if _kept(comp, keep, ii, jj) and _connected(z, zgrid[ii, jj], dz0, dz1):
             return True
     return False
 
 
 @jit
-def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp, label,
+def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp, keep,
                dz0, dz1, i0, i1, j0, j1, mask):
     """Full-resolution mask for grid cells i0:i1, j0:j1: a pixel joins when its own grid cell
-    or a 4-neighbour cell belongs to `label` at a connected depth (and it is off the floor).
-    Cells with no `label` among themselves and their neighbours are skipped whole.
+    or a 4-neighbour cell belongs to a kept component (`keep[id]`) at a connected depth (and
+    it is off the floor). Cells with no kept component among themselves and their neighbours
+    are skipped whole.
     Returns (n_pixels, top, left, bottom, right) with bottom/right exclusive."""
     h, w = depth.shape
     h2, w2 = zgrid.shape
@@ -378,11 +396,11 @@ def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid
     top, left, bottom, right = h, w, 0, 0
     for i in range(i0, i1):
         for j in range(j0, j1):
-            near = comp[i, j] == label
+            near = _kept(comp, keep, i, j)
             if not near:
-                near = ((i > 0 and comp[i - 1, j] == label) or (i + 1 < h2 and comp[i + 1, j] == label)
-                        or (j > 0 and comp[i, j - 1] == label)
-                        or (j + 1 < w2 and comp[i, j + 1] == label))
+                near = ((i > 0 and _kept(comp, keep, i - 1, j)) or (i + 1 < h2 and _kept(comp, keep, i + 1, j))
+                        or (j > 0 and _kept(comp, keep, i, j - 1))
+                        or (j + 1 < w2 and _kept(comp, keep, i, j + 1)))
             if not near:
                 continue
             for r in range(2 * i, min(2 * i + 2, h)):
@@ -391,7 +409,7 @@ def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid
                     z = depth[r, c]
                     if not (z > 0.0 and z < max_depth):
                         continue
-                    if not _pixel_joins(z, i, j, label, zgrid, comp, dz0, dz1):
+                    if not _pixel_joins(z, i, j, keep, zgrid, comp, dz0, dz1):
                         continue
                     if has_floor:
                         bx = (c - cx) / fx
@@ -409,18 +427,21 @@ def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid
 
 
 @jit
-def _choose_component(stats, width, cx, limits):
-    """Index of the best person-like component, or -1. limits: min_cells, min/max height,
-    max width, max depth extent, max centre offset, max fill, previous bonus."""
+def _choose_component(stats, width, cx, limits, min_height, excluded):
+    """Index of the best person-like component at least `min_height` tall and not
+    `excluded`, or -1. limits: min_cells, min/max height, max width, max depth extent, max
+    centre offset, max fill, previous bonus."""
     best = -1
     best_score = -1.0
     for k in range(stats.shape[0]):
+        if excluded[k]:
+            continue
         s = stats[k]
         count = 2.0 * s[0]  # stats visit every second grid row
         if count < limits[0]:
             continue
         height = s[9] - s[8]
-        if height < limits[1] or height > limits[2]:
+        if height < min_height or height > limits[2]:
             continue
         if s[7] - s[6] > limits[3] or s[11] - s[10] > limits[4]:
             continue
@@ -440,26 +461,91 @@ def _choose_component(stats, width, cx, limits):
 
 
 @jit
+def _merge_split_parts(zgrid, comp, stats, label, limits, merge):
+    """keep[id]: the chosen component and those self-occlusion split off it (module doc, step
+    4). merge: merge_dz, depth margin, min cells. Returns (keep, union grid box r0, r1, c0, c1)."""
+    n_comp = stats.shape[0]
+    h2, w2 = zgrid.shape
+    keep = np.zeros(n_comp, np.bool_)
+    keep[label] = True
+    # smallest depth step from the chosen component to each other one, over image neighbours
+    # up to 2 cells away (the sensor leaves holes along depth edges)
+    step = np.full(n_comp, np.inf)
+    s = stats[label]
+    for i in range(max(0, int(s[2]) - 2), min(h2, int(s[3]) + 3)):
+        for j in range(max(0, int(s[4]) - 2), min(w2, int(s[5]) + 3)):
+            if comp[i, j] != label:
+                continue
+            z = zgrid[i, j]
+            for q in range(1, 5):
+                for dist in range(1, 3):
+                    ii = i + dist * _NEIGHBOUR_DI[q]
+                    jj = j + dist * _NEIGHBOUR_DJ[q]
+                    if ii < 0 or jj < 0 or ii >= h2 or jj >= w2:
+                        break
+                    k = comp[ii, jj]
+                    if k == label:
+                        break
+                    if k >= 0:
+                        d = abs(zgrid[ii, jj] - z)
+                        if d < step[k]:
+                            step[k] = d
+                        break
+    box = s.copy()
+    for k in range(n_comp):
+        if k == label or step[k] >= merge[0] or 2.0 * stats[k, 0] < merge[2]:
+            continue
+        t = stats[k]
+        if t[11] < box[10] - merge[1]:
+            continue  # behind the person's depth span (world z points towards the camera);
+            # in front is allowed: a leg kicked towards the camera, the union's extent decides
+        height = max(box[9], t[9]) - min(box[8], t[8])
+        across = max(box[7], t[7]) - min(box[6], t[6])
+        along = max(box[11], t[11]) - min(box[10], t[10])
+        if height > limits[2] or across > limits[3] or along > limits[4]:
+            continue
+        keep[k] = True
+        for q in range(2, 12, 2):
+            box[q] = min(box[q], t[q])
+            box[q + 1] = max(box[q + 1], t[q + 1])
+    return keep, box[2], box[3], box[4], box[5], box[9] - box[8]
+
+
+@jit
 def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has_prev, margin,
-             max_depth, dz0, dz1, eight, limits, zgrid, comp, parent, mask):
-    """Grid candidates -> components -> choice -> full-resolution mask, in one call.
-    Returns (n_pixels, top, left, bottom, right)."""
+             max_depth, dz0, dz1, eight, limits, merge, zgrid, comp, parent, mask):
+    """Grid candidates -> components -> choice -> merge of split parts -> full-resolution
+    mask, in one call. Returns (n_pixels, top, left, bottom, right)."""
     _h, w = depth.shape
     _grid_candidates(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid)
     n_comp = _components(zgrid, dz0, dz1, eight, parent, comp)
     stats = _component_stats(zgrid, comp, n_comp, fx, fy, cx, cy, rot, trans, prev_mask, has_prev)
-    label = _choose_component(stats, w, cx, limits)
-    if label < 0:
-        return 0, 0, 0, 0, 0
-    s = stats[label]
+    # a person split by self-occlusion may have no part of full height: parts of half the
+    # height are tried too, best first, and the first whose merged union is tall enough wins
+    excluded = np.zeros(n_comp, np.bool_)
+    label = _choose_component(stats, w, cx, limits, limits[1], excluded)
+    if label >= 0:
+        keep, r0, r1, c0, c1, _height = _merge_split_parts(zgrid, comp, stats, label, limits, merge)
+    else:
+        for _attempt in range(4):
+            label = _choose_component(stats, w, cx, limits, 0.5 * limits[1], excluded)
+            if label < 0:
+                return 0, 0, 0, 0, 0
+            keep, r0, r1, c0, c1, height = _merge_split_parts(zgrid, comp, stats, label, limits,
+                                                              merge)
+            if height >= limits[1]:
+                break
+            excluded[label] = True
+        else:
+            return 0, 0, 0, 0, 0
     h2, w2 = zgrid.shape
     # stats visited every second grid row: widen the row range by 2 cells
-    i0 = max(0, int(s[2]) - 2)
-    i1 = min(h2, int(s[3]) + 3)
-    j0 = max(0, int(s[4]) - 1)
-    j1 = min(w2, int(s[5]) + 2)
+    i0 = max(0, int(r0) - 2)
+    i1 = min(h2, int(r1) + 3)
+    j0 = max(0, int(c0) - 1)
+    j1 = min(w2, int(c1) + 2)
     return _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid, comp,
-                      label, dz0, dz1, i0, i1, j0, j1, mask)
+                      keep, dz0, dz1, i0, i1, j0, j1, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -624,7 +710,9 @@ def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
     n_pixels, top, left, bottom, right = _segment(
         depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, world[:3, :3].copy(),
         world[:3, 3].copy(), prev_mask, has_prev, p.floor_margin_m, p.max_depth_m,
-        p.connect_dz_m, p.connect_dz_per_m, p.eight_connected, limits, buf.zgrid, buf.comp, buf.parent, mask)
+        p.connect_dz_m, p.connect_dz_per_m, p.eight_connected, limits,
+        np.array([p.merge_dz_m, p.merge_depth_margin_m, p.merge_min_cells], np.float64),
+        buf.zgrid, buf.comp, buf.parent, mask)
     return Segmentation(mask, plane, world, int(n_pixels), (int(top), int(left), int(bottom),
                         int(right)), floor_count)
 

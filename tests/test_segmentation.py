@@ -135,3 +135,40 @@ def test_bad_inputs():
     # an empty frame is not an error
     seg = segment_person(np.zeros((480, 640), np.float32), INTR)
     assert seg.n_pixels == 0 and seg.floor_plane is None
+
+
+def test_person_split_by_a_kick_is_merged_back(shared_mocap):
+    """CMU 135_07 (mawashigeri): at frame 7 the raised leg in front of the hips cuts the upper
+    body off the legs (depth steps beyond the connectivity threshold); at frame 51 the person
+    falls apart into parts each under the minimum height. Both must be one person again."""
+    from dataclasses import replace
+
+    from edgemocap.body.scene import prepare_motion, render_scene
+    from edgemocap.evaluation import frame_camera, on_treadmill
+
+    amc = shared_mocap / "cmu/135/135_07.amc"
+    # the camera placement depends on the whole clip: the 120 frames `edgemocap eval` renders
+    scene = on_treadmill(prepare_motion(amc, amc.parent / "135.asf", fps=30.0, max_frames=120))
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+    intr = scene.camera.intrinsics
+    no_merge = SegmentationParams(merge_dz_m=0.0)
+    prev = prev_plain = None
+    for i, (depth, labels, _truth, _t) in enumerate(render_scene(scene, "kinect", seed=0)):
+        seg = segment_person(depth, intr, prev)
+        plain = segment_person(depth, intr, prev_plain, no_merge)
+        prev, prev_plain = seg, plain
+        if i > 51:
+            break
+        if i not in (7, 51):
+            continue
+        # off-floor person pixels (the floor margin takes the soles)
+        truth = (labels > 0) & _above_floor(depth, intr, seg.floor_plane, 0.10)
+        assert (seg.mask & truth).sum() > 0.92 * truth.sum(), i
+        assert (plain.mask & truth).sum() < 0.6 * truth.sum(), i  # the failure this guards
+
+
+def _above_floor(depth, intr, plane, margin):
+    rows, cols = np.indices(depth.shape)
+    x = (cols - intr.cx) / intr.fx * depth
+    y = (rows - intr.cy) / intr.fy * depth
+    return (plane[0] * x + plane[1] * y + plane[2] * depth + plane[3]) > margin
