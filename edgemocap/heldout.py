@@ -13,3 +13,16 @@ HELD_OUT_MOTIONS = (
     "cmu/16/16_02.amc",  # jump
     "cmu/05/05_02.amc",  # dance, expressive arms
 )
+
+# Parameters (mean-shift bandwidths, stickiness, solver weights) are chosen on these, so the
+# held-out figures stay unbiased. They are in the forest's training set, which flatters the
+# labels a little; the choice of one parameter against another is what they are for.
+TUNING_MOTIONS = (
+    "cmu/02/02_02.amc",  # walk
+    "cmu/16/16_32.amc",  # walk
+    "cmu/127/127_04.amc",  # walk to run
+    "cmu/127/127_19.amc",  # run, quick stop
+    "cmu/135/135_07.amc",  # kick (mawashigeri)
+    "cmu/49/49_02.amc",  # jump, hop on one foot
+    "cmu/05/05_04.amc",  # dance
+)

@@ -43,9 +43,17 @@ from edgemocap.errors import ConfigError
 from edgemocap.frames import BODY_PARTS, N_PARTS, CameraIntrinsics, Markers
 
 # per part, BODY_PARTS order: head, neck, l/r shoulder, l/r upper arm, l/r lower arm, torso,
-# l/r waist, l/r upper leg, l/r lower leg
-BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.06, 0.06, 0.12, 0.08, 0.08, 0.08,
-                        0.08, 0.07, 0.07])
+# l/r waist, l/r upper leg, l/r lower leg.
+# The lower leg carries the foot and the lower arm the hand: with a narrow kernel their mode
+# jumps between shin and foot (hand) from frame to frame (lower-leg marker 10-14 cm from the
+# anchor even on true labels). A wide kernel makes the mode the part's centroid minus far
+# outliers; the offset to the anchor is then steady and data/marker_bias.json absorbs it.
+# Chosen on the tuning motions (edgemocap eval, heldout.TUNING_MOTIONS, 120 frames each):
+# lower legs 0.07 -> 0.14 / 0.20 / 0.28 / 0.40 m: mean angle error 10.1 -> 9.6 / 9.2 / 8.8 /
+# 8.9 deg; lower arms 0.06 -> 0.12 m with it: 8.8 -> 8.7 deg, better on 6 of 7 motions;
+# upper legs 0.16 m did worse (9.0 deg).
+BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.12, 0.12, 0.12, 0.08, 0.08, 0.08,
+                        0.08, 0.28, 0.28])
 # approximate radius of each part (adult): how far the surface mode sits in front of the bone
 PUSH_BACK_M = np.array([0.09, 0.05, 0.05, 0.05, 0.045, 0.045, 0.035, 0.035, 0.10, 0.08, 0.08,
                         0.07, 0.07, 0.05, 0.05])

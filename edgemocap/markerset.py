@@ -54,6 +54,12 @@ PART_BONES: dict[str, tuple[str, ...]] = {
 }
 
 
+def mirrored_part(part: str) -> str:
+    """The body part on the other side ("l_upper_arm" <-> "r_upper_arm"); central parts map to themselves."""
+    side = {"l_": "r_", "r_": "l_"}.get(part[:2])
+    return side + part[2:] if side else part
+
+
 def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None) -> PointSet:
     """The 15 marker anchors as a PointSet for `PointKinematics`.
 

@@ -8,6 +8,11 @@ previous poses and of the solution is small, so their root Euler angles can be a
 differenced and optimised without gimbal lock or +-pi wraps; the pose is mapped back to the
 world at the end (`edgemocap.prior.transform_root`, matrices, not angle sums).
 
+Left/right duplicates: while tracking, two markers of a lateral pair (l/r shoulder, arms,
+waist, legs) on the same blob mean the forest labelled one limb both sides; the one the
+previous pose predicts farther away is dropped (`drop_duplicate_sides`): a wrong marker
+costs the solver more than a missing one.
+
 States: "init" on the first frame and after a loss (start from the best aligned database match,
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
 "lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
@@ -23,8 +28,8 @@ import numpy as np
 
 from edgemocap import knn as knn_mod
 from edgemocap import prior as prior_mod
-from edgemocap.frames import N_PARTS, Markers
-from edgemocap.markerset import anchor_points
+from edgemocap.frames import BODY_PARTS, N_PARTS, Markers
+from edgemocap.markerset import anchor_points, mirrored_part
 from edgemocap.prior import fit_local_model, heading, transform_root
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
@@ -38,6 +43,8 @@ class EstimatorParams:
     KNN distance; min_present: fewer present markers = lost; lost_residual_m: median marker
     residual (metres) above which tracking is declared lost; init_candidates: database matches
     tried as starting poses when (re)initialising (the best solve is kept).
+    side_check / side_duplicate_m: drop one of two lateral markers on one blob while tracking
+    (`drop_duplicate_sides`).
 
     single_thread_blas: limit BLAS/LAPACK to one thread for the whole process (threadpoolctl),
     on purpose. The only BLAS work per frame is the local model's eigendecompositions (20 x 20
@@ -57,6 +64,8 @@ class EstimatorParams:
     min_present: int = 6
     lost_residual_m: float = 0.12
     init_candidates: int = 3
+    side_check: bool = True
+    side_duplicate_m: float = 0.06
     single_thread_blas: bool = True
     solver: SolverParams = field(default_factory=SolverParams)
 
@@ -77,7 +86,8 @@ class EstimateResult:
     ok: a pose was produced and fits the markers. residual_m: median |f_i(q) - a_i| over present
     markers (NaN if not solved). timings_ms: {knn, prior, solve}. n_iterations: LM
     linearisations. state: "init" | "ok" | "lost". k, b: the local model chosen.
-    neighbours: (K,) database rows found by the KNN search."""
+    neighbours: (K,) database rows found by the KNN search. side_fixes: lateral markers
+    `drop_duplicate_sides` dropped this frame."""
 
     pose: np.ndarray
     ok: bool
@@ -88,6 +98,34 @@ class EstimateResult:
     k: int = 0
     b: int = 0
     neighbours: np.ndarray | None = None
+    side_fixes: int = 0
+
+
+LATERAL_PAIRS = tuple((BODY_PARTS.index(p), BODY_PARTS.index(mirrored_part(p)))
+                      for p in BODY_PARTS if p.startswith("l_"))
+
+
+def drop_duplicate_sides(positions: np.ndarray, present: np.ndarray, predicted: np.ndarray,
+                         duplicate_m: float = 0.06):
+    """`present` with one marker of each lateral pair (l, r) dropped where both lie within
+    `duplicate_m` of each other: the forest labelled one limb both sides (crossing legs seen
+    from the side), so one of them is wrong; the one whose `predicted` (15, 3) position is
+    farther from the blob goes. Returns (present copy, n_dropped).
+
+    Measured on the tuning motions (edgemocap eval, 120 frames each): mean angle error 8.51 ->
+    8.30 deg, MPJPE 66 -> 60 mm; 4 or 10 cm did worse (8.51, 8.35 deg). Swapping a pair that
+    fits the prediction better swapped gained nothing (8.30 deg with or without it) and lost
+    at a 0.5 margin (8.66 deg): it also keeps a wrong pose wrong, so it is not done.
+    """
+    ok = np.array(present, dtype=bool, copy=True)
+    dropped = 0
+    for left, right in LATERAL_PAIRS:
+        if ok[left] and ok[right] and np.sum((positions[left] - positions[right]) ** 2) < duplicate_m ** 2:
+            blob = 0.5 * (positions[left] + positions[right])
+            near_left = np.sum((blob - predicted[left]) ** 2) < np.sum((blob - predicted[right]) ** 2)
+            ok[right if near_left else left] = False
+            dropped += 1
+    return ok, dropped
 
 
 _BLAS_LIMITED = []
@@ -148,6 +186,11 @@ class PoseEstimator:
         if int(present.sum()) < p.min_present:
             return self._lost(np.nan, {"knn": 0.0, "prior": 0.0, "solve": 0.0}, 0)
         tracking = self.tracking
+        n_side_fixes = 0
+        if tracking and p.side_check:
+            predicted = self.solver.positions(self._history[-1])
+            present, n_side_fixes = drop_duplicate_sides(positions, present, predicted,
+                                                         p.side_duplicate_m)
         smooth = tracking and len(self._history) >= 2
         prev1 = self._history[-1] if smooth else None
         prev2 = self._history[-2] if smooth else None
@@ -204,7 +247,8 @@ class PoseEstimator:
         self._history = (self._history + [pose])[-2:]
         self._last_pose = pose
         return EstimateResult(pose.copy(), True, residual, timings, n_iter,
-                              "ok" if tracking else "init", model.k, model.b, found.indices)
+                              "ok" if tracking else "init", model.k, model.b, found.indices,
+                              n_side_fixes)
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
         self._history = []

@@ -242,3 +242,19 @@ def test_skeleton_from_asf_body(tmp_path):
     q[dof_index("ltibia", "rx")] = 1.0
     prims = body_primitives(skeleton, q)
     assert np.isfinite(prims.p0).all() and len(prims) > 25
+
+
+def test_part_centres_are_volume_weighted_midpoints():
+    from edgemocap.body.model import Primitives
+
+    eye = np.tile(np.eye(3), (3, 1, 1))
+    prims = Primitives(p0=np.array([[0.0, 0, 0], [0, 0, 1], [5, 5, 5]]),
+                       p1=np.array([[0.0, 0, 1], [0, 0, 3], [5, 5, 6]]),
+                       radii=np.array([[0.1, 0.1], [0.1, 0.1], [0.2, 0.1]]), axes=eye,
+                       labels=np.array([1, 1, 3], np.uint8), bones=np.zeros(3, np.int32))
+    c = prims.part_centres()
+    # part 1: segments of length 1 and 2 (same radius): volumes ~ L + 4/3 r
+    v1, v2 = 1 + 0.4 / 3, 2 + 0.4 / 3
+    np.testing.assert_allclose(c[0], [0, 0, (0.5 * v1 + 2 * v2) / (v1 + v2)])
+    np.testing.assert_allclose(c[2], [5, 5, 5.5])
+    assert np.isnan(c[1]).all() and c.shape == (15, 3)

@@ -107,3 +107,25 @@ def test_warmup_compiles_every_kernel(setup):
     assert states == ["init", "ok", "ok", "ok", "lost", "init"]
     after = {name: len(d.signatures) for name, d in _dispatchers().items()}
     assert after == before
+
+
+def test_one_blob_labelled_both_sides_keeps_the_side_the_pose_predicts():
+    from edgemocap.frames import BODY_PARTS
+    from edgemocap.pose_estimator import LATERAL_PAIRS, drop_duplicate_sides
+
+    assert len(LATERAL_PAIRS) == 6
+    rng = np.random.default_rng(0)
+    predicted = rng.normal(size=(15, 3))
+    positions = predicted + 0.01
+    present = np.ones(15, bool)
+    l_leg, r_leg = BODY_PARTS.index("l_lower_leg"), BODY_PARTS.index("r_lower_leg")
+    # both lower-leg markers on the right leg's blob, 3 cm apart
+    positions[l_leg] = predicted[r_leg] + [0.03, 0, 0]
+    positions[r_leg] = predicted[r_leg]
+    ok, dropped = drop_duplicate_sides(positions, present, predicted, duplicate_m=0.06)
+    assert dropped == 1 and not ok[l_leg] and ok[r_leg] and ok.sum() == 14
+    assert present.all()  # the input is not modified
+    # 10 cm apart: two limbs, both kept
+    positions[l_leg] = predicted[r_leg] + [0.10, 0, 0]
+    ok, dropped = drop_duplicate_sides(positions, present, predicted, duplicate_m=0.06)
+    assert dropped == 0 and ok.all()

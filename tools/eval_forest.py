@@ -2,9 +2,12 @@
 """Forest and marker accuracy on renders of held-out motions with unseen body shapes.
 
 Per-pixel part accuracy (argmax vs. the rendered label, over the person's classified pixels),
-marker error (distance from each marker to the same part's anchor on the true body, camera
-frame) and missing rate where the part is visible (>= 150 labelled pixels).
+marker error (distance from each marker to the same part's centre on the true body: the
+volume-weighted centroid of the part's body-model primitives, camera frame; the distance to
+the solver's anchor point is printed too), the share of markers nearer the mirrored part
+(left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
+       [--motions heldout|tuning]
 """
 
 import argparse
@@ -14,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from edgemocap.body.model import BodyShape
+from edgemocap.body.model import BodyModel, BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.evaluation import frame_camera
 from edgemocap.frames import BODY_PARTS, DepthFrame
-from edgemocap.heldout import HELD_OUT_MOTIONS
-from edgemocap.markerset import anchor_points
+from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
+from edgemocap.markerset import anchor_points, mirrored_part
 from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.tracker import Tracker
@@ -34,13 +37,19 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--mocap", default=str(Path(__file__).resolve().parents[2] / "shared/mocap"))
     ap.add_argument("--tpose", action="store_true", help="evaluate on T-pose frames only")
+    ap.add_argument("--motions", choices=("heldout", "tuning"), default="heldout",
+                    help="the held-out motions (reported) or the tuning ones (for choosing)")
     args = ap.parse_args(argv)
     tracker = Tracker.load(forest_path=args.forest)
     tracker.warmup()
     correct = total = 0
     conf = np.zeros((15, 15), np.int64)
-    marker_err, missing, visible = [], np.zeros(15), np.zeros(15)
-    for m_i, rel in enumerate(HELD_OUT_MOTIONS):
+    marker_err, anchor_err, missing, visible = [], [], np.zeros(15), np.zeros(15)
+    part_err = [[] for _ in BODY_PARTS]
+    mirror = np.array([BODY_PARTS.index(mirrored_part(n)) for n in BODY_PARTS])
+    swapped = np.zeros(15)
+    motions = HELD_OUT_MOTIONS if args.motions == "heldout" else TUNING_MOTIONS
+    for m_i, rel in enumerate(motions):
         amc = Path(args.mocap) / rel
         asf = sorted(amc.parent.glob("*.asf"))[0]
         shape = SHAPES[m_i % len(SHAPES)]
@@ -49,6 +58,7 @@ def main(argv=None):
                                max_frames=args.frames)
         scene = replace(scene, camera=frame_camera(scene))
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
+        body = BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))  # as rendered
         tracker.reset()
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
             obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))
@@ -63,20 +73,44 @@ def main(argv=None):
             np.add.at(conf, (lab[on_body] - 1, pred[on_body] - 1), 1)
             anchors = transform_points(scene.camera.camera_from_world,
                                        kin.positions(scene.poses[i]))
+            centres = transform_points(scene.camera.camera_from_world,
+                                       body.primitives(scene.poses[i]).part_centres())
             counts = np.bincount(labels.ravel(), minlength=16)[1:]
             vis = counts >= 150
             mk = obs.markers_camera
             visible += vis
             missing += vis & ~mk.present
             ok = vis & mk.present
-            marker_err.append(np.linalg.norm(mk.positions[ok] - anchors[ok], axis=1))
+            err_i = np.linalg.norm(mk.positions - centres, axis=1)
+            anchor_err.append(np.linalg.norm(mk.positions - anchors, axis=1)[ok])
+            # a left/right swap: the marker sits nearer the mirrored part's centre
+            err_mirror = np.linalg.norm(mk.positions - centres[mirror], axis=1)
+            swapped += ok & (mirror != np.arange(15)) & (err_mirror < 0.5 * err_i)
+            marker_err.append(err_i[ok])
+            for j in np.flatnonzero(ok):
+                part_err[j].append(err_i[j])
     err = np.concatenate(marker_err)
+    err_anchor = np.concatenate(anchor_err)
+    print(f"{args.motions} motions, {'T-pose' if args.tpose else 'motion'} frames")
     print(f"per-pixel accuracy {100 * correct / max(total, 1):.1f}% over {total} pixels")
-    print(f"marker error median {100 * np.median(err):.1f} cm, 90th pct "
+    print(f"marker error (to the part centre) median {100 * np.median(err):.1f} cm, 90th pct "
           f"{100 * np.percentile(err, 90):.1f} cm; missing where visible "
           f"{100 * missing.sum() / max(visible.sum(), 1):.1f}%")
+    print(f"marker to the solver's anchor point: median {100 * np.median(err_anchor):.1f} cm, "
+          f"90th pct {100 * np.percentile(err_anchor, 90):.1f} cm")
     per_part = conf.diagonal() / np.maximum(conf.sum(axis=1), 1)
     print("per part:", " ".join(f"{n}={100 * a:.0f}" for n, a in zip(BODY_PARTS, per_part)))
+    rates = conf / np.maximum(conf.sum(axis=1, keepdims=True), 1)
+    print("most confused as:", "; ".join(
+        f"{BODY_PARTS[j]}: " + ", ".join(f"{BODY_PARTS[c]} {100 * rates[j, c]:.0f}%"
+                                         for c in np.argsort(-rates[j])[1:3])
+        for j in range(15)))
+    print(f"{'part':12s} {'pixel %':>7s} {'median cm':>9s} {'p90 cm':>7s} {'missing %':>9s} {'L/R swap %':>10s}")
+    for j, name in enumerate(BODY_PARTS):
+        e = np.array(part_err[j]) if part_err[j] else np.full(1, np.nan)
+        n_ok = max(visible[j] - missing[j], 1)
+        print(f"{name:12s} {100 * per_part[j]:7.1f} {100 * np.median(e):9.1f} {100 * np.percentile(e, 90):7.1f} "
+              f"{100 * missing[j] / max(visible[j], 1):9.1f} {100 * swapped[j] / n_ok:10.1f}")
     return 0
 
 

@@ -103,6 +103,22 @@ class Primitives:
         return replace(self, p0=self.p0 @ rot.T + t, p1=self.p1 @ rot.T + t,
                        axes=np.ascontiguousarray(self.axes @ rot.T))
 
+    def part_centres(self, n_parts: int = 15) -> np.ndarray:
+        """(n_parts, 3) volume-weighted centroid of each part's primitives (label k -> row
+        k - 1), NaN for a part with none: "the part's centre on the true body"."""
+        length = np.linalg.norm(self.p1 - self.p0, axis=1)
+        r_min = self.radii.min(axis=1)
+        # scaled capsule: elliptic cylinder plus two half-ellipsoid caps; symmetric about its
+        # middle, so each primitive's centroid is its segment's midpoint
+        volume = np.pi * self.radii[:, 0] * self.radii[:, 1] * (length + 4.0 / 3.0 * r_min)
+        mid = 0.5 * (self.p0 + self.p1)
+        out = np.full((n_parts, 3), np.nan)
+        for k in range(1, n_parts + 1):
+            sel = self.labels == k
+            if sel.any():
+                out[k - 1] = (volume[sel, None] * mid[sel]).sum(axis=0) / volume[sel].sum()
+        return out
+
     def lowest_point(self, labels=None) -> float:
         """Lowest world y over the primitives (optionally only those with the given labels)."""
         keep = np.ones(len(self), bool) if labels is None else np.isin(self.labels, labels)
