@@ -44,7 +44,12 @@ from edgemocap.skeleton.skeleton import Skeleton
 # lambda_smooth alone makes it worse (with lambda_prior 0.2: 11.8 deg at 10, 22.8 at 100: the
 # constant-velocity prediction 2 q_-1 - q_-2 amplifies the noise of the previous estimates);
 # 0 is worse than 1 (7.0 vs 6.4 deg at lambda_prior 20), so it stays at 1.
-LAMBDA_PRIOR = 5.0
+# Re-chosen on rendered tracking of the tuning motions (edgemocap eval, heldout.TUNING_MOTIONS,
+# 120 frames, after the wide lower-limb kernels and the segmentation merge): lambda_prior 2 /
+# 5 / 10 / 20 / 40 gave 8.59 / 7.89 / 7.41 / 7.25 / 7.66 deg (MPJPE 52 / 51 / 48 / 48 / 54 mm);
+# 20 is best on 6 of 7 motions (the dance is better at 10). lambda_smooth 0.3 / 1 / 3 at 20:
+# 7.37 / 7.25 / 7.29 deg.
+LAMBDA_PRIOR = 20.0
 LAMBDA_MARKERS = 5.0
 LAMBDA_SMOOTH = 1.0
 SIGMA_M = 0.05
@@ -52,7 +57,7 @@ SIGMA_M = 0.05
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1; lambda_prior 5 here, see LAMBDA_PRIOR).
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; lambda_prior 20 here, see LAMBDA_PRIOR).
     use_prior / use_smooth switch terms off
     (ablation: markers only = IK; markers + prior; all three). max_iterations caps the
     linearisations per frame; LM stops when the energy decrease is below tolerance * E or below
