@@ -29,6 +29,11 @@ def default_forest_path() -> Path:
     return Path(str(resources.files("edgemocap") / "data" / "forest.npz"))
 
 
+def default_tpose_forest_path() -> Path:
+    """The T-pose forest calibration labels its frames with (`edgemocap train-forest --tpose`)."""
+    return Path(str(resources.files("edgemocap") / "data" / "forest_tpose.npz"))
+
+
 @dataclass(frozen=True)
 class TrackerOptions:
     """stride: forest pixel grid (3 = every 3rd row and column: half the forest time of 2 at
@@ -91,7 +96,18 @@ class Tracker:
         self.estimator = PoseEstimator(skeleton, poses, marker_offsets,
                                        replace(params, solver=solver))
         self._workspace = None
+        self._tpose_forest = None
         self.reset()
+
+    @property
+    def tpose_forest(self):
+        """The bundled T-pose forest (loaded on first use), or None when it is not installed."""
+        if self._tpose_forest is None:
+            from edgemocap.forest.model import load_forest
+
+            path = default_tpose_forest_path()
+            self._tpose_forest = load_forest(path) if path.exists() else False
+        return self._tpose_forest or None
 
     @staticmethod
     def load(actor_path=None, forest_path=None, database_path=None,
@@ -161,8 +177,6 @@ class Tracker:
 
         Updates the per-stream state (previous mask and markers). `timings` gets the stage ms.
         """
-        from edgemocap.forest.kernel import classify_pixels
-        from edgemocap.markers import find_markers
         from edgemocap.segmentation import segment_person
 
         timings = {} if timings is None else timings
@@ -182,14 +196,29 @@ class Tracker:
         if seg.n_pixels < self.options.min_person_pixels:
             self._markers = None
             return Observation(depth, seg, None, None, None)
+        obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings)
+        self._markers = obs.markers_camera
+        return obs
+
+    def relabel(self, frame: DepthFrame, obs: Observation, forest) -> Observation:
+        """`obs` (from `observe`) with parts and markers from another forest (calibration: the
+        T-pose forest), on the same segmentation; no stream state is read or changed."""
+        if obs.parts is None:
+            return obs
+        return self._parts_and_markers(frame, obs.depth, obs.segmentation, forest, None, {})
+
+    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings) -> Observation:
+        from edgemocap.forest.kernel import classify_pixels
+        from edgemocap.markers import find_markers
+
+        t1 = time.perf_counter()
         ws = self._workspace_for(*depth.shape)
-        parts = classify_pixels(self.forest, depth, seg.mask, ws, seg.bbox)
+        parts = classify_pixels(forest, depth, seg.mask, ws, seg.bbox)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
-                                   parts.stride, self._markers)
+                                   parts.stride, previous)
         timings["markers"] = (time.perf_counter() - t2) * 1e3
-        self._markers = markers_cam
         rot, trans = seg.world_from_camera[:3, :3], seg.world_from_camera[:3, 3]
         markers_world = Markers(markers_cam.positions @ rot.T + trans, markers_cam.present,
                                 markers_cam.confidence)

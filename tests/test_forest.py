@@ -275,3 +275,36 @@ def test_compact_layout_walks_like_the_node_table(scenes, fitted):
 
 def fitted_features(clf):
     return np.concatenate([e.tree_.feature[e.tree_.feature >= 0] for e in clf.estimators_])
+
+
+def test_merged_forest_is_the_mean_of_its_parts(scenes):
+    """Trees fitted on different renders, merged: probabilities are the mean of each part's."""
+    from edgemocap.forest.model import merge_forests
+
+    parts, classifiers = [], []
+    for k, (lo, hi) in enumerate(((0, 5), (5, 10))):
+        rng = np.random.default_rng(10 + k)
+        xs, ys = [], []
+        for d, lab, _ in scenes[lo:hi]:
+            rows, cols = sample_pixels(lab, 500, rng, d)
+            xs.append(feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE))
+            ys.append(lab[rows, cols])
+        clf = ExtraTreesClassifier(n_estimators=1 + k, max_depth=14, random_state=k).fit(
+            np.concatenate(xs), np.concatenate(ys))
+        classifiers.append(clf)
+        parts.append(export_sklearn_forest(clf, TABLE, leaf_dtype="float32"))
+    merged = merge_forests(parts, {"note": "merged"})
+    assert merged.n_trees == 3 and merged.meta == {"note": "merged"}
+    ws = ForestWorkspace(INTR.height, INTR.width, stride=1)
+    d, lab, _ = scenes[12]
+    out = classify_pixels(merged, d, lab > 0, ws)
+    x = feature_matrix(probe_image(d, lab > 0), out.rows, out.cols, TABLE)
+    want = np.zeros((out.n, 15))
+    for clf in classifiers:  # tree-weighted mean: predict_proba averages each forest's trees
+        p = np.zeros((out.n, 15))
+        p[:, clf.classes_.astype(int) - 1] = clf.predict_proba(x)
+        want += p * clf.n_estimators / 3
+    np.testing.assert_allclose(out.probs, want, atol=2e-6)
+    with pytest.raises(ValueError, match="feature table"):
+        merge_forests([parts[0], export_sklearn_forest(classifiers[1], make_feature_table(120, 70.0, seed=4),
+                                                       leaf_dtype="float32")])

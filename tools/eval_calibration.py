@@ -76,8 +76,11 @@ def main(argv=None):
         except Exception as exc:  # report, keep going
             print(f"{target:.2f} m: calibration failed: {exc}")
             continue
-        err = np.array([abs(fit.skeleton.lengths[truth.index(b)] - truth.lengths[truth.index(b)])
-                        for b in BONES])
+        signed = np.array([fit.skeleton.lengths[truth.index(b)] - truth.lengths[truth.index(b)]
+                           for b in BONES])
+        err = np.abs(signed)
+        print(f"{target:.2f} m girth {girth}: bone length error (cm, fitted - true) "
+              + " ".join(f"{b}={100 * e:+.1f}" for b, e in zip(BONES, signed)), flush=True)
         motion = [(d, t) for d, _, _, t in rendered[12:]]
         truths = [tr for _, _, tr, _ in rendered[12:]]
         mp_true, _ = track(motion, truth, default_marker_offsets(), intr, args.motion, truths)
@@ -88,7 +91,6 @@ def main(argv=None):
         rows.append((100 * rest_height(truth), girth, 100 * (fit.actor.height_m - rest_height(truth)),
                      100 * err.mean(), 100 * err.max(), BONES[int(err.argmax())], mp_true, mp_cal,
                      mp_std))
-        print(rows[-1], flush=True)
     print("\n| performer height (cm) | girth | height error (cm) | mean bone error (cm) | "
           "worst bone (cm) | MPJPE true skeleton (mm) | MPJPE calibrated (mm) | "
           "MPJPE standard (mm) |")

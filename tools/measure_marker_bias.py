@@ -3,7 +3,8 @@
 bone's frame, on synthetic renders (training motions, random performers and views).
 
 The median offset per part is the default marker offset v0 (edgemocap/data/marker_bias.json):
-the tracker uses it when no actor file is given and calibration pulls v towards it.
+the tracker uses it when no actor file is given and calibration pulls v towards it (`--tpose`:
+T-poses labelled as calibration labels them, with the T-pose forest when it is installed).
 Usage: python tools/measure_marker_bias.py [--views N] [-o FILE]
 """
 
@@ -69,9 +70,12 @@ def main(argv=None):
         depth, _ = renderer.render(body.primitives(q))
         depth = sensor.apply(depth, rng)
         tracker.reset()
-        obs = tracker.observe(DepthFrame(depth, intr, 0, 0.0))
+        frame = DepthFrame(depth, intr, 0, 0.0)
+        obs = tracker.observe(frame)
         if obs.markers_camera is None:
             continue
+        if args.tpose and tracker.tpose_forest is not None:  # calibration labels T-poses so
+            obs = tracker.relabel(frame, obs, tracker.tpose_forest)
         points = anchor_points(skel)
         anchors = PointKinematics(skel, points).positions(q)
         rot = forward_kinematics(skel, q).bone_rotation

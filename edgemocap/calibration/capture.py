@@ -54,21 +54,44 @@ def _part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
     return {name: world[(label == k) & sure & (z > 0)] for k, name in enumerate(BODY_PARTS)}
 
 
+def label_boundary(near: np.ndarray, far: np.ndarray) -> float | None:
+    """The cut c along a line that best separates two labels' coordinates (`near` below c,
+    `far` above): fewest points on the wrong side, the middle of the best run of cuts. A
+    decision stump, not percentiles: a few mislabelled pixels at the far end of a limb move
+    a 3rd percentile by centimetres but the stump's cut by nothing."""
+    if len(near) == 0 or len(far) == 0:
+        return None
+    values = np.concatenate([near, far])
+    order = np.argsort(values, kind="stable")
+    is_far = np.concatenate([np.zeros(len(near)), np.ones(len(far))])[order]
+    v = values[order]
+    # wrong(c after k points) = far points among the first k + near points after them
+    wrong = np.concatenate([[0.0], np.cumsum(is_far)]) + (len(near) - np.concatenate(
+        [[0.0], np.cumsum(1.0 - is_far)]))
+    best = np.flatnonzero(wrong == wrong.min())
+    k = int(best[len(best) // 2])
+    if k == 0:
+        return float(v[0])
+    if k == len(v):
+        return float(v[-1])
+    return float(0.5 * (v[k - 1] + v[k]))
+
+
 def knee_heights(points: dict) -> dict:
-    """{femur: knee height}: where the upper-leg labels end and the lower-leg labels begin
-    (mean of the lowest upper-leg and the highest lower-leg points), per side."""
+    """{femur: knee height}: where the lower-leg labels (below) give way to the upper-leg
+    labels (above), per side (`label_boundary` over the points' heights)."""
     out = {}
     for side in ("l", "r"):
         upper, lower = points[f"{side}_upper_leg"], points[f"{side}_lower_leg"]
         if len(upper) >= 50 and len(lower) >= 50:
-            out[f"{side}femur"] = 0.5 * (float(np.percentile(upper[:, 1], 3))
-                                         + float(np.percentile(lower[:, 1], 97)))
+            out[f"{side}femur"] = label_boundary(lower[:, 1], upper[:, 1])
     return out
 
 
 def elbow_points(points: dict) -> dict:
-    """{humerus: elbow point}: midway between the outer end of the upper-arm labels and the
-    inner end of the lower-arm labels, along the line from one shoulder to the other."""
+    """{humerus: elbow point}: where the upper-arm labels give way to the lower-arm labels
+    along the line from one shoulder to the other (`label_boundary`), as a world point on
+    that line through the upper-arm points' mean."""
     out = {}
     ls, rs = points["l_shoulder"], points["r_shoulder"]
     if len(ls) < 20 or len(rs) < 20:
@@ -82,10 +105,9 @@ def elbow_points(points: dict) -> dict:
         upper, lower = points[f"{side}_upper_arm"], points[f"{side}_lower_arm"]
         if len(upper) < 30 or len(lower) < 30:
             continue
-        pu, pl = sign * (upper @ axis), sign * (lower @ axis)
-        outer = upper[pu >= np.percentile(pu, 90)].mean(axis=0)
-        inner = lower[pl <= np.percentile(pl, 10)].mean(axis=0)
-        out[f"{side}humerus"] = 0.5 * (outer + inner)
+        cut = label_boundary(sign * (upper @ axis), sign * (lower @ axis))
+        centre = upper.mean(axis=0)
+        out[f"{side}humerus"] = centre + (sign * cut - centre @ axis) * axis
     return out
 
 
@@ -126,6 +148,11 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
             raise CalibrationError(f"no usable T-pose in the stream ({last_problem})")
     if len(window) < N_FRAMES:
         raise CalibrationError(f"no still T-pose within {timeout_s:.0f} s ({last_problem})")
+    # the still T-pose was found with the tracking forest; label it with the T-pose forest
+    # (trained on T-poses only: sharper upper/lower limb boundaries for knees and elbows)
+    tpose_forest = getattr(tracker, "tpose_forest", None)
+    if tpose_forest is not None:
+        window = [(f, tracker.relabel(f, o, tpose_forest)) for f, o in window]
     markers = np.stack([o.markers_world.positions for _, o in window])
     present = np.stack([o.markers_world.present for _, o in window])
     first_frame, first = window[0]

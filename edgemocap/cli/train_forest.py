@@ -1,8 +1,12 @@
 """`edgemocap train-forest`: retrain the bundled body-part forest from synthetic renders.
 
 Seeded and reproducible: the same options on the same machine give the same forest. The
-defaults are those of the shipped forest (about 15 minutes and 15 GB of memory on 2 cores:
-5.8 M pixels x 600 features in float32); `--views 800` gives a quick one for experiments.
+defaults are those of the shipped forest: each tree is fitted on its own `--views` renders
+(`--shared-views` fits all trees on one set, as scikit-learn would), so 4 trees see 24,000
+views while memory stays that of one set: ~15 GB (5.8 M pixels x 600 features in float32),
+about 9 minutes a tree on 2 cores. `--views 800 --trees 1` gives a quick one for experiments.
+`--tpose` trains the calibration forest (data/forest_tpose.npz) on held T-poses only: defaults
+2 trees of 2,000 views, a few minutes.
 """
 
 from __future__ import annotations
@@ -15,12 +19,18 @@ from pathlib import Path
 def add_arguments(parser) -> None:
     parser.add_argument("-o", "--output", default=None,
                         help="forest file (default: the bundled edgemocap/data/forest.npz)")
-    parser.add_argument("--views", type=int, default=6000, help="synthetic views to render")
+    parser.add_argument("--tpose", action="store_true",
+                        help="the T-pose forest for calibration (T-poses only; default output "
+                             "edgemocap/data/forest_tpose.npz, 2 trees of 2000 views)")
+    parser.add_argument("--views", type=int, default=None,
+                        help="synthetic views to render per tree (default 6000; 2000 with --tpose)")
     parser.add_argument("--pixels-per-view", type=int, default=1000)
     parser.add_argument("--features", type=int, default=600, help="candidate features")
     parser.add_argument("--max-offset", type=float, default=250.0,
                         help="largest probe offset, pixel*metres")
-    parser.add_argument("--trees", type=int, default=3)
+    parser.add_argument("--trees", type=int, default=None, help="default 4; 2 with --tpose")
+    parser.add_argument("--shared-views", action="store_true",
+                        help="fit every tree on the same renders (default: each tree its own)")
     parser.add_argument("--depth", type=int, default=22)
     parser.add_argument("--min-samples-leaf", type=int, default=5)
     parser.add_argument("--algorithm", choices=("extra", "random"), default="extra")
@@ -34,41 +44,68 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from edgemocap.forest.features import make_feature_table
-    from edgemocap.forest.model import save_forest
+    from edgemocap.forest.model import merge_forests, save_forest
     from edgemocap.forest.train import train_forest
-    from edgemocap.forest.views import training_views
+    from edgemocap.forest.views import ViewRanges, training_views
     from edgemocap.heldout import HELD_OUT_MOTIONS
     from edgemocap.posedb import load_pose_database
     from edgemocap.skeleton.standard import standard_skeleton
 
-    out = Path(args.output) if args.output else default_forest_path()
+    if args.views is None:
+        args.views = 2000 if args.tpose else 6000
+    if args.trees is None:
+        args.trees = 2 if args.tpose else 4
+    if args.views < 1 or args.trees < 1:
+        print("edgemocap train-forest: --views and --trees must be >= 1", file=sys.stderr)
+        return 2
+    ranges = ViewRanges(tpose_fraction=1.0) if args.tpose else ViewRanges()
+    out = Path(args.output) if args.output else (default_forest_path().with_name("forest_tpose.npz")
+                                                 if args.tpose else default_forest_path())
     db = load_pose_database(args.database)
     table = make_feature_table(args.features, args.max_offset, seed=args.seed)
-    views = training_views(db, standard_skeleton(), args.views, seed=args.seed,
-                           exclude_motions=HELD_OUT_MOTIONS)
     t0 = time.perf_counter()
+    # each tree its own renders (seed + 1000 k), or one set for all trees
+    rounds = [(args.seed + 1000 * k, 1) for k in range(args.trees)] if not args.shared_views \
+        else [(args.seed, args.trees)]
 
-    def progress(stage, done, total):
-        if stage == "features":
-            width = 30
-            filled = int(width * done / args.views)
-            sys.stderr.write(f"\rrendering + features [{'#' * filled}{'.' * (width - filled)}] "
-                             f"{done}/{args.views} views, {time.perf_counter() - t0:.0f} s")
-        elif stage == "fit" and done == 0:
-            sys.stderr.write(f"\nfitting {args.trees} trees (depth {args.depth}) ...")
-        else:
-            sys.stderr.write(f" done, {time.perf_counter() - t0:.0f} s total\n")
-        sys.stderr.flush()
+    def progress_for(label):
+        def progress(stage, done, total):
+            if stage == "features":
+                width = 30
+                filled = int(width * done / args.views)
+                sys.stderr.write(f"\r{label}rendering + features [{'#' * filled}{'.' * (width - filled)}] "
+                                 f"{done}/{args.views} views, {time.perf_counter() - t0:.0f} s")
+            elif stage == "fit" and done == 0:
+                sys.stderr.write(f"\n{label}fitting (depth {args.depth}) ...")
+            else:
+                sys.stderr.write(f" done, {time.perf_counter() - t0:.0f} s total\n")
+            sys.stderr.flush()
+        return progress
 
-    forest = train_forest(views, table, n_trees=args.trees, max_depth=args.depth,
-                          pixels_per_image=args.pixels_per_view, algorithm=args.algorithm,
-                          min_samples_leaf=args.min_samples_leaf, seed=args.seed,
-                          max_features=(args.max_features if args.max_features == "sqrt"
-                                        else int(args.max_features)),
-                          max_pixels=args.views * args.pixels_per_view, progress=progress,
-                          balance=args.balance)
-    forest.meta.update({"views": args.views, "held_out_motions": list(HELD_OUT_MOTIONS),
-                        "total_s": round(time.perf_counter() - t0, 1)})
+    parts = []
+    for r, (view_seed, n_trees) in enumerate(rounds):
+        label = f"tree {r + 1}/{len(rounds)}: " if len(rounds) > 1 else ""
+        views = training_views(db, standard_skeleton(), args.views, seed=view_seed, ranges=ranges,
+                               exclude_motions=HELD_OUT_MOTIONS)
+        parts.append(train_forest(
+            views, table, n_trees=n_trees, max_depth=args.depth,
+            pixels_per_image=args.pixels_per_view, algorithm=args.algorithm,
+            min_samples_leaf=args.min_samples_leaf, seed=view_seed,
+            max_features=(args.max_features if args.max_features == "sqrt" else int(args.max_features)),
+            max_pixels=args.views * args.pixels_per_view, progress=progress_for(label),
+            balance=args.balance))
+        del views
+    meta = dict(parts[0].meta)
+    meta.update({"tpose_only": bool(args.tpose), "n_trees": args.trees, "views": args.views,
+                 "views_per_tree": not args.shared_views,
+                 "view_seeds": [s for s, _ in rounds],
+                 "n_images": sum(p.meta["n_images"] for p in parts),
+                 "n_pixels": sum(p.meta["n_pixels"] for p in parts),
+                 "features_s": round(sum(p.meta["features_s"] for p in parts), 3),
+                 "fit_s": round(sum(p.meta["fit_s"] for p in parts), 3),
+                 "held_out_motions": list(HELD_OUT_MOTIONS),
+                 "total_s": round(time.perf_counter() - t0, 1)})
+    forest = merge_forests(parts, meta)
     save_forest(forest, out)
     m = forest.meta
     print(f"wrote {out}: {forest.n_trees} trees, {forest.n_nodes} nodes, "

@@ -281,6 +281,46 @@ def export_sklearn_forest(clf, feature_table: FeatureTable, leaf_dtype: str = "u
                   np.concatenate(feats).astype(np.int32))
 
 
+def merge_forests(forests: list[Forest], meta: dict | None = None) -> Forest:
+    """One forest holding every tree of `forests` (fitted on the same feature table with the
+    same leaf quantisation): its probability is the mean over all their trees. Used to train
+    each tree on its own renders without holding them all in memory at once."""
+    if not forests:
+        raise ValueError("merge_forests needs at least one forest")
+    first = forests[0]
+    for f in forests[1:]:
+        if f.leaves.dtype != first.leaves.dtype or f.leaf_scale != first.leaf_scale:
+            raise ValueError("forests to merge must share the leaf quantisation")
+        if (f.background_depth, f.feature_clip, tuple(f.part_names)) != (
+                first.background_depth, first.feature_clip, tuple(first.part_names)):
+            raise ValueError("forests to merge must share background depth, clip and parts")
+        if (f.feature_table is None) != (first.feature_table is None) or (
+                f.feature_table is not None and not (
+                    np.array_equal(f.feature_table.u, first.feature_table.u)
+                    and np.array_equal(f.feature_table.v, first.feature_table.v))):
+            raise ValueError("forests to merge must share the feature table")
+    nodes, roots, feats = [], [], []
+    node_off = leaf_off = 0
+    for f in forests:
+        part = f.nodes.copy()
+        ints = part.view(np.int32)
+        leaf = ints[:, 0] == LEAF
+        ints[~leaf, 0] += node_off
+        ints[~leaf, 1] += node_off
+        ints[leaf, 1] += leaf_off
+        nodes.append(part)
+        roots.append(f.roots + node_off)
+        if f.feature_index is not None:
+            feats.append(f.feature_index)
+        node_off += f.n_nodes
+        leaf_off += f.leaves.shape[0]
+    return Forest(np.concatenate(nodes), np.concatenate(roots).astype(np.int32),
+                  np.concatenate([f.leaves for f in forests]), first.leaf_scale,
+                  first.background_depth, first.feature_clip, first.part_names,
+                  first.feature_table, dict(meta if meta is not None else first.meta),
+                  np.concatenate(feats).astype(np.int32) if len(feats) == len(forests) else None)
+
+
 def save_forest(forest: Forest, path: str | os.PathLike) -> None:
     """Write a forest .npz (see module doc). Overwrites `path`."""
     table = forest.feature_table
