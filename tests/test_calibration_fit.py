@@ -29,24 +29,29 @@ def tpose_markers(skel, n_frames, noise, rng, heading=0.4, root=(0.3, 0.0, -2.5)
     q[:3] = root
     kin = PointKinematics(skel, anchor_points(skel))
     rest = kin.positions(np.zeros(N_DOF))
-    # feet on the floor: lift so the toes' end sits at the sole height used by calibration
+    # standing as calibration assumes: the ankles at ANKLE_HEIGHT_FRACTION of the height of
+    # the head's top (head end + SCALP_M)
+    from edgemocap.calibration.fit import ANKLE_HEIGHT_FRACTION, SCALP_M
     from edgemocap.skeleton.kinematics import forward_kinematics
-    toes = forward_kinematics(skel, q).bone_end[skel.index("ltoes"), 1]
-    q[1] = 0.02 - toes
+    fk = forward_kinematics(skel, q)
+    ankle = fk.bone_end[skel.index("ltibia"), 1]
+    top = fk.bone_end[skel.index("head"), 1] + SCALP_M - ankle  # above the ankle
+    standing = top / (1.0 - ANKLE_HEIGHT_FRACTION)
+    q[1] = ANKLE_HEIGHT_FRACTION * standing - ankle
     clean = kin.positions(q)
     del rest
     markers = clean[None] + rng.normal(0, noise, (n_frames, 15, 3))
-    return markers, np.ones((n_frames, 15), bool)
+    return markers, np.ones((n_frames, 15), bool), standing
 
 
 @pytest.mark.parametrize("scale, seed", [(0.9, 1), (1.0, 2), (1.15, 3), (1.25, 4)])
 def test_fit_recovers_lengths_from_tpose_markers(scale, seed):
     truth = performer(scale, seed)
     rng = np.random.default_rng(seed)
-    markers, present = tpose_markers(truth, 10, 0.01, rng)
+    markers, present, standing = tpose_markers(truth, 10, 0.01, rng)
     height = rest_height(truth)
     fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present,
-                    measured_height=height + rng.normal(0, 0.005))
+                    measured_height=standing + rng.normal(0, 0.005))
     err = np.abs(fit.skeleton.lengths - truth.lengths)
     main = [truth.index(b) for b in ("lfemur", "ltibia", "lhumerus", "lradius", "lclavicle",
                                      "upperback", "lhipjoint")]
@@ -59,7 +64,7 @@ def test_fit_recovers_lengths_from_tpose_markers(scale, seed):
 
 def test_actor_file_round_trip_and_errors(tmp_path):
     truth = performer(1.1, 7)
-    markers, present = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
+    markers, present, _ = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
     fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present)
     path = tmp_path / "actor.json"
     fit.actor.save(path)
@@ -76,7 +81,7 @@ def test_actor_file_round_trip_and_errors(tmp_path):
 
 def test_too_few_parts_is_an_error():
     truth = performer(1.0, 0)
-    markers, present = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
+    markers, present, _ = tpose_markers(truth, 10, 0.005, np.random.default_rng(0))
     present[:, :7] = False
     with pytest.raises(ValueError, match="body parts seen"):
         fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present)
@@ -107,3 +112,45 @@ def test_tpose_detector_on_ideal_markers():
     no_leg = ones.copy()
     no_leg[PART_INDEX["l_lower_leg"]] = False
     assert "cannot see l_lower_leg" in tpose_problem(Markers(tpose_pts, no_leg, np.ones(15)))
+
+
+def test_label_boundary_is_a_stump_not_a_percentile():
+    from edgemocap.calibration.capture import label_boundary
+
+    rng = np.random.default_rng(0)
+    below = rng.uniform(0.0, 0.5, 400)
+    above = rng.uniform(0.5, 1.0, 400)
+    assert label_boundary(below, above) == pytest.approx(0.5, abs=0.01)
+    # 3% of the "above" label found far down the limb: the cut stays
+    noisy = np.concatenate([above, rng.uniform(0.0, 0.1, 12)])
+    assert label_boundary(below, noisy) == pytest.approx(0.5, abs=0.01)
+    assert label_boundary(below, np.array([])) is None
+
+
+def test_joint_boundaries_heights_and_arm_spans():
+    from edgemocap.calibration.capture import BOUNDARY_KINDS, _median_boundaries, joint_boundaries
+    from edgemocap.frames import BODY_PARTS
+
+    rng = np.random.default_rng(1)
+
+    def slab(y0, y1, x0=-0.1, x1=0.1, n=200):
+        return np.stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n), rng.uniform(-0.05, 0.05, n)], 1)
+
+    pts = {p: np.zeros((0, 3)) for p in BODY_PARTS}
+    for s, sx in (("l", 1), ("r", -1)):
+        pts[f"{s}_lower_leg"] = slab(0.05, 0.5)
+        pts[f"{s}_upper_leg"] = slab(0.5, 0.9)
+        pts[f"{s}_shoulder"] = slab(1.4, 1.5, *sorted((0.0 * sx, 0.2 * sx)))
+        pts[f"{s}_upper_arm"] = slab(1.4, 1.5, *sorted((0.2 * sx, 0.5 * sx)))
+        pts[f"{s}_lower_arm"] = slab(1.4, 1.5, *sorted((0.5 * sx, 0.8 * sx)))
+    out = joint_boundaries(pts)
+    assert out["lfemur"] == pytest.approx(0.5, abs=0.01) and out["rfemur"] == pytest.approx(0.5, abs=0.01)
+    # spans count outwards on both sides (the arm axis is +x, towards the performer's left)
+    assert out["lhumerus"] == pytest.approx(0.5, abs=0.01) and out["rhumerus"] == pytest.approx(0.5, abs=0.01)
+    assert out["lclavicle"] == pytest.approx(0.2, abs=0.01)
+    assert "lhipjoint" not in out and "thorax" not in out  # no waist / neck points
+    heights, spans = _median_boundaries([out, out], {"femur": 0.02, "humerus": 0.01})
+    assert heights["lfemur"] == pytest.approx(out["lfemur"] - 0.02)
+    assert spans["lhumerus"] == pytest.approx(out["lhumerus"] - 0.01)
+    assert spans["rhumerus"] == pytest.approx(-(out["rhumerus"] - 0.01))  # along +x
+    assert set(heights) | set(spans) <= set(BOUNDARY_KINDS)

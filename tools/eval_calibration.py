@@ -5,7 +5,7 @@ Synthetic performers from 150 to 195 cm, thin to heavy (not in forest training: 
 are drawn per training view, these are fixed new ones): a 12-frame T-pose, then a held-out
 motion. Calibrate on the T-pose, then track the motion with the true skeleton, the calibrated
 one and the standard one; print a Markdown table.
-Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60]
+Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60] [--tuning]
 """
 
 import argparse
@@ -25,10 +25,15 @@ from edgemocap.skeleton.joints import JOINT_NAMES
 from edgemocap.skeleton.standard import standard_skeleton
 from edgemocap.tracker import Tracker, TrackerOptions
 
-BONES = ("lhipjoint", "lfemur", "ltibia", "lowerback", "upperback", "thorax", "lowerneck",
-         "lclavicle", "lhumerus", "lradius")
+# every bone the fit sets (left side; the fit is symmetric), hands and toes included
+BONES = ("lhipjoint", "lfemur", "ltibia", "lfoot", "ltoes", "lowerback", "upperback", "thorax",
+         "lowerneck", "upperneck", "head", "lclavicle", "lhumerus", "lradius", "lwrist", "lhand")
 # (target height m, girth): the subject-02 skeleton is scaled to the height
 PERFORMERS = ((1.50, 0.8), (1.62, 1.0), (1.75, 1.4), (1.82, 0.85), (1.95, 1.2))
+# for choosing calibration settings, so the reported performers stay unseen: other builds, a
+# motion of the forest's training set
+TUNING_PERFORMERS = ((1.55, 1.15), (1.68, 0.9), (1.78, 1.25), (1.90, 0.95))
+TUNING_MOTION = "cmu/135/135_07.amc"
 
 
 def track(frames, skeleton, offsets, intrinsics, motion, truth_frames):
@@ -52,15 +57,22 @@ def main(argv=None):
     ap.add_argument("--mocap", default=str(Path(__file__).resolve().parents[2] / "shared/mocap"))
     ap.add_argument("--motion", default="cmu/135/135_04.amc")
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--default-offsets", action="store_true",
+                    help="also track with the calibrated lengths and the default marker offsets")
+    ap.add_argument("--tuning", action="store_true",
+                    help="the tuning performers and motion (for choosing settings)")
     args = ap.parse_args(argv)
     from edgemocap.markerset import default_marker_offsets
 
+    performers = TUNING_PERFORMERS if args.tuning else PERFORMERS
+    if args.tuning:
+        args.motion = TUNING_MOTION
     amc = Path(args.mocap) / args.motion
     asf = sorted(amc.parent.glob("*.asf"))[0]
     base_tracker = Tracker.load()
     base_tracker.warmup()
     rows = []
-    for target, girth in PERFORMERS:
+    for target, girth in performers:
         probe = prepare_motion(amc, asf, max_frames=1)
         scale = target / rest_height(probe.skeleton)
         shape = BodyShape(height_scale=scale, girth=girth)
@@ -88,6 +100,9 @@ def main(argv=None):
                           truths)
         mp_std, _ = track(motion, standard_skeleton(), default_marker_offsets(), intr,
                           args.motion, truths)
+        if args.default_offsets:
+            mp_def, _ = track(motion, fit.skeleton, default_marker_offsets(), intr, args.motion, truths)
+            print(f"  calibrated lengths with the default marker offsets: MPJPE {mp_def:.0f} mm")
         rows.append((100 * rest_height(truth), girth, 100 * (fit.actor.height_m - rest_height(truth)),
                      100 * err.mean(), 100 * err.max(), BONES[int(err.argmax())], mp_true, mp_cal,
                      mp_std))

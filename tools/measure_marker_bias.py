@@ -51,6 +51,7 @@ def main(argv=None):
     sensor = SensorModel.kinect(seed=args.seed)
     base = standard_skeleton()
     offsets = [[] for _ in BODY_PARTS]
+    boundary_errors: dict[str, list[float]] = {}  # --tpose: label boundary - true joint
     renderer = None
     for view in range(args.views):
         skel = random_performer(base, rng, ViewRanges())
@@ -78,7 +79,10 @@ def main(argv=None):
             obs = tracker.relabel(frame, obs, tracker.tpose_forest)
         points = anchor_points(skel)
         anchors = PointKinematics(skel, points).positions(q)
-        rot = forward_kinematics(skel, q).bone_rotation
+        fk = forward_kinematics(skel, q)
+        rot = fk.bone_rotation
+        if args.tpose:
+            _boundary_errors(obs, frame, skel, fk, cam, boundary_errors)
         cw = cam.camera_from_world
         mk = obs.markers_camera
         for i in np.flatnonzero(mk.present):
@@ -94,9 +98,53 @@ def main(argv=None):
            "note": "median marker - anchor in the anchor bone's rest frame, metres",
            "views": args.views, "seed": args.seed,
            "offsets_m": {n: [round(float(v), 4) for v in b] for n, b in zip(BODY_PARTS, bias)}}
+    if args.tpose:
+        out["boundary_note"] = ("median label boundary - true joint (bone end), metres: heights "
+                                "up, arm-line positions outwards (calibration.capture.BOUNDARIES); "
+                                "head_top: measured top - (head end + SCALP_M)")
+        out["boundary_bias_m"] = {k: round(float(np.median(v)), 4)
+                                  for k, v in sorted(boundary_errors.items())}
+        for k, v in sorted(boundary_errors.items()):
+            print(f"boundary {k:10s} bias {100 * np.median(v):+.1f} cm (median abs deviation "
+                  f"{100 * np.median(np.abs(np.asarray(v) - np.median(v))):.1f} cm, n={len(v)})")
     Path(args.output).write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {args.output}")
     return 0
+
+
+def _boundary_errors(obs, frame, skel, fk, cam, errors) -> None:
+    """Append each measured label boundary's error against the true joint (calibration's
+    `joint_boundaries`, in the segmentation's world frame) to errors[side-free bone]."""
+    from edgemocap.calibration.capture import (
+        BOUNDARY_KINDS,
+        _arm_axis,
+        _part_points,
+        head_top,
+        joint_boundaries,
+        side_free,
+    )
+    from edgemocap.calibration.fit import SCALP_M
+
+    world = obs.segmentation.world_from_camera
+    pts = _part_points(obs, frame, world)
+    measured = joint_boundaries(pts)
+    axis = _arm_axis(pts)
+    cw = cam.camera_from_world
+    top = head_top(obs, frame)
+    if top is not None:  # against the head's end + SCALP_M, as the fit models the top
+        head_end = fk.bone_end[skel.index("head")]
+        errors.setdefault("head_top", []).append(
+            top - (world[1, :3] @ (cw[:3, :3] @ head_end + cw[:3, 3]) + world[1, 3] + SCALP_M))
+    for bone, value in measured.items():
+        end = fk.bone_end[skel.index(bone)]
+        true = world[:3, :3] @ (cw[:3, :3] @ end + cw[:3, 3]) + world[:3, 3]
+        if BOUNDARY_KINDS[bone] == "height":
+            truth = true[1]
+        elif axis is not None:  # spans count outwards
+            truth = (-1.0 if bone[0] == "r" else 1.0) * float(true @ axis)
+        else:
+            continue
+        errors.setdefault(side_free(bone), []).append(value - truth)
 
 
 if __name__ == "__main__":

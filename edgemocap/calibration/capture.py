@@ -1,13 +1,21 @@
 """Calibration from a depth stream: wait for a still T-pose, take 10 frames, fit the actor.
 
-Uses the tracker's image stages (segmentation, forest, markers) with the standard skeleton; the
-forest is trained with T-poses among its views, so it serves as the T-pose forest.
+Uses the tracker's image stages (segmentation, forest, markers) with the standard skeleton to
+find the T-pose; the frames are then labelled with the T-pose forest when it is installed
+(data/forest_tpose.npz), else with the tracking forest (trained with T-poses among its views).
+
+Besides the markers, the fit gets joints measured where neighbouring part labels meet
+(`joint_boundaries`): knee, hip, neck base and head base heights, elbow and shoulder positions
+along the arm line. Each is the median over the window's frames, minus the bias measured on
+synthetic T-poses (data/marker_bias_tpose.json "boundary_bias_m"; e.g. the knee boundary sits
+~2 cm below the joint, where the thigh's rounded end covers the shin).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import replace
 
 import numpy as np
 
@@ -77,38 +85,99 @@ def label_boundary(near: np.ndarray, far: np.ndarray) -> float | None:
     return float(0.5 * (v[k - 1] + v[k]))
 
 
-def knee_heights(points: dict) -> dict:
-    """{femur: knee height}: where the lower-leg labels (below) give way to the upper-leg
-    labels (above), per side (`label_boundary` over the points' heights)."""
-    out = {}
-    for side in ("l", "r"):
-        upper, lower = points[f"{side}_upper_leg"], points[f"{side}_lower_leg"]
-        if len(upper) >= 50 and len(lower) >= 50:
-            out[f"{side}femur"] = label_boundary(lower[:, 1], upper[:, 1])
-    return out
+# joint measured -> (bone whose END is the joint, part on the near side, part on the far side,
+# direction): "height" = along world up (near below far), "span" = along the T-pose arm line
+# outwards (near inside far). "l"/"r" are filled in per side; centre rows have no side.
+BOUNDARIES = (
+    ("{s}femur", "{s}_lower_leg", "{s}_upper_leg", "height"),  # knee
+    ("{s}hipjoint", "{s}_upper_leg", "{s}_waist", "height"),  # hip
+    ("thorax", "torso", "neck", "height"),  # neck base
+    ("lowerneck", "neck", "head", "height"),  # head base (upperneck starts the head part)
+    ("{s}humerus", "{s}_upper_arm", "{s}_lower_arm", "span"),  # elbow
+    ("{s}clavicle", "{s}_shoulder", "{s}_upper_arm", "span"),  # shoulder
+)
+_MIN_POINTS = 30
+# bone (with its side) -> "height" | "span"
+BOUNDARY_KINDS = {bone.format(s=side): kind for bone, _, _, kind in BOUNDARIES
+                  for side in (("l", "r") if "{s}" in bone else ("",))}
 
 
-def elbow_points(points: dict) -> dict:
-    """{humerus: elbow point}: where the upper-arm labels give way to the lower-arm labels
-    along the line from one shoulder to the other (`label_boundary`), as a world point on
-    that line through the upper-arm points' mean."""
-    out = {}
+def side_free(bone: str) -> str:
+    """"lfemur" -> "femur"; centre bones unchanged (the bias table's keys)."""
+    return bone[1:] if bone[0] in "lr" and bone not in ("lowerneck", "lowerback") else bone
+
+
+def _arm_axis(points: dict):
+    """Unit horizontal world vector towards the performer's left, from the shoulder labels."""
     ls, rs = points["l_shoulder"], points["r_shoulder"]
     if len(ls) < 20 or len(rs) < 20:
-        return out
-    axis = ls.mean(axis=0) - rs.mean(axis=0)  # towards the performer's left
+        return None
+    axis = ls.mean(axis=0) - rs.mean(axis=0)
     axis[1] = 0.0
-    if np.linalg.norm(axis) < 0.1:
-        return out
-    axis /= np.linalg.norm(axis)
-    for side, sign in (("l", 1.0), ("r", -1.0)):
-        upper, lower = points[f"{side}_upper_arm"], points[f"{side}_lower_arm"]
-        if len(upper) < 30 or len(lower) < 30:
-            continue
-        cut = label_boundary(sign * (upper @ axis), sign * (lower @ axis))
-        centre = upper.mean(axis=0)
-        out[f"{side}humerus"] = centre + (sign * cut - centre @ axis) * axis
+    norm = np.linalg.norm(axis)
+    return axis / norm if norm >= 0.1 else None
+
+
+def joint_boundaries(points: dict) -> dict:
+    """{bone: value} for one frame's part points (`_part_points`): heights (m above the floor)
+    for "height" rows; for "span" rows the position along the arm line (`_arm_axis`, world
+    origin) counted outwards: + towards the left for l bones, towards the right for r bones."""
+    out = {}
+    axis = _arm_axis(points)
+    for bone, near, far, kind in BOUNDARIES:
+        for side, sign in ((("l", 1.0), ("r", -1.0)) if "{s}" in bone else (("", 1.0),)):
+            a, b = points[near.format(s=side)], points[far.format(s=side)]
+            if len(a) < _MIN_POINTS or len(b) < _MIN_POINTS:
+                continue
+            if kind == "height":
+                cut = label_boundary(a[:, 1], b[:, 1])
+            elif axis is not None:
+                cut = label_boundary(sign * (a @ axis), sign * (b @ axis))
+            else:
+                continue
+            out[bone.format(s=side)] = cut
     return out
+
+
+def head_top(obs, frame: DepthFrame) -> float | None:
+    """Height above the floor (m) of the person's highest points (99.8th percentile of the
+    mask's heights), or None without a floor."""
+    if obs.segmentation.floor_plane is None:
+        return None
+    world = obs.segmentation.world_from_camera
+    intr = frame.intrinsics
+    rows, cols = np.nonzero(obs.segmentation.mask & (obs.depth > 0))
+    if rows.size == 0:
+        return None
+    z = obs.depth[rows, cols].astype(np.float64)
+    cam = np.stack([(cols - intr.cx) / intr.fx * z, (rows - intr.cy) / intr.fy * z, z], axis=1)
+    return float(np.percentile(cam @ world[1, :3] + world[1, 3], 99.8))
+
+
+def boundary_bias() -> dict:
+    """{bone (side-free): metres} the label boundaries sit off the true joints on synthetic
+    T-poses (tools/measure_marker_bias.py --tpose); {} when the table has none."""
+    import json
+    from importlib import resources
+
+    path = resources.files("edgemocap") / "data" / "marker_bias_tpose.json"
+    return dict(json.loads(path.read_text()).get("boundary_bias_m", {}))
+
+
+def _median_boundaries(per_frame: list[dict], bias: dict) -> tuple[dict, dict]:
+    """Median over frames minus the bias (keys side-free: "femur", "thorax", ...); returns
+    heights and spans, the spans as positions along the axis towards the performer's left."""
+    heights, spans = {}, {}
+    for bone in sorted({b for frame in per_frame for b in frame}):
+        values = [f[bone] for f in per_frame if bone in f]
+        if len(values) < max(1, len(per_frame) // 2):
+            continue
+        value = float(np.median(values)) - float(bias.get(side_free(bone), 0.0))
+        if BOUNDARY_KINDS[bone] == "height":
+            heights[bone] = value
+        else:  # outwards -> along the axis towards the performer's left
+            spans[bone] = -value if bone[0] == "r" else value
+    return heights, spans
 
 
 def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
@@ -158,6 +227,9 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     first_frame, first = window[0]
     world_from_camera = first.segmentation.world_from_camera
     points = _part_points(first, first_frame, world_from_camera)
+    per_frame = [joint_boundaries(_part_points(o, f, o.segmentation.world_from_camera))
+                 for f, o in window]
+    axis = _arm_axis(points)
     rng = np.random.default_rng(seed)
     radii, initial = {}, {}
     for part, pts in points.items():
@@ -167,15 +239,11 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
         radii[part] = round(cyl.radius, 4)
         if part in CYLINDER_BONES:
             initial[CYLINDER_BONES[part]] = cyl.length
-    # the head top: the highest person points of the first frame (95th percentile of the top)
-    person = first.depth > 0
-    intr = first_frame.intrinsics
-    rows, cols = np.nonzero(first.segmentation.mask & person)
-    z = first.depth[rows, cols].astype(np.float64)
-    cam = np.stack([(cols - intr.cx) / intr.fx * z, (rows - intr.cy) / intr.fy * z, z], axis=1)
-    heights = cam @ world_from_camera[1, :3] + world_from_camera[1, 3]
-    measured = float(np.percentile(heights, 99.8)) if first.segmentation.floor_plane is not None \
-        else None
+    bias = boundary_bias()
+    tops = [head_top(o, f) for f, o in window]
+    tops = [t for t in tops if t is not None]
+    # a camera below the head sees its front, not its top: the bias table corrects that
+    measured = float(np.median(tops)) - float(bias.get("head_top", 0.0)) if tops else None
     from edgemocap.calibration.fit import rest_height
     from edgemocap.markerset import default_marker_offsets
     from edgemocap.skeleton.standard import standard_skeleton
@@ -183,8 +251,17 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     # the typical offsets were measured on performers around the standard height: scale them
     standard = standard_skeleton()
     scale = 1.0 if measured is None else measured / rest_height(standard)
+    heights, spans = _median_boundaries(per_frame, bias)
+    span_points = {} if axis is None else {bone: value * axis for bone, value in spans.items()}
     fit = fit_actor(standard, bundled_skeleton_prior(), markers, present,
                     measured_height=measured, initial_lengths=initial, limb_radii=radii,
                     default_offsets=scale * default_marker_offsets(tpose=True),
-                    joint_heights=knee_heights(points), joint_spans=elbow_points(points))
+                    joint_heights=heights, joint_spans=span_points)
+    # The fitted offsets v describe markers on a T-pose; in motion the markers sit elsewhere
+    # on the limbs (other views, other bends), and tracking with v was 3-9% worse in MPJPE
+    # than with the typical motion offsets (tools/eval_calibration.py --tuning
+    # --default-offsets: 84/108/113/107 mm vs 77/105/108/107, true skeleton 75/106/115/106).
+    # The actor file therefore stores the motion table; v only serves the fit.
+    fit = replace(fit, actor=replace(fit.actor, marker_offsets=default_marker_offsets(),
+                                     info={**fit.actor.info, "marker_offsets": "motion table"}))
     return fit

@@ -33,7 +33,13 @@ from edgemocap.skeleton.skeleton import Skeleton, axis_rotation
 ACTOR_FORMAT = "edgemocap-actor"
 ACTOR_VERSION = 1
 GAMMA = 0.5
-SOLE_HEIGHT_M = 0.02  # the toes' bone end sits this far above the floor
+SOLE_HEIGHT_M = 0.02  # the toes' bone end above the floor, in `rest_height`'s definition
+# The fit stands the skeleton on the floor by its ankles (tibia ends): ankle height / standing
+# height, median over 200 random T-posed performers of the body model (thin to heavy, 150-195
+# cm, proportions +-10%; spread +-0.3%); anthropometric tables give 4-5% for adults. The toes'
+# end, used before, sits 6 cm up on the model (the sole is under the bones), not 2: that
+# stretched every leg by ~4 cm.
+ANKLE_HEIGHT_FRACTION = 0.053
 SCALP_M = 0.015  # head top above the head bone's end (measured on renders)
 
 
@@ -107,7 +113,7 @@ def _chain_to(skeleton: Skeleton, bone: int, fraction: float) -> np.ndarray:
 
 def _rest_design(skeleton: Skeleton):
     """Linear maps from bone lengths (B,) to rest positions at the T-pose, root at the origin:
-    anchors (15, 3, B), head end (3, B), toes end (3, B)."""
+    anchors (15, 3, B), head end (3, B), toes end (3, B), ankles (tibia ends, 3, B)."""
 
     def chain_to(bone: int, fraction: float) -> np.ndarray:
         return _chain_to(skeleton, bone, fraction)
@@ -116,12 +122,13 @@ def _rest_design(skeleton: Skeleton):
                         for p in BODY_PARTS])
     head = chain_to(skeleton.index("head"), 1.0)
     toes = 0.5 * (chain_to(skeleton.index("ltoes"), 1.0) + chain_to(skeleton.index("rtoes"), 1.0))
-    return anchors, head, toes
+    ankles = 0.5 * (chain_to(skeleton.index("ltibia"), 1.0) + chain_to(skeleton.index("rtibia"), 1.0))
+    return anchors, head, toes, ankles
 
 
 def rest_height(skeleton: Skeleton) -> float:
     """Standing height (metres) of a skeleton, as calibration measures it."""
-    _, head, toes = _rest_design(skeleton)
+    _, head, toes, _ = _rest_design(skeleton)
     return float((head - toes)[1] @ skeleton.lengths) + SOLE_HEIGHT_M + SCALP_M
 
 
@@ -137,12 +144,16 @@ class FitResult:
 def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present: np.ndarray,
               measured_height: float | None = None, initial_lengths: dict | None = None,
               limb_radii: dict | None = None, gamma: float = GAMMA,
-              offset_weight: float = 2.0, initial_weight: float = 2.0,
+              offset_weight: float = 2.0, initial_weight: float = 0.0,
               default_offsets: np.ndarray | None = None,
               joint_heights: dict | None = None,
               joint_spans: dict | None = None) -> FitResult:
     """Fit from T-pose markers in the WORLD frame: markers (T, 15, 3), present (T, 15).
 
+    initial_weight: pull towards `initial_lengths` (the RANSAC cylinders' lengths); 0 by
+    default: a part's cylinder runs past its joints (the thigh label into the hip), and with
+    the label-boundary joints the pull only added error (femur +2 to +5 cm on the evaluation
+    performers at 2.0); the cylinders still give the limb radii.
     default_offsets: (15, 3) the typical marker offsets v0 that v is pulled towards (zeros when
     None: markers at the anchors, as with ideal markers in tests).
     joint_heights: {bone: measured height (m) of that bone's END above the floor}, e.g. the
@@ -163,7 +174,9 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
     mean_markers = np.zeros((N_PARTS, 3))
     for i in np.flatnonzero(seen):
         mean_markers[i] = np.median(markers[present[:, i], i], axis=0)
-    design, head, toes = _rest_design(base)
+    design, head, _toes, ankles = _rest_design(base)
+    ankle_height = ANKLE_HEIGHT_FRACTION * (measured_height if measured_height is not None
+                                            else rest_height(base))
     expand = expansion_matrix(base)  # (B, 18)
     n_s = len(SYMMETRIC_BONES)
     n_v = 3 * N_PARTS
@@ -206,11 +219,11 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
                 row[j] = w
                 rows.append(row)
                 rhs.append(w * s0[j])
-        row = np.zeros(n_unknown)  # the sole on the floor (y = SOLE_HEIGHT_M)
-        row[:n_s] = 10.0 * toes[1] @ expand
+        row = np.zeros(n_unknown)  # standing on the floor: the ankles at ankle_height
+        row[:n_s] = 10.0 * ankles[1] @ expand
         row[n_s + n_v + 1] = 10.0
         rows.append(row)
-        rhs.append(10.0 * SOLE_HEIGHT_M)
+        rhs.append(10.0 * ankle_height)
         if measured_height is not None:
             row = np.zeros(n_unknown)
             row[:n_s] = 10.0 * head[1] @ expand

@@ -6,7 +6,8 @@ defaults are those of the shipped forest: each tree is fitted on its own `--view
 views while memory stays that of one set: ~15 GB (5.8 M pixels x 600 features in float32),
 about 9 minutes a tree on 2 cores. `--views 800 --trees 1` gives a quick one for experiments.
 `--tpose` trains the calibration forest (data/forest_tpose.npz) on held T-poses only: defaults
-2 trees of 2,000 views, a few minutes.
+2 trees of 2,000 views, 600 pixels each, bone proportions +-10% (the knee and elbow label
+boundaries must follow a performer's own proportions), about 6 minutes.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ def add_arguments(parser) -> None:
                              "edgemocap/data/forest_tpose.npz, 2 trees of 2000 views)")
     parser.add_argument("--views", type=int, default=None,
                         help="synthetic views to render per tree (default 6000; 2000 with --tpose)")
-    parser.add_argument("--pixels-per-view", type=int, default=1000)
+    parser.add_argument("--pixels-per-view", type=int, default=None,
+                        help="labelled pixels sampled per view (default 1000; 600 with --tpose)")
     parser.add_argument("--features", type=int, default=600, help="candidate features")
     parser.add_argument("--max-offset", type=float, default=250.0,
                         help="largest probe offset, pixel*metres")
@@ -38,6 +40,9 @@ def add_arguments(parser) -> None:
                         help="candidate features tried per split: sqrt, or a count")
     parser.add_argument("--balance", type=float, default=0.3,
                         help="share of pixels sampled balanced across parts (rest uniform)")
+    parser.add_argument("--proportion-jitter", type=float, default=None,
+                        help="+- fraction each bone length varies around the standard skeleton "
+                             "(default 0.05; 0.10 with --tpose)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--database", default=None, help="pose database (default: bundled)")
 
@@ -58,7 +63,12 @@ def run(args) -> int:
     if args.views < 1 or args.trees < 1:
         print("edgemocap train-forest: --views and --trees must be >= 1", file=sys.stderr)
         return 2
-    ranges = ViewRanges(tpose_fraction=1.0) if args.tpose else ViewRanges()
+    if args.proportion_jitter is None:
+        args.proportion_jitter = 0.10 if args.tpose else 0.05
+    if args.pixels_per_view is None:
+        args.pixels_per_view = 600 if args.tpose else 1000
+    ranges = ViewRanges(tpose_fraction=1.0 if args.tpose else ViewRanges.tpose_fraction,
+                        proportion_jitter=args.proportion_jitter)
     out = Path(args.output) if args.output else (default_forest_path().with_name("forest_tpose.npz")
                                                  if args.tpose else default_forest_path())
     db = load_pose_database(args.database)
@@ -97,6 +107,7 @@ def run(args) -> int:
         del views
     meta = dict(parts[0].meta)
     meta.update({"tpose_only": bool(args.tpose), "n_trees": args.trees, "views": args.views,
+                 "proportion_jitter": args.proportion_jitter,
                  "views_per_tree": not args.shared_views,
                  "view_seeds": [s for s, _ in rounds],
                  "n_images": sum(p.meta["n_images"] for p in parts),
