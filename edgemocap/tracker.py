@@ -36,12 +36,15 @@ def default_tpose_forest_path() -> Path:
 
 @dataclass(frozen=True)
 class TrackerOptions:
-    """stride: forest pixel grid (3 = every 3rd row and column: half the forest time of 2 at
-    the same marker accuracy, measured with tools/bench_stage1.py and tools/eval_forest.py). exclude_motions: database
+    """stride: forest pixel grid (4 = every 4th row and column). With the 3-tree forest, 3
+    took half the forest time of 2 at the same marker accuracy (tools/bench_stage1.py,
+    tools/eval_forest.py); the 4-tree forest at 4 costs 0.7-0.8x the forest time of the
+    3-tree one at 3 and tracks as well (held-out eval: 6.79 vs 6.87 deg, 46.0 vs 46.1 mm; at
+    stride 3 it gives 6.54 deg, 45.1 mm for 1.25x the forest time). exclude_motions: database
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy. min_person_pixels: smaller masks are "no person"."""
 
-    stride: int = 3
+    stride: int = 4
     exclude_motions: tuple[str, ...] = ()
     use_prior: bool = True
     use_smoothness: bool = True
@@ -200,19 +203,26 @@ class Tracker:
         self._markers = obs.markers_camera
         return obs
 
-    def relabel(self, frame: DepthFrame, obs: Observation, forest) -> Observation:
-        """`obs` (from `observe`) with parts and markers from another forest (calibration: the
-        T-pose forest), on the same segmentation; no stream state is read or changed."""
+    def relabel(self, frame: DepthFrame, obs: Observation, forest, stride: int | None = None
+                ) -> Observation:
+        """`obs` (from `observe`) with parts and markers from another forest and/or a finer
+        pixel stride (calibration: the T-pose forest at stride 2), on the same segmentation;
+        no stream state is read or changed."""
         if obs.parts is None:
             return obs
-        return self._parts_and_markers(frame, obs.depth, obs.segmentation, forest, None, {})
+        return self._parts_and_markers(frame, obs.depth, obs.segmentation, forest, None, {},
+                                       stride)
 
-    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings) -> Observation:
-        from edgemocap.forest.kernel import classify_pixels
+    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
+                           stride: int | None = None) -> Observation:
+        from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
-        ws = self._workspace_for(*depth.shape)
+        if stride is None or stride == self.options.stride:
+            ws = self._workspace_for(*depth.shape)
+        else:  # a one-off (calibration): not kept
+            ws = ForestWorkspace(depth.shape[0], depth.shape[1], stride)
         parts = classify_pixels(forest, depth, seg.mask, ws, seg.bbox)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3

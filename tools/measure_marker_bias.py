@@ -75,8 +75,10 @@ def main(argv=None):
         obs = tracker.observe(frame)
         if obs.markers_camera is None:
             continue
-        if args.tpose and tracker.tpose_forest is not None:  # calibration labels T-poses so
-            obs = tracker.relabel(frame, obs, tracker.tpose_forest)
+        if args.tpose:  # as calibration labels its T-pose frames
+            from edgemocap.calibration.capture import LABEL_STRIDE
+
+            obs = tracker.relabel(frame, obs, tracker.tpose_forest or tracker.forest, LABEL_STRIDE)
         points = anchor_points(skel)
         anchors = PointKinematics(skel, points).positions(q)
         fk = forward_kinematics(skel, q)

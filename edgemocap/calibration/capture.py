@@ -27,6 +27,7 @@ from edgemocap.errors import EdgemocapError
 from edgemocap.frames import BODY_PARTS, DepthFrame
 
 N_FRAMES = 10
+LABEL_STRIDE = 2  # pixel grid the T-pose frames are labelled on (tracking uses a coarser one)
 # part -> the bone whose length the part's cylinder measures (clean single-bone parts only)
 CYLINDER_BONES = {"l_upper_arm": "lhumerus", "r_upper_arm": "rhumerus",
                   "l_upper_leg": "lfemur", "r_upper_leg": "rfemur"}
@@ -217,11 +218,11 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
             raise CalibrationError(f"no usable T-pose in the stream ({last_problem})")
     if len(window) < N_FRAMES:
         raise CalibrationError(f"no still T-pose within {timeout_s:.0f} s ({last_problem})")
-    # the still T-pose was found with the tracking forest; label it with the T-pose forest
-    # (trained on T-poses only: sharper upper/lower limb boundaries for knees and elbows)
-    tpose_forest = getattr(tracker, "tpose_forest", None)
-    if tpose_forest is not None:
-        window = [(f, tracker.relabel(f, o, tpose_forest)) for f, o in window]
+    # the still T-pose was found with the tracking forest; label it again with the T-pose
+    # forest (trained on T-poses only) on a finer pixel grid: the joints come from label
+    # boundaries, and time is not short here
+    forest = getattr(tracker, "tpose_forest", None) or tracker.forest
+    window = [(f, tracker.relabel(f, o, forest, LABEL_STRIDE)) for f, o in window]
     markers = np.stack([o.markers_world.positions for _, o in window])
     present = np.stack([o.markers_world.present for _, o in window])
     first_frame, first = window[0]
