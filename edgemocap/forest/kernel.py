@@ -8,7 +8,7 @@ bounding box). Buffers live in a `ForestWorkspace` allocated once per stream.
 
 The walk uses the forest's compact layout (`Forest.compact`: 8-byte preorder nodes, see
 `edgemocap.forest.model`) and goes one tree at a time over chunks of CHUNK pixels. Where the
-time goes (shipped forest: 3 trees, depth 20, 655k nodes; demo walk, ~4.2k stride-2 pixels):
+time goes (an earlier forest: 3 trees, depth 20, 655k nodes; demo walk, ~4.2k stride-2 pixels):
 ~19.4 node visits per pixel and tree, i.e. ~58 feature evaluations per pixel, each a dependent
 chain of node load, divide, round, probe load and compare. Measured interleaved in one process
 against the previous kernel (32-byte nodes, all trees per pixel), shared 2-core box at load

@@ -24,7 +24,7 @@ where the 32-byte table (7 MB a tree) did not:
     word 0 threshold (float32, the same rounded-down value as above: traversal stays exact)
     word 1 info (int32): leaf -> -(leaf row) - 1; internal -> (right - node) << feature_bits
            | offset row, the offsets (ux, uy, vx, vy) living in a small (n_offsets, 4) table.
-With the shipped forest (3 trees, 655k nodes) the walk takes 0.5-0.6x the time it took on the
+With an earlier forest (3 trees, 655k nodes) the walk takes 0.5-0.6x the time it took on the
 32-byte table (see `edgemocap.forest.kernel`), same probabilities bit for bit. A Forest's arrays
 are treated as immutable: `compact` is built once and not refreshed.
 """
