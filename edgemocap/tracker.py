@@ -264,6 +264,6 @@ class Tracker:
 
 
 def skeleton_height(skeleton: Skeleton) -> float:
-    from edgemocap.calibration.fit import rest_height
+    from edgemocap.calibration.fit import standing_height
 
-    return rest_height(skeleton)
+    return standing_height(skeleton)

@@ -11,7 +11,7 @@ import pytest
 
 from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
-from edgemocap.calibration.fit import load_actor, rest_height
+from edgemocap.calibration.fit import load_actor, standing_height
 from edgemocap.recording import RecordingWriter
 
 DATA = Path(str(resources.files("edgemocap") / "data"))
@@ -40,7 +40,7 @@ def test_calibrate_a_short_performer(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     actor = load_actor(out)
     truth = scene.skeleton
-    assert abs(actor.height_m - rest_height(truth)) < 0.03
+    assert abs(actor.height_m - standing_height(truth)) < 0.03
     errors = [abs(actor.bone_lengths[b] - truth.lengths[truth.index(b)])
               for b in ("lfemur", "ltibia", "lhumerus", "upperback", "lclavicle")]
     assert sum(errors) / len(errors) < 0.04

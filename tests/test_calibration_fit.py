@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from edgemocap.calibration.fit import Actor, fit_actor, load_actor, rest_height
+from edgemocap.calibration.fit import Actor, fit_actor, load_actor, standing_height
 from edgemocap.calibration.skeleton_prior import (
     SYMMETRIC_BONES,
     bundled_skeleton_prior,
@@ -49,7 +49,8 @@ def test_fit_recovers_lengths_from_tpose_markers(scale, seed):
     truth = performer(scale, seed)
     rng = np.random.default_rng(seed)
     markers, present, standing = tpose_markers(truth, 10, 0.01, rng)
-    height = rest_height(truth)
+    height = standing_height(truth)
+    assert height == pytest.approx(standing, abs=1e-9)  # the markers stand as the fit assumes
     fit = fit_actor(standard_skeleton(), bundled_skeleton_prior(), markers, present,
                     measured_height=standing + rng.normal(0, 0.005))
     err = np.abs(fit.skeleton.lengths - truth.lengths)

@@ -18,7 +18,7 @@ import numpy as np
 from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.calibration.capture import calibrate
-from edgemocap.calibration.fit import rest_height
+from edgemocap.calibration.fit import standing_height
 from edgemocap.evaluation import frame_camera
 from edgemocap.frames import DepthFrame
 from edgemocap.skeleton.joints import JOINT_NAMES
@@ -74,7 +74,7 @@ def main(argv=None):
     rows = []
     for target, girth in performers:
         probe = prepare_motion(amc, asf, max_frames=1)
-        scale = target / rest_height(probe.skeleton)
+        scale = target / standing_height(probe.skeleton)
         shape = BodyShape(height_scale=scale, girth=girth)
         scene = prepare_motion(amc, asf, distance=3.0, fps=30.0, tpose_frames=12,
                                max_frames=12 + args.frames, shape=shape)
@@ -103,10 +103,11 @@ def main(argv=None):
         if args.default_offsets:
             mp_def, _ = track(motion, fit.skeleton, default_marker_offsets(), intr, args.motion, truths)
             print(f"  calibrated lengths with the default marker offsets: MPJPE {mp_def:.0f} mm")
-        rows.append((100 * rest_height(truth), girth, 100 * (fit.actor.height_m - rest_height(truth)),
+        rows.append((100 * standing_height(truth), girth,
+                     100 * (fit.actor.height_m - standing_height(truth)),
                      100 * err.mean(), 100 * err.max(), BONES[int(err.argmax())], mp_true, mp_cal,
                      mp_std))
-    print("\n| performer height (cm) | girth | height error (cm) | mean bone error (cm) | "
+    print("\n| performer standing height (cm) | girth | height error (cm) | mean bone error (cm) | "
           "worst bone (cm) | MPJPE true skeleton (mm) | MPJPE calibrated (mm) | "
           "MPJPE standard (mm) |")
     print("|---|---|---|---|---|---|---|---|")

@@ -245,13 +245,13 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     tops = [t for t in tops if t is not None]
     # a camera below the head sees its front, not its top: the bias table corrects that
     measured = float(np.median(tops)) - float(bias.get("head_top", 0.0)) if tops else None
-    from edgemocap.calibration.fit import rest_height
+    from edgemocap.calibration.fit import standing_height
     from edgemocap.markerset import default_marker_offsets
     from edgemocap.skeleton.standard import standard_skeleton
 
     # the typical offsets were measured on performers around the standard height: scale them
     standard = standard_skeleton()
-    scale = 1.0 if measured is None else measured / rest_height(standard)
+    scale = 1.0 if measured is None else measured / standing_height(standard)
     heights, spans = _median_boundaries(per_frame, bias)
     span_points = {} if axis is None else {bone: value * axis for bone, value in spans.items()}
     fit = fit_actor(standard, bundled_skeleton_prior(), markers, present,

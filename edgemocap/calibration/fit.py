@@ -127,9 +127,20 @@ def _rest_design(skeleton: Skeleton):
 
 
 def rest_height(skeleton: Skeleton) -> float:
-    """Standing height (metres) of a skeleton, as calibration measures it."""
+    """A skeleton's size (metres): head end to toe joint, + SOLE_HEIGHT_M + SCALP_M. The
+    convention performers are sized by (forest training views, evaluation performers); it
+    puts the toe joint 2 cm up, 4 cm under the body model's, so it reads ~2.5% under the
+    height a person measures: `standing_height` is that one."""
     _, head, toes, _ = _rest_design(skeleton)
     return float((head - toes)[1] @ skeleton.lengths) + SOLE_HEIGHT_M + SCALP_M
+
+
+def standing_height(skeleton: Skeleton) -> float:
+    """Height (metres) of the head's top above the floor when the skeleton stands as the fit
+    stands it: ankles at ANKLE_HEIGHT_FRACTION of this height, the scalp SCALP_M above the
+    head's end. What actor.json reports and calibration measures."""
+    _, head, _, ankles = _rest_design(skeleton)
+    return (float((head - ankles)[1] @ skeleton.lengths) + SCALP_M) / (1.0 - ANKLE_HEIGHT_FRACTION)
 
 
 @dataclass(frozen=True)
@@ -176,7 +187,7 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
         mean_markers[i] = np.median(markers[present[:, i], i], axis=0)
     design, head, _toes, ankles = _rest_design(base)
     ankle_height = ANKLE_HEIGHT_FRACTION * (measured_height if measured_height is not None
-                                            else rest_height(base))
+                                            else standing_height(base))
     expand = expansion_matrix(base)  # (B, 18)
     n_s = len(SYMMETRIC_BONES)
     n_v = 3 * N_PARTS
@@ -268,7 +279,7 @@ def fit_actor(base: Skeleton, prior: SkeletonPrior, markers: np.ndarray, present
     predicted = root + design_fit @ rot.T
     rms = float(np.sqrt(np.mean(np.sum((predicted[seen] - mean_markers[seen]) ** 2, axis=1))))
     # marker offsets are stored in the anchor bone's rest frame = world-aligned at the T-pose
-    actor = Actor(lengths, v, dict(limb_radii or {}), rest_height(skeleton),
+    actor = Actor(lengths, v, dict(limb_radii or {}), standing_height(skeleton),
                   {"marker_rms_m": round(rms, 4), "parts_seen": int(seen.sum()),
                    "frames": int(present.shape[0])})
     return FitResult(actor, skeleton, root, theta, rms)
