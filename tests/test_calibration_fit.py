@@ -155,3 +155,27 @@ def test_joint_boundaries_heights_and_arm_spans():
     assert spans["lhumerus"] == pytest.approx(out["lhumerus"] - 0.01)
     assert spans["rhumerus"] == pytest.approx(-(out["rhumerus"] - 0.01))  # along +x
     assert set(heights) | set(spans) <= set(BOUNDARY_KINDS)
+
+
+def _visible_half(rng, half_width, half_depth, length, n=1500, noise=0.003):
+    """Points on the camera-facing half of a vertical elliptic cylinder at z = -2.5 m (the
+    camera at the origin looks along -z): x across, y up."""
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, n)  # the front half (towards +z)
+    y = rng.uniform(0.0, length, n)
+    pts = np.stack([half_width * np.sin(theta), y, -2.5 + half_depth * np.cos(theta)], axis=1)
+    return pts + rng.normal(0, noise, pts.shape)
+
+
+def test_cylinder_fits_on_the_visible_half():
+    from edgemocap.calibration.cylinders import fit_cylinder, fit_elliptic_cylinder
+
+    rng = np.random.default_rng(3)
+    limb = fit_cylinder(_visible_half(rng, 0.05, 0.05, 0.40), rng)
+    assert limb.radius == pytest.approx(0.05, abs=0.006)
+    assert abs(limb.direction[1]) > 0.99 and limb.length == pytest.approx(0.40, abs=0.03)
+    torso = fit_elliptic_cylinder(_visible_half(rng, 0.16, 0.11, 0.50), view=np.array([0, 0, -1.0]))
+    assert torso.half_width == pytest.approx(0.16, abs=0.01)
+    assert torso.half_depth == pytest.approx(0.11, abs=0.03)  # only the front is seen
+    assert torso.centre[2] == pytest.approx(-2.5, abs=0.03) and torso.length == pytest.approx(0.5, abs=0.04)
+    assert fit_cylinder(np.zeros((5, 3)), rng) is None
+    assert fit_elliptic_cylinder(np.zeros((5, 3)), np.array([0, 0, -1.0])) is None

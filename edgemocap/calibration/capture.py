@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from edgemocap.calibration.cylinders import fit_cylinder
+from edgemocap.calibration.cylinders import fit_cylinder, fit_elliptic_cylinder
 from edgemocap.calibration.fit import FitResult, fit_actor
 from edgemocap.calibration.skeleton_prior import bundled_skeleton_prior
 from edgemocap.calibration.tpose import is_still, tpose_problem
@@ -234,6 +234,13 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     rng = np.random.default_rng(seed)
     radii, initial = {}, {}
     for part, pts in points.items():
+        if part == "torso":  # an elliptic cross-section: wide across, shallower front to back
+            cam_centre = world_from_camera[:3, 3]
+            torso = fit_elliptic_cylinder(pts, pts.mean(axis=0) - cam_centre) if len(pts) else None
+            if torso is not None:
+                radii["torso"] = round(torso.half_width, 4)
+                radii["torso_depth"] = round(torso.half_depth, 4)
+            continue
         cyl = fit_cylinder(pts, rng)
         if cyl is None:
             continue

@@ -1,4 +1,5 @@
-"""RANSAC cylinder per body part on the first T-pose frame: initial bone lengths and limb radii.
+"""RANSAC cylinder per body part on the first T-pose frame: initial bone lengths and limb radii;
+an elliptic cylinder for the torso (`fit_elliptic_cylinder`: its width and depth).
 
 The points of one part are the visible half of a limb. A cylinder (axis point c, direction d,
 radius r) is found by RANSAC over small samples (principal axis of the sample, radius = median
@@ -62,3 +63,60 @@ def fit_cylinder(points: np.ndarray, rng: np.random.Generator, iterations: int =
     along = (inliers - c) @ d
     lo, hi = np.percentile(along, [3, 97])
     return Cylinder(c + d * 0.5 * (lo + hi), d, r, float((hi - lo) / 0.94), int(inliers.shape[0]))
+
+
+@dataclass(frozen=True)
+class EllipticCylinder:
+    """The torso's cross-section: semi-axes across (`half_width`) and along the view
+    (`half_depth`) of an elliptic cylinder around `direction` through `centre`."""
+
+    centre: np.ndarray  # (3,) a point on the axis, metres
+    direction: np.ndarray  # (3,) unit
+    half_width: float
+    half_depth: float
+    length: float
+    inliers: int
+
+
+def fit_elliptic_cylinder(points: np.ndarray, view: np.ndarray,
+                          tolerance: float = 0.015) -> EllipticCylinder | None:
+    """An elliptic cylinder through the visible front of the torso: (N, 3) points, `view` the
+    (3,) direction from the camera towards them. The axis is the points' principal direction;
+    in the cross-section plane (x across, z along the view) the ellipse (centre, a, b) is a
+    robust least-squares fit of the points' normalised radius to 1. Only the front half is
+    seen, so the depth semi-axis is the weaker estimate (prior: 0.7 of the width)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape[0] < 50:
+        return None
+    c0 = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - c0, full_matrices=False)
+    d = vt[0]
+    z_axis = np.asarray(view, dtype=np.float64) - (np.asarray(view, dtype=np.float64) @ d) * d
+    if np.linalg.norm(z_axis) < 1e-6:
+        return None
+    z_axis /= np.linalg.norm(z_axis)
+    x_axis = np.cross(d, z_axis)
+    rel = points - c0
+    u, w = rel @ x_axis, rel @ z_axis
+    a0 = 0.5 * float(np.percentile(u, 98) - np.percentile(u, 2))
+    b0 = 0.7 * a0
+
+    def residual(p):
+        cu, cw, a, b = p
+        du, dw = (u - cu) / a, (w - cw) / b
+        radius = np.sqrt(du ** 2 + dw ** 2)
+        # first-order distance to the ellipse (the level-set value over its gradient), so
+        # neither semi-axis is favoured by the scale of the residual
+        grad = np.sqrt((du / a) ** 2 + (dw / b) ** 2) / np.maximum(radius, 1e-9)
+        # soft pull of b towards 0.7 a: the back is never seen
+        return np.concatenate([(radius - 1.0) / np.maximum(grad, 1e-9), [0.3 * (b - 0.7 * a)]])
+
+    fit = least_squares(residual, [0.0, b0, a0, b0], loss="soft_l1", f_scale=tolerance,
+                        bounds=([-0.3, 0.0, 0.05, 0.03], [0.3, 0.5, 0.5, 0.5]), max_nfev=200)
+    cu, cw, a, b = fit.x
+    centre = c0 + cu * x_axis + cw * z_axis
+    along = rel @ d
+    lo, hi = np.percentile(along, [3, 97])
+    n_in = int(np.count_nonzero(np.abs(residual(fit.x)[:-1]) < tolerance))
+    return EllipticCylinder(centre + d * 0.5 * (lo + hi), d, float(a), float(b),
+                            float((hi - lo) / 0.94), n_in)
