@@ -2,9 +2,8 @@ import os
 from pathlib import Path
 
 import pytest
+from shared_data import require_shared
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-SHARED_MOCAP = SHARED / "mocap"
 DATA = Path(__file__).resolve().parent / "data"
 
 
@@ -24,9 +23,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def shared_mocap() -> Path:
     """../shared/mocap, or skip: a user's fresh clone does not have it."""
-    if not SHARED_MOCAP.is_dir():
-        pytest.skip("../shared/mocap is not present (developer/CI data only)")
-    return SHARED_MOCAP
+    return require_shared()
 
 
 os.environ.setdefault("DEPTHAI_LEVEL", "error")

@@ -7,10 +7,9 @@ heading (yaw about +Y, `edgemocap.prior.heading`) removed, root height and tilt 
 from __future__ import annotations
 
 from functools import cache
-from pathlib import Path
 
 import numpy as np
-import pytest
+from shared_data import CMU, require_shared
 
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import heading, transform_root
@@ -19,15 +18,13 @@ from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import pose_from_amc
 from edgemocap.skeleton.skeleton import Skeleton
 
-CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu"
 SUBJECT = "16"
 DB_MOTIONS = ("16_16", "16_17", "16_18", "16_11", "16_08", "16_43", "16_57", "16_32")
 HELD_OUT = "16_20"  # walk, 90-degree right turn
 
 
 def require_cmu():
-    if not (CMU / SUBJECT / f"{SUBJECT}.asf").exists():
-        pytest.skip("CMU motions not available (../shared/mocap)")
+    require_shared(CMU / SUBJECT / f"{SUBJECT}.asf")
 
 
 @cache

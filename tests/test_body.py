@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import CMU, needs_cmu, require_shared
 
 from edgemocap.body.model import BodyModel, BodyShape, body_primitives
 from edgemocap.body.sensor import SensorModel, noise_sigma
@@ -19,10 +19,8 @@ from edgemocap.skeleton.pose import dof_index
 from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.skeleton.standard import standard_skeleton
 
-CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu"
 ASF = CMU / "02" / "02.asf"
 AMC = CMU / "02" / "02_01.amc"
-needs_cmu = pytest.mark.skipif(not ASF.is_file(), reason="CMU data not available")
 
 
 # ---------------------------------------------------------------- body model
@@ -235,8 +233,7 @@ def test_render_command(tmp_path, capsys):
 
 
 def test_skeleton_from_asf_body(tmp_path):
-    if not ASF.is_file():
-        pytest.skip("CMU data not available")
+    require_shared(ASF)
     skeleton = Skeleton.from_asf(str(ASF))
     q = np.zeros(36)
     q[dof_index("ltibia", "rx")] = 1.0

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from reference_render import render_reference
+from shared_data import CMU, needs_cmu
 
 from edgemocap.body.model import BodyModel, BodyShape, Primitives
 from edgemocap.body.render import Camera, Renderer, Room, render_depth, warmup
@@ -16,10 +16,8 @@ from edgemocap.skeleton.kinematics import forward_kinematics
 from edgemocap.skeleton.pose import dof_index
 from edgemocap.skeleton.skeleton import Skeleton
 
-CMU = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "cmu"
 ASF = CMU / "02" / "02.asf"
 AMC = CMU / "02" / "02_01.amc"
-needs_cmu = pytest.mark.skipif(not ASF.is_file(), reason="CMU data not available")
 SMALL = CameraIntrinsics(96, 72, 78.75, 78.75, 47.5, 35.5)  # the Kinect's view, 1/6.67 size
 
 
