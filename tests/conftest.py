@@ -26,4 +26,13 @@ def shared_mocap() -> Path:
     return require_shared()
 
 
+@pytest.fixture(scope="module")
+def skeleton():
+    """The bundled demo subject (CMU 02) as a Skeleton: small, always installed."""
+    import edgemocap
+    from edgemocap.skeleton.skeleton import Skeleton
+
+    return Skeleton.from_asf(Path(edgemocap.__file__).parent / "data" / "demo_subject.asf")
+
+
 os.environ.setdefault("DEPTHAI_LEVEL", "error")

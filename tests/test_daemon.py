@@ -7,27 +7,19 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-import edgemocap
 from edgemocap.bvh import read_bvh
 from edgemocap.config import parse_daemon_config
 from edgemocap.daemon import Daemon, FrameQueue, check_frame
 from edgemocap.frames import CameraIntrinsics, DepthFrame, PoseResult
 from edgemocap.recording import RecordingWriter
-from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.sources.base import DepthSource
 
-ASF = Path(edgemocap.__file__).parent / "data" / "demo_subject.asf"
 INTR = CameraIntrinsics(8, 6, 10.0, 10.0, 3.5, 2.5)
 
-
-@pytest.fixture(scope="module")
-def skeleton():
-    return Skeleton.from_asf(ASF)
 
 
 class FakeTracker:

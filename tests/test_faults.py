@@ -4,28 +4,20 @@ reaches the outputs (counts asserted exactly)."""
 import json
 import logging
 import socket
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-import edgemocap
 from edgemocap.config import parse_daemon_config
 from edgemocap.daemon import Daemon
 from edgemocap.errors import SourceError
 from edgemocap.frames import CameraIntrinsics, DepthFrame, PoseResult
 from edgemocap.recording import RecordingWriter, uint16_png_image
-from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.sources.base import DepthSource
 from edgemocap.sources.replay import ReplaySource
 
-ASF = Path(edgemocap.__file__).parent / "data" / "demo_subject.asf"
 INTR = CameraIntrinsics(8, 6, 10.0, 10.0, 3.5, 2.5)
 
-
-@pytest.fixture(scope="module")
-def skeleton():
-    return Skeleton.from_asf(ASF)
 
 
 class FakeTracker:

@@ -35,15 +35,10 @@ from edgemocap.sinks.vmc import (
 )
 from edgemocap.skeleton.kinematics import forward_kinematics
 from edgemocap.skeleton.pose import dof_index
-from edgemocap.skeleton.skeleton import Skeleton
 
 ASF = Path(edgemocap.__file__).parent / "data" / "demo_subject.asf"
 M = np.diag([-1.0, 1.0, 1.0])
 
-
-@pytest.fixture(scope="module")
-def skeleton():
-    return Skeleton.from_asf(ASF)
 
 
 def result(frame, ok=True, pose=None, world=None, **kw):

@@ -245,16 +245,22 @@ def _openni_or_skip():
         pytest.skip(f"libOpenNI2 not available ({exc}); run .ci/install-system-deps")
 
 
+def _first_frames(source, n):
+    """The first n frames of an opened-and-closed source."""
+    frames = []
+    with source:
+        for frame in source.frames():
+            frames.append(frame)
+            if len(frames) == n:
+                break
+    return frames
+
+
 def test_openni_dummy_device_frames(caplog):
     openni2 = _openni_or_skip()
     caplog.set_level(logging.WARNING)
     source = open_source("openni:Dummy")
-    with source:
-        frames = []
-        for frame in source.frames():
-            frames.append(frame)
-            if len(frames) == 3:
-                break
+    frames = _first_frames(source, 3)
     assert openni2.is_initialized()
     # the DummyDevice offers only 320x240@30 DEPTH_1_MM: the best mode is taken
     assert [f.depth.shape for f in frames] == [(240, 320)] * 3
@@ -282,12 +288,7 @@ def test_openni_reopens_after_a_lost_device(monkeypatch):
         return real_read(self)
 
     monkeypatch.setattr(OpenNISource, "_read_one", flaky)
-    with source:
-        frames = []
-        for frame in source.frames():
-            frames.append(frame)
-            if len(frames) == 3:
-                break
+    frames = _first_frames(source, 3)
     assert source.reopens == 1
     assert [f.index for f in frames] == [0, 1, 2]
     stamps = [f.timestamp_s for f in frames]
