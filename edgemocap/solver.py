@@ -203,19 +203,20 @@ def _cholesky_solve(a, rhs, chol, out):
 
 
 @jit
+def _kinematics_scratch(n_bones, n_pts, n_dof):
+    """Work arrays of `_points_one`: bone rotations, starts, ends, world axes; points, Jacobian."""
+    return (np.empty((n_bones, 3, 3)), np.empty((n_bones, 3)), np.empty((n_bones, 3)),
+            np.empty((n_bones, 3, 3)), np.empty((n_pts, 3)), np.empty((n_pts, 3, n_dof)))
+
+
+@jit
 def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bone,
               point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w, prior_mean,
               use_smooth, lam_s, pred, scale2, lower, upper, max_iter, tol, tol_abs, mu0, info):
     """LM in place on q (36,). info <- [linearisations, energy, converged]."""
     n = q.shape[0]
-    n_bones = parents.shape[0]
-    n_pts = point_bone.shape[0]
-    rot = np.empty((n_bones, 3, 3))
-    start = np.empty((n_bones, 3))
-    end = np.empty((n_bones, 3))
-    axis_world = np.empty((n_bones, 3, 3))
-    points = np.empty((n_pts, 3))
-    jac = np.empty((n_pts, 3, n))
+    rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
+                                                                   point_bone.shape[0], n)
     h = np.empty((n, n))
     hd = np.empty((n, n))
     lfac = np.empty((n, n))
@@ -305,14 +306,8 @@ def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, po
                      point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
                      prior_mean, use_smooth, lam_s, pred, scale2, g):
     n = q.shape[0]
-    n_bones = parents.shape[0]
-    n_pts = point_bone.shape[0]
-    rot = np.empty((n_bones, 3, 3))
-    start = np.empty((n_bones, 3))
-    end = np.empty((n_bones, 3))
-    axis_world = np.empty((n_bones, 3, 3))
-    points = np.empty((n_pts, 3))
-    jac = np.empty((n_pts, 3, n))
+    rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
+                                                                   point_bone.shape[0], n)
     h = np.empty((n, n))
     _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
                 points, jac, True, rot, start, end, axis_world)
@@ -398,12 +393,10 @@ class PoseSolver:
     def positions(self, q) -> np.ndarray:
         """(15, 3) marker anchor positions f(q)."""
         q = np.ascontiguousarray(q, dtype=np.float64)
-        parents = self._kin[0]
-        nb = parents.shape[0]
-        points = np.empty((self._kin[4].shape[0], 3))
-        jac = np.empty((1, 1, N_DOF))
-        _points_one(q, *self._kin, points, jac, False, np.empty((nb, 3, 3)), np.empty((nb, 3)),
-                    np.empty((nb, 3)), np.empty((nb, 3, 3)))
+        rot, start, end, axis_world, points, _ = _kinematics_scratch(
+            self._kin[0].shape[0], self._kin[4].shape[0], 0)
+        _points_one(q, *self._kin, points, np.empty((1, 1, N_DOF)), False, rot, start, end,
+                    axis_world)
         return points
 
     def energy_and_gradient(self, q, observed, present, prior=None, prev1=None, prev2=None):
