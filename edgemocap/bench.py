@@ -215,11 +215,11 @@ def bench_sequence(n_frames: int, noise: str = "kinect", seed: int = 1):
 def renderer_speed(scene, n_frames: int = 60) -> dict:
     """Frames per second of the synthetic depth renderer (body + room, 640x480) and of the
     Kinect-like sensor model, on the bench scene's poses after one warm-up frame."""
-    from edgemocap.body.model import BodyModel
     from edgemocap.body.render import Renderer
+    from edgemocap.body.scene import scene_body
     from edgemocap.body.sensor import SensorModel
 
-    body = BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))
+    body = scene_body(scene)
     renderer = Renderer(scene.camera)
     sensor = SensorModel.kinect()
     poses = scene.poses[np.arange(n_frames) % len(scene.poses)]

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edgemocap.body.model import BodyModel, BodyShape
-from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.body.model import BodyShape
+from edgemocap.body.scene import prepare_motion, render_scene, scene_body
 from edgemocap.evaluation import frame_camera
 from edgemocap.frames import BODY_PARTS, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
@@ -58,7 +58,7 @@ def main(argv=None):
                                max_frames=args.frames)
         scene = replace(scene, camera=frame_camera(scene))
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
-        body = BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))  # as rendered
+        body = scene_body(scene)
         tracker.reset()
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
             obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))

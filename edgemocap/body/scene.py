@@ -147,6 +147,12 @@ def _sensor(noise) -> SensorModel | None:
     raise ValueError(f"noise must be 'kinect', 'none', a bool or a SensorModel, got {noise!r}")
 
 
+def scene_body(scene: MotionScene) -> BodyModel:
+    """The body `render_scene` draws: scene.skeleton is already scaled by the shape's
+    height_scale, so the model must not scale it again."""
+    return BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))
+
+
 def render_scene(scene: MotionScene, noise="kinect", room: Room | None = None,
                  seed: int = 0) -> Iterator[tuple[np.ndarray, np.ndarray, dict, float]]:
     """(depth float32 metres, labels uint8, truth dict, timestamp_s) per frame, fresh arrays.
@@ -157,8 +163,7 @@ def render_scene(scene: MotionScene, noise="kinect", room: Room | None = None,
     sensor = _sensor(noise)
     rng = np.random.default_rng(seed)
     renderer = Renderer(scene.camera, room)
-    # scene.skeleton is already scaled by the shape's height_scale.
-    body = BodyModel(scene.skeleton, replace(scene.shape, height_scale=1.0))
+    body = scene_body(scene)
     for index in range(len(scene)):
         depth, labels = renderer.render(body.primitives(scene.poses[index]))
         if sensor is None:
