@@ -227,9 +227,9 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     present = np.stack([o.markers_world.present for _, o in window])
     first_frame, first = window[0]
     world_from_camera = first.segmentation.world_from_camera
-    points = _part_points(first, first_frame, world_from_camera)
-    per_frame = [joint_boundaries(_part_points(o, f, o.segmentation.world_from_camera))
-                 for f, o in window]
+    frame_points = [_part_points(o, f, o.segmentation.world_from_camera) for f, o in window]
+    points = frame_points[0]  # the cylinders and the arm line come from the first frame
+    per_frame = [joint_boundaries(p) for p in frame_points]
     axis = _arm_axis(points)
     rng = np.random.default_rng(seed)
     radii, initial = {}, {}
