@@ -42,13 +42,16 @@ class TrackerOptions:
     3-tree one at 3 and tracks as well (held-out eval: 6.79 vs 6.87 deg, 46.0 vs 46.1 mm; at
     stride 3 it gives 6.54 deg, 45.1 mm for 1.25x the forest time). exclude_motions: database
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
-    switches of the method's energy. min_person_pixels: smaller masks are "no person"."""
+    switches of the method's energy. min_person_pixels: smaller masks are "no person".
+    smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
+    depth before mean-shift (`smooth_probabilities`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
     use_prior: bool = True
     use_smoothness: bool = True
     min_person_pixels: int = 1500
+    smooth_labels: bool = True
 
 
 @dataclass(frozen=True)
@@ -215,7 +218,7 @@ class Tracker:
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
                            stride: int | None = None) -> Observation:
-        from edgemocap.forest.kernel import ForestWorkspace, classify_pixels
+        from edgemocap.forest.kernel import ForestWorkspace, classify_pixels, smooth_probabilities
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
@@ -223,7 +226,10 @@ class Tracker:
             ws = self._workspace_for(*depth.shape)
         else:  # a one-off (calibration): not kept
             ws = ForestWorkspace(depth.shape[0], depth.shape[1], stride)
-        parts = classify_pixels(forest, depth, seg.mask, ws, seg.bbox)
+        parts = classify_pixels(forest, depth, seg.mask, ws, seg.bbox, frame.intrinsics,
+                                seg.floor_plane)
+        if self.options.smooth_labels:
+            parts = smooth_probabilities(parts, ws)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,

@@ -308,3 +308,110 @@ def test_merged_forest_is_the_mean_of_its_parts(scenes):
     with pytest.raises(ValueError, match="feature table"):
         merge_forests([parts[0], export_sklearn_forest(classifiers[1], make_feature_table(120, 70.0, seed=4),
                                                        leaf_dtype="float32")])
+
+
+# a tilted floor below the geometric scenes' camera (camera frame, n . p + d = 0, n up)
+FLOOR = np.array([0.0, -np.cos(0.2), np.sin(0.2), 1.1])
+TABLE_H = make_feature_table(120, 70.0, seed=3, height=True)
+
+
+def test_height_feature_forest_matches_sklearn(scenes, tmp_path):
+    """The height-above-floor column: feature matrix = the plane's formula, the kernel walks
+    height nodes exactly as scikit-learn does, the flag survives the file, and without a floor
+    plane the person's lowest point is the floor."""
+    rng = np.random.default_rng(5)
+    xs, ys = [], []
+    for d, lab, intr in scenes[:8]:
+        rows, cols = sample_pixels(lab, 600, rng, d)
+        x = feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE_H, intrinsics=intr,
+                           floor_plane=FLOOR)
+        z = d[rows, cols].astype(np.float64)
+        pts = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], 1)
+        np.testing.assert_allclose(x[:, -1], pts @ FLOOR[:3] + FLOOR[3], atol=1e-5)
+        xs.append(x)
+        ys.append(lab[rows, cols])
+    clf = ExtraTreesClassifier(n_estimators=2, max_depth=14, max_features=30, random_state=0)
+    clf.fit(np.concatenate(xs), np.concatenate(ys))
+    forest = export_sklearn_forest(clf, TABLE_H, leaf_dtype="float32")
+    assert forest.uses_height and forest.compact.height_row == TABLE_H.n_offsets
+    path = tmp_path / "height.npz"
+    save_forest(forest, path)
+    back = load_forest(path)
+    assert back.feature_table.height and back.uses_height
+    ws = ForestWorkspace(INTR.height, INTR.width, stride=1)
+    for d, lab, intr in scenes[10:12]:
+        mask = lab > 0
+        out = classify_pixels(back, d, mask, ws, None, intr, FLOOR)
+        x = feature_matrix(probe_image(d, mask), out.rows, out.cols, TABLE_H, intrinsics=intr,
+                           floor_plane=FLOOR)
+        want = np.zeros((out.n, 15))
+        want[:, clf.classes_.astype(int) - 1] = clf.predict_proba(x)
+        np.testing.assert_allclose(out.probs, want, atol=2e-6)
+        # no floor: heights from camera up (-y) above the lowest classified point
+        y = (out.rows - intr.cy) * d[out.rows, out.cols] / intr.fy
+        lowest = np.array([0.0, -1.0, 0.0, float(y.max())])
+        guessed = classify_pixels(back, d, mask, ws, None, intr, None).probs.copy()
+        np.testing.assert_allclose(guessed, classify_pixels(back, d, mask, ws, None, intr,
+                                                            lowest).probs, atol=1e-6)
+    with pytest.raises(ValueError, match="intrinsics"):
+        classify_pixels(back, d, mask, ws)
+
+
+def test_version_1_forest_files_still_load(tmp_path, fitted):
+    """Forests written before the height feature (format version 1) load unchanged; a version-1
+    file with an all-zero offset node (a height node it cannot have) is refused."""
+    forest = export_sklearn_forest(fitted, TABLE)
+    save_forest(forest, tmp_path / "f.npz")
+    data = dict(np.load(tmp_path / "f.npz", allow_pickle=False))
+    data["version"] = np.array(1, np.int32)
+    del data["feature_height"]
+    np.savez(tmp_path / "v1.npz", **data)
+    old = load_forest(tmp_path / "v1.npz")
+    assert not old.uses_height and not old.feature_table.height
+    np.testing.assert_array_equal(old.nodes, forest.nodes)
+    internal = np.flatnonzero(data["left"] != -1)
+    data["u"] = data["u"].copy()
+    data["v"] = data["v"].copy()
+    data["u"][internal[0]] = data["v"][internal[0]] = 0.0
+    np.savez(tmp_path / "v1bad.npz", **data)
+    with pytest.raises(BadFileError, match="corrupt"):
+        load_forest(tmp_path / "v1bad.npz")
+
+
+def test_smoothing_removes_stray_labels_but_not_across_depth_edges():
+    from edgemocap.forest.kernel import PartProbabilities, smooth_probabilities
+
+    h, w, stride = 24, 24, 2
+    ws = ForestWorkspace(h, w, stride)
+    ws.probe[:] = 2.5  # torso plane ...
+    ws.probe[:, 12:] = 1.5  # ... and an arm 1 m in front of it, right half
+    rr, cc = np.mgrid[0:h:stride, 0:w:stride]
+    rows, cols = rr.ravel().astype(np.int32), cc.ravel().astype(np.int32)
+    probs = np.zeros((rows.size, 15), np.float32)
+    arm = cols >= 12
+    probs[~arm, 8] = 1.0  # torso
+    probs[arm, 6] = 1.0  # l_lower_arm
+    stray = np.flatnonzero((rows == 10) & (cols == 4))[0]
+    probs[stray] = 0.0
+    probs[stray, 0] = 1.0  # one wrong pixel inside the torso
+    out = smooth_probabilities(PartProbabilities(rows, cols, probs, stride), ws)
+    labels = out.probs.argmax(1)
+    assert labels[stray] == 8
+    np.testing.assert_array_equal(labels[arm], 6)  # the edge column keeps the arm label
+    np.testing.assert_allclose(out.probs[arm, 6], 1.0)  # torso neighbours are 1 m behind
+    np.testing.assert_allclose(out.probs.sum(1), 1.0, atol=1e-6)
+    assert np.all(ws.grid == -1)  # left clear for the next frame
+
+
+def test_smoothing_raises_pixel_accuracy_on_held_out_scenes(scenes, fitted):
+    from edgemocap.forest.kernel import smooth_probabilities
+
+    forest = export_sklearn_forest(fitted, TABLE)
+    ws = ForestWorkspace(INTR.height, INTR.width, 2)
+    raw, smoothed = [], []
+    for d, lab, _ in scenes[10:]:
+        out = classify_pixels(forest, d, lab > 0, ws)
+        truth = lab[out.rows, out.cols]
+        raw.append(np.mean(out.probs.argmax(1) + 1 == truth))
+        smoothed.append(np.mean(smooth_probabilities(out, ws).probs.argmax(1) + 1 == truth))
+    assert np.mean(smoothed) > np.mean(raw) + 0.01, (raw, smoothed)

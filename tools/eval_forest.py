@@ -6,8 +6,10 @@ marker error (distance from each marker to the same part's centre on the true bo
 volume-weighted centroid of the part's body-model primitives, camera frame; the distance to
 the solver's anchor point is printed too), the share of markers nearer the mirrored part
 (left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels).
+The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
+forest's own.
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning]
+       [--motions heldout|tuning] [--no-smooth]
 """
 
 import argparse
@@ -25,7 +27,7 @@ from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
 from edgemocap.markerset import anchor_points, mirrored_part
 from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
-from edgemocap.tracker import Tracker
+from edgemocap.tracker import Tracker, TrackerOptions
 
 SHAPES = [BodyShape(girth=0.85, height_scale=0.95), BodyShape(girth=1.3, torso_depth=1.1),
           BodyShape(girth=1.05, height_scale=1.08)]
@@ -39,8 +41,11 @@ def main(argv=None):
     ap.add_argument("--tpose", action="store_true", help="evaluate on T-pose frames only")
     ap.add_argument("--motions", choices=("heldout", "tuning"), default="heldout",
                     help="the held-out motions (reported) or the tuning ones (for choosing)")
+    ap.add_argument("--no-smooth", action="store_true",
+                    help="the forest's own labels (TrackerOptions.smooth_labels off)")
     args = ap.parse_args(argv)
-    tracker = Tracker.load(forest_path=args.forest)
+    tracker = Tracker.load(forest_path=args.forest,
+                           options=TrackerOptions(smooth_labels=not args.no_smooth))
     tracker.warmup()
     correct = total = 0
     conf = np.zeros((15, 15), np.int64)

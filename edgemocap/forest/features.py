@@ -9,6 +9,15 @@ background (mask False or depth 0) reads BACKGROUND_DEPTH_M. The difference is c
 +-FEATURE_CLIP_M, so "probe on background" is one value whatever the depth at x.
 A unary feature has v = 0: f = d(x + u / d) - d(x).
 
+The height feature (a table with `height=True` has it as its last column) is the pixel's height
+above the floor in metres: h(x) = n . X(x) + d for the floor plane (n, d) of the frame
+(camera-frame, as `Segmentation.floor_plane`) and X(x) the back-projected pixel. Depth
+differences are blind to where a pixel is along the body's vertical once the body is bent or
+turned; the floor plane, found anyway to define the world frame, says it directly. In an
+exported forest a height node carries the all-zero offset pair u = v = 0 (as a depth
+difference that is the constant 0, which no tree ever splits on). Measured on single trees of
+1500 views, held-out renders: per-pixel accuracy 61.8 -> 64.0% and 62.3 -> 63.8% (two seeds).
+
 Kernels read a "probe image": depth where the mask is set, BACKGROUND_DEPTH_M elsewhere
 (`probe_image`), so each probe is one load.
 """
@@ -27,10 +36,12 @@ FEATURE_CLIP_M = 2.0
 
 @dataclass(frozen=True)
 class FeatureTable:
-    """Candidate features: offsets u, v (n, 2) float32 pixel*metres, (column, row) order."""
+    """Candidate features: offsets u, v (n, 2) float32 pixel*metres, (column, row) order;
+    with `height`, one more feature (column n): the height above the floor (module doc)."""
 
     u: np.ndarray
     v: np.ndarray
+    height: bool = False
 
     def __post_init__(self):
         for name in ("u", "v"):
@@ -41,13 +52,26 @@ class FeatureTable:
             raise ValueError("FeatureTable.u and .v must have the same shape")
 
     def __len__(self) -> int:
+        return self.u.shape[0] + int(self.height)
+
+    @property
+    def n_offsets(self) -> int:
         return self.u.shape[0]
+
+    def offsets_with_height(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u, v) with one row per column of the feature matrix: the height column's row is
+        the all-zero pair that marks a height node in an exported forest."""
+        if not self.height:
+            return self.u, self.v
+        zero = np.zeros((1, 2), np.float32)
+        return np.concatenate([self.u, zero]), np.concatenate([self.v, zero])
 
 
 def make_feature_table(n_features: int, max_offset_px_m: float = 250.0, seed: int = 0,
-                       unary_fraction: float = 0.25) -> FeatureTable:
+                       unary_fraction: float = 0.25, height: bool = False) -> FeatureTable:
     """Random offsets, uniform in [-max, max]^2 pixel*metres; `unary_fraction` of them with
-    v = 0 (depth relative to the pixel itself). Same seed, same table."""
+    v = 0 (depth relative to the pixel itself); with `height`, the height feature besides.
+    Same seed, same table."""
     if n_features < 1:
         raise ValueError("n_features must be >= 1")
     if not max_offset_px_m > 0:
@@ -57,7 +81,7 @@ def make_feature_table(n_features: int, max_offset_px_m: float = 250.0, seed: in
     v = rng.uniform(-max_offset_px_m, max_offset_px_m, (n_features, 2))
     n_unary = round(unary_fraction * n_features)
     v[rng.permutation(n_features)[:n_unary]] = 0.0
-    return FeatureTable(u.astype(np.float32), v.astype(np.float32))
+    return FeatureTable(u.astype(np.float32), v.astype(np.float32), height)
 
 
 @jit
@@ -129,12 +153,39 @@ def _feature_matrix(img, rows, cols, u, v, background, clip, out):
             out[i, f] = _feature(img, r, c, z, u[f, 0], u[f, 1], v[f, 0], v[f, 1], background, clip)
 
 
+@jit
+def _pixel_heights(probe, rows, cols, n, fx, fy, cx, cy, plane, out):
+    """out[i] = n . X + d: height above the floor plane of pixel i's back-projected point."""
+    for i in range(n):
+        z = probe[rows[i], cols[i]]
+        x = (cols[i] - cx) * z / fx
+        y = (rows[i] - cy) * z / fy
+        out[i] = np.float32(plane[0] * x + plane[1] * y + plane[2] * z + plane[3])
+
+
+def pixel_heights(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, intrinsics,
+                  floor_plane, out: np.ndarray | None = None) -> np.ndarray:
+    """(n,) float32 heights above `floor_plane` ((4,) camera frame, n . p + d = 0, n up) of the
+    listed foreground pixels of a probe image (depth in metres)."""
+    plane = np.asarray(floor_plane, dtype=np.float64)
+    if plane.shape != (4,) or not np.all(np.isfinite(plane)):
+        raise ValueError("floor_plane must be 4 finite numbers (nx, ny, nz, d)")
+    n = rows.shape[0]
+    if out is None:
+        out = np.empty(n, np.float32)
+    _pixel_heights(probe, rows, cols, n, float(intrinsics.fx), float(intrinsics.fy),
+                   float(intrinsics.cx), float(intrinsics.cy), plane, out)
+    return out
+
+
 def feature_matrix(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, table: FeatureTable,
                    background: float = BACKGROUND_DEPTH_M, clip: float = FEATURE_CLIP_M,
-                   out: np.ndarray | None = None) -> np.ndarray:
+                   out: np.ndarray | None = None, intrinsics=None,
+                   floor_plane=None) -> np.ndarray:
     """Features of pixels (rows[i], cols[i]) of a probe image: (n_pixels, n_features) float32.
 
     probe: from `probe_image`; every listed pixel must be foreground (depth < background).
+    intrinsics, floor_plane: needed by a table with the height feature (its last column).
     """
     probe = np.ascontiguousarray(probe, dtype=np.float32)
     rows = np.ascontiguousarray(rows, dtype=np.int32)
@@ -150,7 +201,13 @@ def feature_matrix(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, table:
         out = np.empty((rows.size, len(table)), np.float32)
     elif out.shape != (rows.size, len(table)) or out.dtype != np.float32:
         raise ValueError("out must be (n_pixels, n_features) float32")
-    _feature_matrix(probe, rows, cols, table.u, table.v, np.float32(background), np.float32(clip), out)
+    n_off = table.n_offsets
+    if table.height and (intrinsics is None or floor_plane is None):
+        raise ValueError("a feature table with the height feature needs intrinsics and floor_plane")
+    _feature_matrix(probe, rows, cols, table.u, table.v, np.float32(background), np.float32(clip),
+                    out[:, :n_off] if table.height else out)
+    if table.height:
+        out[:, n_off] = pixel_heights(probe, rows, cols, intrinsics, floor_plane)
     return out
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edgemocap._numba import jit, pjit, prange
-from edgemocap.forest.features import _feature, _probe_region
+from edgemocap.forest.features import _feature, _pixel_heights, _probe_region
 from edgemocap.forest.model import Forest
 from edgemocap.frames import N_PARTS
 
@@ -56,6 +56,10 @@ class ForestWorkspace:
         self.rows = np.empty(cap, np.int32)
         self.cols = np.empty(cap, np.int32)
         self.probs = np.empty((cap, N_PARTS), np.float32)
+        self.heights = np.zeros(cap, np.float32)  # above the floor, for forests that use it
+        # smooth_probabilities: pixel index per grid cell (-1 = none) and its output
+        self.grid = np.full((height // stride + 2, width // stride + 2), -1, np.int32)
+        self.smoothed = np.empty((cap, N_PARTS), np.float32)
 
 
 @dataclass(frozen=True)
@@ -92,16 +96,21 @@ def _pixel_list(mask, r0, r1, c0, c1, stride, rows, cols):
 
 
 @jit
-def _leaf_of(img, r, c, z, nodes, info, offsets, node, bits, background, clip):
-    """Walk one tree of the compact layout from `node`; returns the leaf row."""
+def _leaf_of(img, r, c, z, height, nodes, info, offsets, height_row, node, bits, background,
+             clip):
+    """Walk one tree of the compact layout from `node`; returns the leaf row. `height`: the
+    pixel's height above the floor, the feature of offsets row `height_row`."""
     low = (1 << bits) - 1
     while True:
         q = info[node, 1]
         if q < 0:
             return -q - 1
         o = q & low
-        f = _feature(img, r, c, z, offsets[o, 0], offsets[o, 1], offsets[o, 2], offsets[o, 3],
-                     background, clip)
+        if o == height_row:
+            f = height
+        else:
+            f = _feature(img, r, c, z, offsets[o, 0], offsets[o, 1], offsets[o, 2], offsets[o, 3],
+                         background, clip)
         if f <= nodes[node, 0]:
             node += 1  # preorder: the left child follows its parent
         else:
@@ -109,8 +118,8 @@ def _leaf_of(img, r, c, z, nodes, info, offsets, node, bits, background, clip):
 
 
 @jit
-def _classify_chunk(img, i0, i1, rows, cols, nodes, info, offsets, bits, roots, leaves, scale,
-                    background, clip, out):
+def _classify_chunk(img, i0, i1, rows, cols, heights, nodes, info, offsets, height_row, bits,
+                    roots, leaves, scale, background, clip, out):
     """Pixels i0:i1, one tree at a time: the chunk's pixels share that tree's hot nodes in cache
     (measured ~14% faster than all trees per pixel), and out[i0:i1] stays in L1."""
     n_parts = out.shape[1]
@@ -121,8 +130,8 @@ def _classify_chunk(img, i0, i1, rows, cols, nodes, info, offsets, bits, roots, 
         for i in range(i0, i1):
             r = rows[i]
             c = cols[i]
-            leaf = _leaf_of(img, r, c, img[r, c], nodes, info, offsets, roots[t], bits, background,
-                            clip)
+            leaf = _leaf_of(img, r, c, img[r, c], heights[i], nodes, info, offsets, height_row,
+                            roots[t], bits, background, clip)
             for k in range(n_parts):
                 out[i, k] += np.float32(leaves[leaf, k + 1])
     for i in range(i0, i1):
@@ -131,19 +140,19 @@ def _classify_chunk(img, i0, i1, rows, cols, nodes, info, offsets, bits, roots, 
 
 
 @pjit
-def _classify(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale, background,
-              clip, out):
+def _classify(img, rows, cols, heights, n, nodes, info, offsets, height_row, bits, roots, leaves,
+              scale, background, clip, out):
     for q in prange((n + CHUNK - 1) // CHUNK):
-        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, nodes, info, offsets,
-                        bits, roots, leaves, scale, background, clip, out)
+        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, heights, nodes, info,
+                        offsets, height_row, bits, roots, leaves, scale, background, clip, out)
 
 
 @jit
-def _classify_serial(img, rows, cols, n, nodes, info, offsets, bits, roots, leaves, scale,
-                     background, clip, out):
+def _classify_serial(img, rows, cols, heights, n, nodes, info, offsets, height_row, bits, roots,
+                     leaves, scale, background, clip, out):
     for q in range((n + CHUNK - 1) // CHUNK):
-        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, nodes, info, offsets,
-                        bits, roots, leaves, scale, background, clip, out)
+        _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, heights, nodes, info,
+                        offsets, height_row, bits, roots, leaves, scale, background, clip, out)
 
 
 @pjit
@@ -168,11 +177,14 @@ def _classify_features(x, nodes_f, nodes_i, feature_index, roots, leaves, scale,
 
 
 def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
-                    workspace: ForestWorkspace, bbox: tuple | None = None) -> PartProbabilities:
+                    workspace: ForestWorkspace, bbox: tuple | None = None, intrinsics=None,
+                    floor_plane=None) -> PartProbabilities:
     """Part probabilities of the masked pixels (on the workspace's stride grid).
 
     depth: (H, W) float32 metres, 0 = missing; mask: (H, W) bool person mask;
     bbox: (top, left, bottom, right) of the mask if known (e.g. Segmentation.bbox), else computed.
+    intrinsics, floor_plane: for a forest with the height feature (`Forest.uses_height`); without
+    a floor plane the person's lowest point is taken as the floor, camera up (-y) as up.
     """
     ws = workspace
     depth = np.asarray(depth)
@@ -199,10 +211,22 @@ def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
     _probe_region(depth, mask, background, ws.probe, top, bottom, left, right)
     ws._probe_box = (top, left, bottom, right)
     n = _pixel_list(mask, top, bottom, left, right, ws.stride, ws.rows, ws.cols)
-    kernel = _classify if ws.parallel else _classify_serial
     cf = forest.compact
-    kernel(ws.probe, ws.rows, ws.cols, n, cf.nodes, cf.info, cf.offsets, cf.feature_bits, cf.roots,
-           cf.leaves, scale, background, np.float32(forest.feature_clip), ws.probs)
+    if cf.height_row >= 0 and n:
+        if intrinsics is None:
+            raise ValueError("this forest uses the height feature: classify_pixels needs intrinsics")
+        fx, fy, cx, cy = (float(a) for a in (intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                                             intrinsics.cy))
+        plane = None if floor_plane is None else np.asarray(floor_plane, dtype=np.float64)
+        if plane is None:  # the lowest point as the floor: heights from camera up (-y)
+            plane = np.array([0.0, -1.0, 0.0, 0.0])
+            _pixel_heights(ws.probe, ws.rows, ws.cols, n, fx, fy, cx, cy, plane, ws.heights)
+            plane[3] = -float(ws.heights[:n].min())
+        _pixel_heights(ws.probe, ws.rows, ws.cols, n, fx, fy, cx, cy, plane, ws.heights)
+    kernel = _classify if ws.parallel else _classify_serial
+    kernel(ws.probe, ws.rows, ws.cols, ws.heights, n, cf.nodes, cf.info, cf.offsets, cf.height_row,
+           cf.feature_bits, cf.roots, cf.leaves, scale, background, np.float32(forest.feature_clip),
+           ws.probs)
     return PartProbabilities(ws.rows[:n], ws.cols[:n], ws.probs[:n], ws.stride)
 
 
@@ -221,15 +245,82 @@ def predict_from_features(forest: Forest, x: np.ndarray, feature_index: np.ndarr
 
 
 def warmup() -> None:
-    """Compile the kernels for every leaf dtype on a one-node-per-tree forest."""
+    """Compile the kernels for every leaf dtype on a one-node-per-tree forest (a height node:
+    the height path compiles too, the same kernels serve offset nodes)."""
     from edgemocap.forest.model import _pack
+    from edgemocap.frames import CameraIntrinsics
 
     nodes = _pack(np.array([1, -1, -1]), np.array([2, 0, 1]), np.zeros((3, 2)), np.zeros((3, 2)),
                   np.zeros(3, np.float32))
     depth = np.full((6, 6), 2.0, np.float32)
     mask = np.ones((6, 6), np.bool_)
+    intrinsics = CameraIntrinsics(6, 6, 5.0, 5.0, 2.5, 2.5)
     for dt in (np.uint8, np.uint16, np.float32):
         forest = Forest(nodes, np.array([0], np.int32), np.ones((2, N_PARTS + 1), dt), 1.0)
         for parallel in (True, False):
-            classify_pixels(forest, depth, mask, ForestWorkspace(6, 6, 1, parallel), (0, 0, 6, 6))
+            ws = ForestWorkspace(6, 6, 1, parallel)
+            parts = classify_pixels(forest, depth, mask, ws, (0, 0, 6, 6), intrinsics,
+                                    np.array([0.0, -1.0, 0.0, 1.0]))
+        smooth_probabilities(parts, ws)
         predict_from_features(forest, np.zeros((2, 1), np.float32), np.zeros(3, np.int32))
+
+
+@jit
+def _smooth_grid(probe, rows, cols, n, probs, stride, r0, c0, grid, max_dz, out):
+    """out[i] = mean of probs over pixel i and its 8 grid neighbours within max_dz in depth."""
+    gh, gw = grid.shape
+    n_parts = probs.shape[1]
+    for i in range(n):
+        grid[(rows[i] - r0) // stride, (cols[i] - c0) // stride] = i
+    for i in range(n):
+        gr = (rows[i] - r0) // stride
+        gc = (cols[i] - c0) // stride
+        z = probe[rows[i], cols[i]]
+        for k in range(n_parts):
+            out[i, k] = probs[i, k]
+        m = 1
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                rr, cc = gr + dr, gc + dc
+                if (dr == 0 and dc == 0) or rr < 0 or cc < 0 or rr >= gh or cc >= gw:
+                    continue
+                j = grid[rr, cc]
+                if j < 0 or abs(probe[rows[j], cols[j]] - z) > max_dz:
+                    continue
+                for k in range(n_parts):
+                    out[i, k] += probs[j, k]
+                m += 1
+        inv = np.float32(1.0 / m)
+        for k in range(n_parts):
+            out[i, k] *= inv
+    for i in range(n):  # leave the grid clear for the next frame
+        grid[(rows[i] - r0) // stride, (cols[i] - c0) // stride] = -1
+
+
+SMOOTH_MAX_DZ_M = 0.1
+
+
+def smooth_probabilities(parts: PartProbabilities, workspace: ForestWorkspace,
+                         max_dz: float = SMOOTH_MAX_DZ_M) -> PartProbabilities:
+    """Each pixel's part probabilities averaged with its 8 neighbours on the stride grid that
+    lie within `max_dz` metres in depth (so an arm in front of the torso keeps its own labels).
+
+    The trees' errors are scattered single pixels; the average removes most of them. Measured
+    with the shipped forest on the tuning motions (tools/eval_forest.py --motions tuning,
+    30 frames): per-pixel accuracy 79.2 -> 84.7%, markers unchanged (median 3.9 -> 4.0 cm,
+    p90 12.4 -> 12.3 cm; mean-shift averages over the part anyway); max_dz 0.05 / 0.3 m gave
+    84.7 / 84.4%. parts must come from `classify_pixels` with this workspace (its probe and
+    grid); the result is a view into the workspace, valid until its next use.
+    """
+    ws = workspace
+    s = parts.stride
+    n = parts.n
+    if s != ws.stride:
+        raise ValueError("parts and workspace differ in stride")
+    if n == 0:
+        return parts
+    r0 = (int(parts.rows.min()) // s) * s
+    c0 = (int(parts.cols.min()) // s) * s
+    _smooth_grid(ws.probe, parts.rows, parts.cols, n, parts.probs, s, r0, c0, ws.grid,
+                 np.float32(max_dz), ws.smoothed)
+    return PartProbabilities(parts.rows, parts.cols, ws.smoothed[:n], s)

@@ -13,9 +13,13 @@ Leaves (n_leaves, 16): distribution over background (column 0) and the 15 parts 
 label k = BODY_PARTS[k - 1]), stored quantised (uint8/uint16, value / leaf_scale is the
 probability) or float32 (leaf_scale 1). The forest's probability = mean over trees.
 
-File (.npz, no pickle): format "edgemocap-forest", version 1, part_names, the node fields as
+A node whose u and v are both zero is a height node: its feature is the pixel's height above
+the floor (`edgemocap.forest.features`); `Forest.uses_height` says whether a forest has any.
+
+File (.npz, no pickle): format "edgemocap-forest", version 2 (version 1, the same without the
+height feature, is still read), part_names, the node fields as
 separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the candidate
-feature table (feature_u, feature_v) and a JSON `meta` string (training settings).
+feature table (feature_u, feature_v, feature_height) and a JSON `meta` string (training settings).
 
 What the pixel kernel walks is `Forest.compact` (`CompactForest`, built once per loaded forest,
 ~0.1 s; the file format is unchanged): 8-byte nodes in depth-first preorder, so a node's left
@@ -43,7 +47,8 @@ from edgemocap.forest.features import BACKGROUND_DEPTH_M, FEATURE_CLIP_M, Featur
 from edgemocap.frames import BODY_PARTS
 
 FORMAT = "edgemocap-forest"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 LEAF = -1
 N_COLUMNS = len(BODY_PARTS) + 1  # background + parts
 _LEAF_DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
@@ -97,6 +102,12 @@ class Forest:
         return self.nodes[:, 6]
 
     @cached_property
+    def uses_height(self) -> bool:
+        """Whether any node splits on the height above the floor (all-zero offsets)."""
+        internal = self.left != LEAF
+        return bool(np.any(internal & ~self.nodes[:, 2:6].any(axis=1)))
+
+    @cached_property
     def compact(self) -> CompactForest:
         """The 8-byte-node layout the pixel kernel walks (built on first use, then kept)."""
         return compact_forest(self)
@@ -124,6 +135,7 @@ class CompactForest:
     offsets: (n_offsets, 4) float32 ux, uy, vx, vy (px*m) of the features the nodes use.
     feature_bits: low bits of info holding the offset row. roots: (n_trees,) int32, preorder
     indices. leaves: the Forest's leaves (same rows, dtype and leaf_scale).
+    height_row: the offsets row of the height feature (all zero), -1 when no node uses it.
     """
 
     nodes: np.ndarray
@@ -131,6 +143,7 @@ class CompactForest:
     feature_bits: int
     roots: np.ndarray
     leaves: np.ndarray
+    height_row: int = -1
 
     @property
     def info(self) -> np.ndarray:
@@ -156,7 +169,7 @@ def _offset_rows(forest: Forest, internal: np.ndarray):
     table, fidx = forest.feature_table, forest.feature_index
     if table is not None and fidx is not None and fidx.shape == (forest.n_nodes,) \
             and np.all((fidx >= 0) & (fidx < len(table))):
-        offsets = np.concatenate([table.u, table.v], axis=1).astype(np.float32)
+        offsets = np.concatenate(table.offsets_with_height(), axis=1).astype(np.float32)
         if np.array_equal(offsets[fidx[internal]], uv[internal]):
             return offsets, np.where(internal, fidx, 0)
     keys = uv.view(np.dtype((np.void, 16))).ravel()  # one 16-byte key per node: a 1-D sort
@@ -192,8 +205,10 @@ def compact_forest(forest: Forest) -> CompactForest:
     nodes = np.empty((order.size, 2), np.float32)
     nodes[:, 0] = thr[order]
     nodes.view(np.int32)[:, 1] = info.astype(np.int32)
+    zero_rows = np.flatnonzero(~offsets.any(axis=1))
+    height_row = int(zero_rows[0]) if forest.uses_height and zero_rows.size else -1
     return CompactForest(nodes, offsets, bits, new_index[forest.roots].astype(np.int32),
-                         np.ascontiguousarray(forest.leaves))
+                         np.ascontiguousarray(forest.leaves), height_row)
 
 
 def _pack(left, right, u, v, threshold) -> np.ndarray:
@@ -257,8 +272,9 @@ def export_sklearn_forest(clf, feature_table: FeatureTable, leaf_dtype: str = "u
         right = np.where(is_leaf, leaf_rows, cr + node_off)
         feat = np.where(is_leaf, 0, tree.feature)
         feats.append(feat)
-        u = np.where(is_leaf[:, None], 0.0, feature_table.u[feat])
-        v = np.where(is_leaf[:, None], 0.0, feature_table.v[feat])
+        table_u, table_v = feature_table.offsets_with_height()
+        u = np.where(is_leaf[:, None], 0.0, table_u[feat])
+        v = np.where(is_leaf[:, None], 0.0, table_v[feat])
         thr = np.where(is_leaf, 0.0, tree.threshold)
         value = tree.value[:, 0, :]
         value = value / np.maximum(value.sum(axis=1, keepdims=True), 1e-300)  # fractions
@@ -297,7 +313,8 @@ def merge_forests(forests: list[Forest], meta: dict | None = None) -> Forest:
         if (f.feature_table is None) != (first.feature_table is None) or (
                 f.feature_table is not None and not (
                     np.array_equal(f.feature_table.u, first.feature_table.u)
-                    and np.array_equal(f.feature_table.v, first.feature_table.v))):
+                    and np.array_equal(f.feature_table.v, first.feature_table.v)
+                    and f.feature_table.height == first.feature_table.height)):
             raise ValueError("forests to merge must share the feature table")
     nodes, roots, feats = [], [], []
     node_off = leaf_off = 0
@@ -341,6 +358,7 @@ def save_forest(forest: Forest, path: str | os.PathLike) -> None:
         feature_clip=np.array(forest.feature_clip, np.float64),
         feature_u=table.u if table is not None else np.zeros((0, 2), np.float32),
         feature_v=table.v if table is not None else np.zeros((0, 2), np.float32),
+        feature_height=np.array(table is not None and table.height),
         meta=np.array(json.dumps(forest.meta)),
         feature_index=(forest.feature_index if forest.feature_index is not None
                        else np.zeros(0, np.int32)),
@@ -373,9 +391,10 @@ def load_forest(path: str | os.PathLike) -> Forest:
         raise bad(f"not an edgemocap forest (missing {', '.join(missing)})")
     if str(data["format"]) != FORMAT:
         raise bad(f"format is {str(data['format'])!r}, expected {FORMAT!r}")
-    if int(data["version"]) != VERSION:
+    if int(data["version"]) not in READABLE_VERSIONS:
         raise bad(f"forest format version {int(data['version'])} is not supported "
-                  f"(this edgemocap reads version {VERSION}); retrain or update edgemocap")
+                  f"(this edgemocap reads versions {', '.join(map(str, READABLE_VERSIONS))}); "
+                  "retrain or update edgemocap")
     if tuple(str(p) for p in data["part_names"]) != BODY_PARTS:
         raise bad("part names differ from this edgemocap's BODY_PARTS; retrain the forest")
     for k, dt in _REQUIRED.items():
@@ -405,7 +424,8 @@ def load_forest(path: str | os.PathLike) -> Forest:
         raise bad("leaf_scale must be > 0")
     table = None
     if "feature_u" in data and data["feature_u"].shape[0] > 0:
-        table = FeatureTable(data["feature_u"].astype(np.float32), data["feature_v"].astype(np.float32))
+        table = FeatureTable(data["feature_u"].astype(np.float32), data["feature_v"].astype(np.float32),
+                             bool(data["feature_height"]) if "feature_height" in data else False)
     meta = {}
     if "meta" in data:
         try:
@@ -414,6 +434,8 @@ def load_forest(path: str | os.PathLike) -> Forest:
             raise bad("meta is not valid JSON") from None
     fidx = data.get("feature_index")
     fidx = fidx.astype(np.int32) if fidx is not None and fidx.shape == (n,) else None
+    if int(data["version"]) == 1 and np.any(~is_leaf & ~np.concatenate([u, v], axis=1).any(axis=1)):
+        raise bad("a version-1 forest has a node without offsets (corrupt)")
     return Forest(_pack(left, right, u, v, thr), roots.astype(np.int32), leaves, scale,
                   float(data["background_depth"]), float(data["feature_clip"]), BODY_PARTS,
                   table, meta, fidx)

@@ -70,8 +70,9 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
                  return_classifier: bool = False):
     """Fit a forest on labelled depth images and export it.
 
-    samples: iterable of (depth (H, W) float32 metres, labels (H, W) uint8 0..15, intrinsics);
-        intrinsics are not needed by the features (offsets are in px*m) and are ignored.
+    samples: iterable of (depth (H, W) float32 metres, labels (H, W) uint8 0..15, intrinsics) or
+        (..., intrinsics, floor_plane); the offset features need neither (offsets are in px*m),
+        a table with the height feature needs both (`training_views` yields them).
     algorithm: "extra" (ExtraTreesClassifier) or "random" (RandomForestClassifier).
     progress(stage, done, total): called per image ("features", i, None) and around fitting
         ("fit", 0, 1) / ("fit", 1, 1).
@@ -92,7 +93,7 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
     n = 0
     n_images = 0
     t0 = time.perf_counter()
-    for depth, labels, _intrinsics in samples:
+    for depth, labels, intrinsics, *floor in samples:
         if n >= max_pixels:
             break
         depth = np.ascontiguousarray(depth, dtype=np.float32)
@@ -106,8 +107,11 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
         if rows.size == 0:
             continue
         probe = probe_image(depth, (labels > 0) & (depth > 0), background=BACKGROUND_DEPTH_M)
+        if feature_table.height and not floor:
+            raise ValueError("the height feature needs samples with a floor plane")
         feature_matrix(probe, rows, cols, feature_table, BACKGROUND_DEPTH_M, FEATURE_CLIP_M,
-                       out=x[n:n + rows.size])
+                       out=x[n:n + rows.size], intrinsics=intrinsics,
+                       floor_plane=floor[0] if floor else None)
         y[n:n + rows.size] = labels[rows, cols]
         n += rows.size
         n_images += 1
@@ -130,7 +134,7 @@ def train_forest(samples: Iterable, feature_table: FeatureTable, n_trees: int = 
     meta = {"algorithm": algorithm, "n_trees": n_trees, "max_depth": max_depth,
             "min_samples_leaf": min_samples_leaf, "max_features": str(max_features),
             "pixels_per_image": pixels_per_image, "balance": balance, "n_images": n_images, "n_pixels": int(n),
-            "n_features": n_feat, "seed": seed, "features_s": round(t_feat, 3),
-            "fit_s": round(t_fit, 3)}
+            "n_features": n_feat, "height_feature": bool(feature_table.height), "seed": seed,
+            "features_s": round(t_feat, 3), "fit_s": round(t_fit, 3)}
     forest = export_sklearn_forest(clf, feature_table, leaf_dtype=leaf_dtype, meta=meta)
     return (forest, clf) if return_classifier else forest

@@ -61,8 +61,9 @@ def tpose(rng: np.random.Generator) -> np.ndarray:
 def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0,
                    ranges: ViewRanges = ViewRanges(), exclude_motions: tuple[str, ...] = (),
                    intrinsics: CameraIntrinsics | None = None
-                   ) -> Iterator[tuple[np.ndarray, np.ndarray, CameraIntrinsics]]:
-    """Yield (depth float32 metres, labels uint8, intrinsics) for `n_views` random views."""
+                   ) -> Iterator[tuple[np.ndarray, np.ndarray, CameraIntrinsics, np.ndarray]]:
+    """Yield (depth float32 metres, labels uint8, intrinsics, floor plane) for `n_views` random
+    views; the floor plane (4,) is in the camera frame as `Segmentation.floor_plane`."""
     rng = np.random.default_rng(seed)
     intrinsics = intrinsics or CameraIntrinsics.kinect_default()
     allowed = np.flatnonzero(~np.isin(np.asarray(db.motions)[db.motion_id],
@@ -105,7 +106,13 @@ def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0
         depth, labels = renderer.render(prims)
         depth = sensor.apply(depth, rng)
         labels = np.where(depth > 0, labels, 0).astype(np.uint8)
-        yield depth, labels, intrinsics
+        yield depth, labels, intrinsics, floor_plane_of(camera)
+
+
+def floor_plane_of(camera: Camera) -> np.ndarray:
+    """The world floor y = 0 as a camera-frame plane (n, d), n . p + d = 0, n pointing up."""
+    rot, centre = camera.world_from_camera[:3, :3], camera.world_from_camera[:3, 3]
+    return np.array([rot[1, 0], rot[1, 1], rot[1, 2], centre[1]])
 
 
 def skeleton_height(skeleton: Skeleton) -> float:
