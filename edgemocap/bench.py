@@ -576,13 +576,13 @@ def reference_prior(neighbours, k_grid, b_max: int, translation_scale_m: float):
 class ReferenceSolver:
     """scipy.optimize.least_squares on E(q) of `edgemocap.solver` (see the module doc)."""
 
-    def __init__(self, solver, marker_offsets=None):
-        from edgemocap.markerset import anchor_points
+    def __init__(self, solver):
         from edgemocap.skeleton.kinematics import PointKinematics
 
         self.solver = solver
         self.params = solver.params
-        self.kin = PointKinematics(solver.skeleton, anchor_points(solver.skeleton, marker_offsets))
+        # the solver's own points (marker anchors with the actor's offsets, floor-contact soles)
+        self.kin = PointKinematics(solver.skeleton, solver.points)
         self.scale = np.sqrt(solver.scale2)
 
     def solve(self, q0, observed, present, prior=None, prev1=None, prev2=None,
@@ -612,19 +612,20 @@ class ReferenceSolver:
             blocks_a.append((a, a @ pred))
         lam_m = p.lambda_markers
         idx = np.flatnonzero(present)
+        axis_w = self.solver.axis_weight[idx]
 
         def fun(q):
             pts = self.kin.positions(q)
             e = pts[idx] - observed[idx]
-            s = np.sum(e * e, axis=1)
+            s = np.sum(axis_w * e * e, axis=1)
             r = [np.sqrt(2.0 * lam_m * np.log1p(s / two_s2))]
             r += [a @ q - c for a, c in blocks_a]
             return np.concatenate(r)
 
         def jac(q):
             pts, jq = self.kin.positions_and_jacobian(q)
-            e = pts[idx] - observed[idx]
-            s = np.sum(e * e, axis=1)
+            e = axis_w * (pts[idx] - observed[idx])  # the weighted residual's gradient
+            s = np.sum(e * (pts[idx] - observed[idx]), axis=1)
             r = np.maximum(np.sqrt(2.0 * lam_m * np.log1p(s / two_s2)), 1e-12)
             # d(r^2 / 2) = lam_m * 2 e^T J / (2 sigma^2 + s)  =>  dr = that / r
             rows = (lam_m * 2.0 / (two_s2 + s) / r)[:, None] * np.einsum("pk,pkd->pd", e, jq[idx])
@@ -694,7 +695,7 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
     kin = PointKinematics(est.skeleton, anchor_points(est.skeleton, tracker.marker_offsets))
     db_markers = kin.positions(est.db_poses)
     db_body = np.ascontiguousarray(est.db_poses[:, BODY_ANGLES])
-    ref_solver = ReferenceSolver(est.solver, tracker.marker_offsets)
+    ref_solver = ReferenceSolver(est.solver)
     knn_sig = inspect.signature(knn_search)
     prior_sig = inspect.signature(fit_local_model)
     solve_sig = inspect.signature(est.solver.solve)

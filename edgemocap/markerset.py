@@ -97,3 +97,21 @@ def default_marker_offsets(tpose: bool = False) -> np.ndarray:
     if data.get("format") != "edgemocap-marker-bias" or data.get("version") != 1:
         raise BadFileError(f"{path}: not an edgemocap-marker-bias v1 file")
     return np.array([data["offsets_m"][p] for p in BODY_PARTS], dtype=np.float64)
+
+
+SOLE_BONES = ("lfoot", "rfoot")
+
+
+def sole_points(skeleton: Skeleton) -> PointSet:
+    """The two mid-sole points (left, right) for floor contacts (`edgemocap.contacts`): under
+    the middle of the foot bone, at floor level when the skeleton stands at rest (its ankles
+    ANKLE_HEIGHT_FRACTION of the standing height up, as calibration stands it)."""
+    from edgemocap.calibration.fit import ANKLE_HEIGHT_FRACTION, standing_height
+
+    ankle_height = ANKLE_HEIGHT_FRACTION * standing_height(skeleton)
+    bones = np.array([skeleton.index(b) for b in SOLE_BONES], dtype=np.int32)
+    offsets = np.empty((2, 3))
+    for i, b in enumerate(bones):
+        half = 0.5 * skeleton.lengths[b] * skeleton.directions[b]
+        offsets[i] = (half[0], -ankle_height, half[2])
+    return PointSet(bones, offsets)

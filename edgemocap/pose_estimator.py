@@ -28,8 +28,9 @@ import numpy as np
 
 from edgemocap import knn as knn_mod
 from edgemocap import prior as prior_mod
-from edgemocap.frames import BODY_PARTS, N_PARTS, Markers
-from edgemocap.markerset import anchor_points, mirrored_part
+from edgemocap.contacts import ContactParams, foot_contacts
+from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
+from edgemocap.markerset import anchor_points, mirrored_part, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
@@ -66,6 +67,8 @@ class EstimatorParams:
     init_candidates: int = 3
     side_check: bool = True
     side_duplicate_m: float = 0.06
+    floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
+    contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
     solver: SolverParams = field(default_factory=SolverParams)
 
@@ -158,7 +161,9 @@ class PoseEstimator:
         kin = PointKinematics(skeleton, anchor_points(skeleton, marker_offsets))
         markers = kin.positions(self.db_poses)
         self.db = knn_mod.prepare_database(markers, self.db_poses)
-        self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver)
+        self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
+                                 sole_points(skeleton) if self.params.floor_contacts else None,
+                                 self.params.contacts.axes)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
@@ -178,8 +183,9 @@ class PoseEstimator:
         shift = -np.array([c * origin[0] + s * origin[2], origin[1], -s * origin[0] + c * origin[2]])
         return transform_root(poses, -yaw, shift, self.root_axis)
 
-    def estimate(self, markers: Markers) -> EstimateResult:
-        """The world pose for one frame of world-frame markers."""
+    def estimate(self, markers: Markers, floor_points: np.ndarray | None = None) -> EstimateResult:
+        """The world pose for one frame of world-frame markers. floor_points: the person's
+        lowest world points (`contacts.low_points`), for the floor contacts while tracking."""
         p = self.params
         positions = np.asarray(markers.positions, dtype=np.float64)
         present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
@@ -220,6 +226,18 @@ class PoseEstimator:
         d = positions - origin
         observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
                             axis=1)
+        if p.floor_contacts:
+            soles, on_floor = np.zeros((2, 3)), np.zeros(2, dtype=bool)
+            if tracking and floor_points is not None:
+                predicted_soles = self.solver.positions(self._history[-1])[N_PARTS:]
+                legs = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
+                soles, on_floor = foot_contacts(floor_points, predicted_soles, positions[legs],
+                                                present[legs], p.contacts)
+                d = soles - origin
+                soles = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
+                                 axis=1)
+            observed = np.concatenate([observed, soles])
+            present = np.concatenate([present, on_floor])
         t2 = time.perf_counter()
         if smooth:
             prev_local = self._to_local(np.stack([prev1, prev2]), yaw, origin)
@@ -265,9 +283,10 @@ class PoseEstimator:
         saved = (self._history, self._neighbours, self._last_pose)
         q = self.db_poses[0]
         pts = self.solver.positions(q)
-        m = Markers(pts, np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
+        m = Markers(pts[:N_PARTS], np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
+        floor = np.zeros((0, 3)) if pts.shape[0] == N_PARTS else pts[N_PARTS:].repeat(8, axis=0)
         for _ in range(3):
-            self.estimate(m)
+            self.estimate(m, floor)
         self._history, self._neighbours, self._last_pose = saved
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from edgemocap._numba import jit
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import LocalPoseModel, pose_scale
-from edgemocap.skeleton.kinematics import KinematicModel, _points_one, ancestor_table
+from edgemocap.skeleton.kinematics import KinematicModel, PointSet, _points_one, ancestor_table
 from edgemocap.skeleton.pose import N_DOF, pose_limits
 from edgemocap.skeleton.skeleton import Skeleton
 
@@ -107,11 +107,11 @@ def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, la
                   prior_mean, use_smooth, lam_s, pred, scale2):
     e = 0.0
     for i in range(points.shape[0]):
-        if present[i]:
+        if present[i, 0] + present[i, 1] + present[i, 2] > 0.0:
             s = 0.0
             for k in range(3):
                 d = points[i, k] - observed[i, k]
-                s += d * d
+                s += present[i, k] * d * d
             e += lam_m * np.log(1.0 + s / two_sigma2)
     n = q.shape[0]
     if use_prior:
@@ -138,22 +138,25 @@ def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_
         for b in range(n):
             h[a, b] = 0.0
     for i in range(points.shape[0]):
-        if not present[i]:
+        if present[i, 0] + present[i, 1] + present[i, 2] <= 0.0:
             continue
         s = 0.0
         for k in range(3):
             d = points[i, k] - observed[i, k]
-            s += d * d
+            s += present[i, k] * d * d
         w = lam_m * 2.0 / (two_sigma2 + s)
         for k in range(3):
-            r = w * (points[i, k] - observed[i, k])
+            wk = w * present[i, k]
+            if wk == 0.0:
+                continue
+            r = wk * (points[i, k] - observed[i, k])
             row = jac[i, k]
             for a in range(n):
                 ja = row[a]
                 if ja == 0.0:
                     continue
                 g[a] += r * ja
-                wja = w * ja
+                wja = wk * ja
                 for b in range(a, n):
                     h[a, b] += wja * row[b]
     for a in range(n):
@@ -324,11 +327,23 @@ def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, po
 class PoseSolver:
     """The LM solver for one actor (skeleton + marker offsets), built once, reused per frame."""
 
-    def __init__(self, skeleton: Skeleton, marker_offsets=None, params: SolverParams | None = None):
+    def __init__(self, skeleton: Skeleton, marker_offsets=None, params: SolverParams | None = None,
+                 extra_points: PointSet | None = None, extra_axes=None):
+        """extra_points: fitted like markers after the 15 anchors (e.g. `sole_points` for floor
+        contacts); observed/present then have 15 + len rows. extra_axes: (3,) or (M, 3) weights
+        of their x, y, z residuals (default 1; (0, 1, 0) fits the height only)."""
         self.params = params or SolverParams()
         self.skeleton = skeleton
         model = KinematicModel.of(skeleton)
         pts = anchor_points(skeleton, marker_offsets)
+        self._axis_weight = np.ones((pts.bone.shape[0], 3))
+        if extra_points is not None:
+            pts = PointSet(np.concatenate([pts.bone, extra_points.bone]).astype(np.int32),
+                           np.concatenate([pts.offset, extra_points.offset]))
+            extra_w = np.ones((extra_points.bone.shape[0], 3)) if extra_axes is None else \
+                np.broadcast_to(np.asarray(extra_axes, dtype=np.float64),
+                                (extra_points.bone.shape[0], 3))
+            self._axis_weight = np.concatenate([self._axis_weight, extra_w])
         self._kin = (model.parents, model.offsets, model.axis_rotations, model.dof_index,
                      np.ascontiguousarray(pts.bone, dtype=np.int32),
                      np.ascontiguousarray(pts.offset, dtype=np.float64),
@@ -347,6 +362,9 @@ class PoseSolver:
         observed = np.ascontiguousarray(observed, dtype=np.float64).reshape(-1, 3)
         present = np.asarray(present, dtype=np.bool_).ravel() & np.isfinite(observed).all(axis=1)
         observed = np.where(present[:, None], observed, 0.0)
+        # the kernels take per-axis weights: 1 for a present marker, the point's axes for an
+        # extra point (a floor contact fixes the sole's height only), 0 when missing
+        present = present[:, None] * self._axis_weight
         use_prior = p.use_prior and prior is not None and p.lambda_prior > 0
         if use_prior:
             if isinstance(prior, LocalPoseModel):
@@ -384,11 +402,25 @@ class PoseSolver:
         err = self.marker_error(q, obs, pres)
         return SolveResult(q, float(info[1]), int(info[0]), err, bool(info[2]))
 
+    @property
+    def points(self) -> PointSet:
+        """The fitted points: the 15 marker anchors, then the extra points."""
+        return PointSet(self._kin[4], self._kin[5])
+
+    @property
+    def axis_weight(self) -> np.ndarray:
+        """(points, 3) weights of each point's x, y, z residuals (see `__init__`)."""
+        return self._axis_weight
+
     def marker_error(self, q, observed, present) -> np.ndarray:
-        """(15,) |f_i(q) - a_i| metres, NaN where missing."""
+        """(15 + extra,) |f_i(q) - a_i| metres over each point's weighted axes, NaN where
+        missing. present: bool per point, or the per-axis weights of `_terms`."""
         points = self.positions(q)
-        err = np.linalg.norm(points - np.asarray(observed, dtype=np.float64), axis=1)
-        return np.where(np.asarray(present, dtype=bool), err, np.nan)
+        w = np.asarray(present, dtype=np.float64)
+        if w.ndim == 1:
+            w = w[:, None] * self._axis_weight
+        d = points - np.asarray(observed, dtype=np.float64)
+        return np.where(w.any(axis=1), np.sqrt(np.sum(w * d * d, axis=1)), np.nan)
 
     def positions(self, q) -> np.ndarray:
         """(15, 3) marker anchor positions f(q)."""

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgemocap.contacts import low_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import pose_record
@@ -160,11 +161,12 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
+        from edgemocap import contacts, markers, segmentation
         from edgemocap import forest as forest_pkg
-        from edgemocap import markers, segmentation
         from edgemocap.skeleton import kinematics
 
         kinematics.warmup()
+        contacts.warmup()
         segmentation.warmup()
         forest_pkg.warmup()
         markers.warmup()
@@ -252,7 +254,11 @@ class Tracker:
             return PoseResult(frame.index, frame.timestamp_s, False,
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state="no_person")
-        estimate = self.estimator.estimate(obs.markers_world)
+        floor_points = None
+        if self.estimator.params.floor_contacts:
+            floor_points = low_points(obs.depth, obs.segmentation, frame.intrinsics,
+                                      self.estimator.params.contacts)
+        estimate = self.estimator.estimate(obs.markers_world, floor_points)
         for key in ("knn", "prior", "solve"):
             timings[key] = float(estimate.timings_ms.get(key, 0.0))
         timings["total"] = (time.perf_counter() - t_start) * 1e3

@@ -1,0 +1,125 @@
+"""Floor contacts: which foot stands on the floor, read from the person's lowest points.
+
+The 15 markers say little about the feet: the lower-leg part carries shin and foot, and its
+marker is 10 cm from the part's centre in the median (tools/eval_forest.py). Tracking then
+left the ankles 40-60 mm too high on average and 100-150 mm off overall, the largest error of
+the pose. The floor plane, found anyway, adds what the markers lack: a foot whose sole is on
+the floor has visible points just above the segmentation's floor margin, a lifted foot has not.
+
+Per frame (`low_points`): the person's pixels in the lowest `search_fraction` of the mask's
+bounding box, back-projected to the world frame (Y up, floor at 0), those below
+`max_height_m`. Per foot (`foot_contacts`), while tracking: the low points nearer this foot's
+predicted sole (from the previous pose) than the other's, within `assign_radius_m`; with at
+least `min_points` of them, and this side's lower-leg marker low (a kick's raised foot is not
+standing, whatever the prediction says) and near them, the foot is in contact. Its observed
+sole point is at floor level below the points' horizontal median. The solver fits the sole
+points (`markerset.sole_points`) to these like markers, the height fully and the horizontal
+position at half weight (`axes`): the visible points sit on the foot's camera-facing top,
+so their median is a few cm off the mid-sole.
+
+Chosen on the tuning motions (edgemocap eval, heldout.TUNING_MOTIONS, 120 frames; without
+contacts 7.35 deg, 49.3 mm): height only 7.02 deg / 48.0 mm; height + horizontal at weight
+0.25 / 0.5 / 1: 45.5 / 45.5 / 46.1 mm (6.90 / 6.75 / 6.83 deg), no motion worse than
+without contacts at 0.5; the lower-leg-marker check took the kick from 115 to 100 mm;
+min_points 6 / 20 / 30 and max_height 0.10 / 0.12 m within 0.2 mm of each other. A foot
+pivoting on its toes still reads as standing (the mid-sole is then ~10 cm up): ~20% of the
+contact frames of a walk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    max_height_m: float = 0.10  # the floor margin (0.05) cuts the sole: points 5-10 cm
+    search_fraction: float = 0.3  # of the mask's bounding-box height, from its bottom
+    stride: int = 2
+    assign_radius_m: float = 0.25
+    min_points: int = 20
+    # a foot can stand only if its lower-leg marker is this low and this near its points
+    max_leg_marker_height_m: float = 0.40
+    leg_marker_radius_m: float = 0.35
+    axes: tuple = (0.5, 1.0, 0.5)  # weights of a contact's x, y (height), z residuals
+
+
+@jit
+def _low_points(depth, mask, top, bottom, left, right, stride, fx, fy, cx, cy, rot, trans,
+                max_height, out):
+    n = 0
+    for r in range(top, bottom, stride):
+        for c in range(left, right, stride):
+            if not mask[r, c]:
+                continue
+            z = depth[r, c]
+            if z <= 0.0:
+                continue
+            x = (c - cx) * z / fx
+            y = (r - cy) * z / fy
+            wy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2] * z + trans[1]
+            if wy > max_height or n >= out.shape[0]:
+                continue
+            out[n, 0] = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2] * z + trans[0]
+            out[n, 1] = wy
+            out[n, 2] = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2] * z + trans[2]
+            n += 1
+    return n
+
+
+def low_points(depth: np.ndarray, segmentation, intrinsics,
+               params: ContactParams = ContactParams()) -> np.ndarray:
+    """(N, 3) world points of the person below params.max_height_m (module doc); empty when
+    the frame has no floor plane (heights would be guesses)."""
+    seg = segmentation
+    if seg.floor_plane is None or seg.n_pixels == 0:
+        return np.zeros((0, 3))
+    top, left, bottom, right = (int(b) for b in seg.bbox)
+    start = max(top, bottom - int(np.ceil(params.search_fraction * (bottom - top))))
+    cap = ((bottom - start) // params.stride + 1) * ((right - left) // params.stride + 1)
+    out = np.empty((cap, 3))
+    rot = np.ascontiguousarray(seg.world_from_camera[:3, :3])
+    trans = np.ascontiguousarray(seg.world_from_camera[:3, 3])
+    n = _low_points(depth, seg.mask, start, bottom, left, right, params.stride,
+                    float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
+                    float(intrinsics.cy), rot, trans, params.max_height_m, out)
+    return out[:n]
+
+
+def foot_contacts(points: np.ndarray, predicted_soles: np.ndarray, leg_markers=None,
+                  leg_present=None,
+                  params: ContactParams = ContactParams()) -> tuple[np.ndarray, np.ndarray]:
+    """(observed (2, 3), present (2,)) sole points of the feet in contact, left then right.
+
+    points: `low_points` (world); predicted_soles: (2, 3) world sole points of the predicted
+    pose (e.g. the previous frame's); leg_markers, leg_present: the (2, 3) world lower-leg
+    markers (left, right) and whether they were found (None: not checked)."""
+    observed = np.zeros((2, 3))
+    present = np.zeros(2, dtype=bool)
+    if points.shape[0] < params.min_points:
+        return observed, present
+    d = np.linalg.norm(points[:, None, [0, 2]] - predicted_soles[None, :, [0, 2]], axis=2)
+    nearest = np.argmin(d, axis=1)
+    for foot in range(2):
+        mine = (nearest == foot) & (d[:, foot] < params.assign_radius_m)
+        if np.count_nonzero(mine) < params.min_points:
+            continue
+        median = np.median(points[mine][:, [0, 2]], axis=0)
+        if leg_markers is not None:
+            leg = leg_markers[foot]
+            if not leg_present[foot] or leg[1] > params.max_leg_marker_height_m or \
+                    np.hypot(*(leg[[0, 2]] - median)) > params.leg_marker_radius_m:
+                continue
+        observed[foot] = (median[0], 0.0, median[1])
+        present[foot] = True
+    return observed, present
+
+
+def warmup() -> None:
+    depth = np.full((4, 4), 2.0, np.float32)
+    _low_points(depth, np.ones((4, 4), np.bool_), 0, 4, 0, 4, 1, 2.0, 2.0, 2.0, 2.0, np.eye(3),
+                np.zeros(3), 0.1, np.empty((16, 3)))
