@@ -431,22 +431,29 @@ class ReferenceForest:
                                          for e in clf.estimators_]))
         from edgemocap.forest.features import FeatureTable
 
-        self.used = used.astype(np.int64)
-        self.used_table = FeatureTable(np.ascontiguousarray(self.table.u[used]),
-                                       np.ascontiguousarray(self.table.v[used]))
+        n_off = self.table.n_offsets
+        offsets_used = used[used < n_off]
+        height_used = bool(np.any(used == n_off))  # the height column (if any) comes last
+        self.used = np.concatenate([offsets_used, [n_off] if height_used else []]).astype(np.int64)
+        self.used_table = FeatureTable(np.ascontiguousarray(self.table.u[offsets_used]),
+                                       np.ascontiguousarray(self.table.v[offsets_used]),
+                                       height_used)
         classes = np.asarray(clf.classes_).astype(np.int64)
         self.part_columns = [(j, int(c) - 1) for j, c in enumerate(classes) if c >= 1]
         self.n_nodes = self.forest.n_nodes
         self.n_pixels_fit = int(forest.meta.get("n_pixels", 0))
 
-    def predict(self, depth, mask, rows, cols) -> np.ndarray:
+    def predict(self, depth, mask, rows, cols, intrinsics=None, floor_plane=None) -> np.ndarray:
         """(n, 15) P(part | pixel) from feature_matrix + sklearn predict_proba."""
-        from edgemocap.forest.features import feature_matrix, probe_image
+        from edgemocap.forest.features import feature_matrix, lowest_point_floor, probe_image
 
         probe = probe_image(depth, mask & (depth > 0), background=self.forest.background_depth)
+        if self.used_table.height and floor_plane is None:  # as classify_pixels does
+            floor_plane = lowest_point_floor(probe, rows, cols, intrinsics)
         x = np.zeros((rows.shape[0], len(self.table)), np.float32)
         x[:, self.used] = feature_matrix(probe, rows, cols, self.used_table,
-                                         self.forest.background_depth, self.forest.feature_clip)
+                                         self.forest.background_depth, self.forest.feature_clip,
+                                         intrinsics=intrinsics, floor_plane=floor_plane)
         proba = self.clf.predict_proba(x)
         out = np.zeros((rows.shape[0], N_PARTS), np.float32)
         for j, part in self.part_columns:
@@ -738,12 +745,15 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
                 continue
             depth, mask = args[1], args[2]
             bbox = args[4] if len(args) > 4 else kwargs.get("bbox")
+            intr_f = args[5] if len(args) > 5 else kwargs.get("intrinsics")
+            floor = args[6] if len(args) > 6 else kwargs.get("floor_plane")
             # the reference needs the pixel list: take it from an untimed call first
-            parts = classify_pixels(ref_forest.forest, depth, mask, ws, bbox)
+            parts = classify_pixels(ref_forest.forest, depth, mask, ws, bbox, intr_f, floor)
             rows, cols = parts.rows.copy(), parts.cols.copy()
             ours_parts, ref_probs = pair(
-                "forest", f, (classify_pixels, (ref_forest.forest, depth, mask, ws, bbox), {}),
-                (ref_forest.predict, (depth, mask, rows, cols), {}))
+                "forest", f, (classify_pixels, (ref_forest.forest, depth, mask, ws, bbox, intr_f,
+                                                floor), {}),
+                (ref_forest.predict, (depth, mask, rows, cols, intr_f, floor), {}))
             ours_probs = ours_parts.probs.copy()
             if ours_probs.shape[0]:
                 agree["forest_max_abs"].append(float(np.max(np.abs(ours_probs - ref_probs))))

@@ -102,16 +102,18 @@ def default_marker_offsets(tpose: bool = False) -> np.ndarray:
 SOLE_BONES = ("lfoot", "rfoot")
 
 
-def sole_points(skeleton: Skeleton) -> PointSet:
-    """The two mid-sole points (left, right) for floor contacts (`edgemocap.contacts`): under
-    the middle of the foot bone, at floor level when the skeleton stands at rest (its ankles
-    ANKLE_HEIGHT_FRACTION of the standing height up, as calibration stands it)."""
+def sole_points(skeleton: Skeleton, forward_fraction: float = 0.5) -> PointSet:
+    """The two sole points (left, right) for floor contacts (`edgemocap.contacts`): under the
+    foot bone at `forward_fraction` of its length from the ankle, at floor level when the
+    skeleton stands at rest (its ankles ANKLE_HEIGHT_FRACTION of the standing height up, as
+    calibration stands it). Tuning motions (edgemocap eval): fraction 0 / 0.25 / 0.5 / 0.75
+    gave 47.6 / 46.6 / 45.5 / 45.7 mm."""
     from edgemocap.calibration.fit import ANKLE_HEIGHT_FRACTION, standing_height
 
     ankle_height = ANKLE_HEIGHT_FRACTION * standing_height(skeleton)
     bones = np.array([skeleton.index(b) for b in SOLE_BONES], dtype=np.int32)
     offsets = np.empty((2, 3))
     for i, b in enumerate(bones):
-        half = 0.5 * skeleton.lengths[b] * skeleton.directions[b]
+        half = forward_fraction * skeleton.lengths[b] * skeleton.directions[b]
         offsets[i] = (half[0], -ankle_height, half[2])
     return PointSet(bones, offsets)

@@ -104,6 +104,7 @@ class EstimateResult:
     side_fixes: int = 0
 
 
+_LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
 LATERAL_PAIRS = tuple((BODY_PARTS.index(p), BODY_PARTS.index(mirrored_part(p)))
                       for p in BODY_PARTS if p.startswith("l_"))
 
@@ -193,8 +194,9 @@ class PoseEstimator:
             return self._lost(np.nan, {"knn": 0.0, "prior": 0.0, "solve": 0.0}, 0)
         tracking = self.tracking
         n_side_fixes = 0
+        # the last pose's marker anchors (and sole points), where this frame's should be near
+        predicted = self.solver.positions(self._history[-1]) if tracking else None
         if tracking and p.side_check:
-            predicted = self.solver.positions(self._history[-1])
             present, n_side_fixes = drop_duplicate_sides(positions, present, predicted,
                                                          p.side_duplicate_m)
         smooth = tracking and len(self._history) >= 2
@@ -223,22 +225,18 @@ class PoseEstimator:
         local = transform_root(self.db_poses[found.indices], found.yaw - yaw, shift,
                                self.root_axis)
         model = fit_local_model(local, p.k_grid, p.b_max, p.solver.translation_scale_m)
+        t2 = time.perf_counter()
+        if p.floor_contacts:  # the soles of standing feet join the markers (timed as solve)
+            soles, on_floor = np.zeros((2, 3)), np.zeros(2, dtype=bool)
+            if tracking and floor_points is not None:
+                soles, on_floor = foot_contacts(floor_points, predicted[N_PARTS:],
+                                                positions[_LOWER_LEGS], present[_LOWER_LEGS],
+                                                p.contacts)
+            positions = np.concatenate([positions, soles])
+            present = np.concatenate([present, on_floor])
         d = positions - origin
         observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
                             axis=1)
-        if p.floor_contacts:
-            soles, on_floor = np.zeros((2, 3)), np.zeros(2, dtype=bool)
-            if tracking and floor_points is not None:
-                predicted_soles = self.solver.positions(self._history[-1])[N_PARTS:]
-                legs = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
-                soles, on_floor = foot_contacts(floor_points, predicted_soles, positions[legs],
-                                                present[legs], p.contacts)
-                d = soles - origin
-                soles = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
-                                 axis=1)
-            observed = np.concatenate([observed, soles])
-            present = np.concatenate([present, on_floor])
-        t2 = time.perf_counter()
         if smooth:
             prev_local = self._to_local(np.stack([prev1, prev2]), yaw, origin)
             result = self.solver.solve(prev_local[0], observed, present, model, prev_local[0],

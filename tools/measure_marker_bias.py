@@ -2,10 +2,17 @@
 """Measure where the mean-shift markers land relative to the part anchors, in the anchor
 bone's frame, on synthetic renders (training motions, random performers and views).
 
-The median offset per part is the default marker offset v0 (edgemocap/data/marker_bias.json):
-the tracker uses it when no actor file is given and calibration pulls v towards it (`--tpose`:
-T-poses labelled as calibration labels them, with the T-pose forest when it is installed).
-Usage: python tools/measure_marker_bias.py [--views N] [-o FILE]
+The median offset per part is the default marker offset v0 (edgemocap/data/marker_bias.json),
+which the tracker uses (actor files keep it too). It is measured while tracking: motion
+sequences (training motions, neither held out nor tuning) at 30 fps through `Tracker.observe`,
+so mean-shift starts from the previous frame's markers as it does in use. Single-view
+measurement (`--single`, the earlier way) misses what tracking does to the modes: on the tuning
+motions the upper-leg markers sat 2-3 cm higher and the lower-leg ones 3-4 cm lower (world
+vertical) than its table said, and the solver bent the legs to match (ankles 4-5 cm low).
+`--tpose`: T-poses labelled as calibration labels them, with the T-pose forest when it is
+installed (data/marker_bias_tpose.json and the label-boundary biases).
+Usage: python tools/measure_marker_bias.py [--motions N] [--frames N] [--single --views N]
+       [--tpose] [-o FILE]
 """
 
 import argparse
@@ -33,6 +40,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=400)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--motions", type=int, default=40, help="motion sequences (tracking mode)")
+    ap.add_argument("--frames", type=int, default=90, help="frames per sequence (30 fps)")
+    ap.add_argument("--single", action="store_true",
+                    help="single random views (--views) instead of tracked sequences")
     ap.add_argument("--tpose", action="store_true",
                     help="T-poses only (for calibration: data/marker_bias_tpose.json)")
     ap.add_argument("-o", "--output",
@@ -53,7 +64,9 @@ def main(argv=None):
     offsets = [[] for _ in BODY_PARTS]
     boundary_errors: dict[str, list[float]] = {}  # --tpose: label boundary - true joint
     renderer = None
-    for view in range(args.views):
+    if not (args.tpose or args.single):
+        offsets = _tracked_offsets(args, rng, db, tracker, intr, sensor, base)
+    for view in range(args.views if (args.tpose or args.single) else 0):
         skel = random_performer(base, rng, ViewRanges())
         body = BodyModel(skel, BodyShape(girth=float(rng.uniform(0.85, 1.3))))
         if args.tpose:  # calibration: facing the camera, as the instructions ask
@@ -79,26 +92,21 @@ def main(argv=None):
             from edgemocap.calibration.capture import LABEL_STRIDE
 
             obs = tracker.relabel(frame, obs, tracker.tpose_forest or tracker.forest, LABEL_STRIDE)
-        points = anchor_points(skel)
-        anchors = PointKinematics(skel, points).positions(q)
         fk = forward_kinematics(skel, q)
-        rot = fk.bone_rotation
         if args.tpose:
             _boundary_errors(obs, frame, skel, fk, cam, boundary_errors)
-        cw = cam.camera_from_world
-        mk = obs.markers_camera
-        for i in np.flatnonzero(mk.present):
-            world = cw[:3, :3].T @ (mk.positions[i] - cw[:3, 3])
-            offsets[i].append(rot[points.bone[i]].T @ (world - anchors[i]))
+        _add_offsets(obs.markers_camera, skel, q, fk, cam, offsets)
     bias = np.array([np.median(o, axis=0) if len(o) else np.zeros(3) for o in offsets])
     spread = np.array([np.median(np.abs(np.asarray(o) - b), axis=0) if len(o) else np.zeros(3)
                        for o, b in zip(offsets, bias)])
     for name, b, s, o in zip(BODY_PARTS, bias, spread, offsets):
         print(f"{name:12s} bias {100 * b.round(3)} cm  (median abs deviation "
               f"{100 * s.round(3)} cm, n={len(o)})")
+    how = ({"views": args.views} if (args.tpose or args.single)
+           else {"tracked_motions": args.motions, "frames_per_motion": args.frames})
     out = {"format": "edgemocap-marker-bias", "version": 1,
            "note": "median marker - anchor in the anchor bone's rest frame, metres",
-           "views": args.views, "seed": args.seed,
+           **how, "seed": args.seed,
            "offsets_m": {n: [round(float(v), 4) for v in b] for n, b in zip(BODY_PARTS, bias)}}
     if args.tpose:
         out["boundary_note"] = ("median label boundary - true joint (bone end), metres: heights "
@@ -112,6 +120,52 @@ def main(argv=None):
     Path(args.output).write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {args.output}")
     return 0
+
+
+def _add_offsets(markers, skel, q, fk, cam, offsets) -> None:
+    """Append each present marker's offset from its anchor (anchor bone's rest frame)."""
+    points = anchor_points(skel)
+    anchors = PointKinematics(skel, points).positions(q)
+    rot = fk.bone_rotation
+    cw = cam.camera_from_world
+    for i in np.flatnonzero(markers.present):
+        world = cw[:3, :3].T @ (markers.positions[i] - cw[:3, 3])
+        offsets[i].append(rot[points.bone[i]].T @ (world - anchors[i]))
+
+
+def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
+    """Offsets from tracked sequences: random training motions (neither held out nor tuning),
+    random performer, heading and camera per sequence, markers from `Tracker.observe` frame
+    after frame (the database poses are canonical: facing one way, on a treadmill)."""
+    from edgemocap.heldout import TUNING_MOTIONS
+
+    names = np.asarray(db.motions)
+    usable = [m for m in range(len(names)) if names[m] not in HELD_OUT_MOTIONS + TUNING_MOTIONS]
+    offsets = [[] for _ in BODY_PARTS]
+    renderer = None
+    for n, m in enumerate(rng.choice(usable, min(args.motions, len(usable)), replace=False)):
+        rows = np.flatnonzero(db.motion_id == m)[:args.frames]
+        skel = random_performer(base, rng, ViewRanges())
+        body = BodyModel(skel, BodyShape(girth=float(rng.uniform(0.85, 1.3))))
+        heading = rng.uniform(-1.0, 1.0)
+        cam = Camera.looking_at(rng.uniform(2.4, 3.4), rng.uniform(0.8, 1.3), 0.0,
+                                rng.uniform(0.0, 8.0), (0, 0, 0), intr)
+        if renderer is None:
+            renderer = Renderer(cam, Room())
+        else:
+            renderer.set_camera(cam)
+        tracker.reset()
+        for i, row in enumerate(rows):
+            q = apply_heading(db.poses[row].astype(float), heading, np.zeros(2))[0]
+            q[1] -= body.primitives(q).lowest_point()
+            depth, _ = renderer.render(body.primitives(q))
+            obs = tracker.observe(DepthFrame(sensor.apply(depth, rng), intr, i, i / 30.0))
+            if obs.markers_camera is not None:
+                _add_offsets(obs.markers_camera, skel, q, forward_kinematics(skel, q), cam,
+                             offsets)
+        sys.stderr.write(f"\rtracked {n + 1}/{args.motions} motions")
+    sys.stderr.write("\n")
+    return offsets
 
 
 def _boundary_errors(obs, frame, skel, fk, cam, errors) -> None:

@@ -178,6 +178,16 @@ def pixel_heights(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, intrins
     return out
 
 
+def lowest_point_floor(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                       intrinsics) -> np.ndarray:
+    """The floor plane to use when the frame has none: camera up (-y) as up, through the
+    lowest of the listed pixels (so heights start at 0 there)."""
+    plane = np.array([0.0, -1.0, 0.0, 0.0])
+    if rows.shape[0]:
+        plane[3] = -float(pixel_heights(probe, rows, cols, intrinsics, plane).min())
+    return plane
+
+
 def feature_matrix(probe: np.ndarray, rows: np.ndarray, cols: np.ndarray, table: FeatureTable,
                    background: float = BACKGROUND_DEPTH_M, clip: float = FEATURE_CLIP_M,
                    out: np.ndarray | None = None, intrinsics=None,

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edgemocap._numba import jit, pjit, prange
-from edgemocap.forest.features import _feature, _pixel_heights, _probe_region
+from edgemocap.forest.features import _feature, _pixel_heights, _probe_region, lowest_point_floor
 from edgemocap.forest.model import Forest
 from edgemocap.frames import N_PARTS
 
@@ -217,11 +217,8 @@ def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
             raise ValueError("this forest uses the height feature: classify_pixels needs intrinsics")
         fx, fy, cx, cy = (float(a) for a in (intrinsics.fx, intrinsics.fy, intrinsics.cx,
                                              intrinsics.cy))
-        plane = None if floor_plane is None else np.asarray(floor_plane, dtype=np.float64)
-        if plane is None:  # the lowest point as the floor: heights from camera up (-y)
-            plane = np.array([0.0, -1.0, 0.0, 0.0])
-            _pixel_heights(ws.probe, ws.rows, ws.cols, n, fx, fy, cx, cy, plane, ws.heights)
-            plane[3] = -float(ws.heights[:n].min())
+        plane = (lowest_point_floor(ws.probe, ws.rows[:n], ws.cols[:n], intrinsics)
+                 if floor_plane is None else np.asarray(floor_plane, dtype=np.float64))
         _pixel_heights(ws.probe, ws.rows, ws.cols, n, fx, fy, cx, cy, plane, ws.heights)
     kernel = _classify if ws.parallel else _classify_serial
     kernel(ws.probe, ws.rows, ws.cols, ws.heights, n, cf.nodes, cf.info, cf.offsets, cf.height_row,
