@@ -157,6 +157,7 @@ class Tracker:
         """Forget the stream: the next frame initialises from the database."""
         self._segmentation = None
         self._markers: Markers | None = None
+        self._last_floor = None  # the stream's last floor plane (see _parts_and_markers)
         self.estimator.reset()
 
     def warmup(self) -> None:
@@ -204,7 +205,16 @@ class Tracker:
         if seg.n_pixels < self.options.min_person_pixels:
             self._markers = None
             return Observation(depth, seg, None, None, None)
-        obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings)
+        # the forest's height feature needs the floor; a frame that does not show it (the
+        # performer close to the camera, legs out of view) uses the stream's last one: the
+        # camera rarely moves, and the fallback, the person's lowest point as the floor, is
+        # wrong when the legs are cut off (held-out frames cut at mid-thigh, no floor ever
+        # seen: 69.8% of pixels right, against 86.6% on whole frames)
+        if seg.floor_plane is not None:
+            self._last_floor = seg.floor_plane
+        floor = seg.floor_plane if seg.floor_plane is not None else self._last_floor
+        obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings,
+                                      floor_plane=floor)
         self._markers = obs.markers_camera
         return obs
 
@@ -216,10 +226,10 @@ class Tracker:
         if obs.parts is None:
             return obs
         return self._parts_and_markers(frame, obs.depth, obs.segmentation, forest, None, {},
-                                       stride)
+                                       stride, obs.segmentation.floor_plane)
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride: int | None = None) -> Observation:
+                           stride: int | None = None, floor_plane=None) -> Observation:
         from edgemocap.forest.kernel import ForestWorkspace, classify_pixels, smooth_probabilities
         from edgemocap.markers import find_markers
 
@@ -229,7 +239,7 @@ class Tracker:
         else:  # a one-off (calibration): not kept
             ws = ForestWorkspace(depth.shape[0], depth.shape[1], stride)
         parts = classify_pixels(forest, depth, seg.mask, ws, seg.bbox, frame.intrinsics,
-                                seg.floor_plane)
+                                floor_plane)
         if self.options.smooth_labels:
             parts = smooth_probabilities(parts, ws)
         t2 = time.perf_counter()

@@ -28,9 +28,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--pixels-per-view", type=int, default=None,
                         help="labelled pixels sampled per view (default 1000; 600 with --tpose)")
     parser.add_argument("--features", type=int, default=600, help="candidate features")
-    parser.add_argument("--height-feature", choices=("on", "off"), default=None,
-                        help="add the height-above-floor feature (default on; off with --tpose, "
-                             "as the shipped T-pose forest)")
+    parser.add_argument("--height-feature", choices=("on", "off"), default="off",
+                        help="add the height-above-floor feature (default off, as the shipped "
+                             "forests: see edgemocap.forest.features for what it measured)")
     parser.add_argument("--max-offset", type=float, default=250.0,
                         help="largest probe offset, pixel*metres")
     parser.add_argument("--trees", type=int, default=None, help="default 4; 2 with --tpose")
@@ -75,8 +75,6 @@ def run(args) -> int:
     out = Path(args.output) if args.output else (default_forest_path().with_name("forest_tpose.npz")
                                                  if args.tpose else default_forest_path())
     db = load_pose_database(args.database)
-    if args.height_feature is None:
-        args.height_feature = "off" if args.tpose else "on"
     table = make_feature_table(args.features, args.max_offset, seed=args.seed,
                                height=args.height_feature == "on")
     t0 = time.perf_counter()

@@ -16,7 +16,12 @@ differences are blind to where a pixel is along the body's vertical once the bod
 turned; the floor plane, found anyway to define the world frame, says it directly. In an
 exported forest a height node carries the all-zero offset pair u = v = 0 (as a depth
 difference that is the constant 0, which no tree ever splits on). Measured on single trees of
-1500 views, held-out renders: per-pixel accuracy 61.8 -> 64.0% and 62.3 -> 63.8% (two seeds).
+1500 views, held-out renders: per-pixel accuracy 61.8 -> 64.0% and 62.3 -> 63.8% (two seeds);
+the full forest (4 x 6000 views, `train-forest --height-feature on`) labelled held-out
+renders better (77.6 vs 76.4% per pixel, marker p90 13.9 vs 15.0 cm) but tracked the tuning
+motions worse (48.1 vs 45.8 mm: a kick's raised leg sits at waist height) and bodies cut off
+at mid-thigh much worse (76.3 vs 84.0% per pixel, even with the floor known), so the shipped
+forest does not use it.
 
 Kernels read a "probe image": depth where the mask is set, BACKGROUND_DEPTH_M elsewhere
 (`probe_image`), so each probe is one load.
