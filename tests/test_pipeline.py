@@ -134,3 +134,30 @@ def test_track_command_user_errors(tmp_path):
                          timeout=300)
     assert run.returncode == 1
     assert "Traceback" not in run.stderr and "nothing" in run.stderr
+
+
+def test_frames_without_a_floor_use_the_streams_last_one(tracker, walk_scene, walk_frames,
+                                                         monkeypatch):
+    """The forest's height feature needs the floor: a frame whose floor is out of view (here
+    blanked) gets the last plane the stream saw, not a guess; a reset forgets it."""
+    from edgemocap.forest import kernel
+
+    seen = []
+    real = kernel.classify_pixels
+
+    def spy(*args, **kwargs):
+        seen.append(args[6] if len(args) > 6 else kwargs.get("floor_plane"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(kernel, "classify_pixels", spy)
+    intr = walk_scene.camera.intrinsics
+    depth, labels = walk_frames[0][0], walk_frames[0][1]
+    no_floor = np.where(labels > 0, depth, 0.0).astype(np.float32)  # the person only
+    tracker.reset()
+    first = tracker.observe(DepthFrame(depth, intr, 0, 0.0))
+    second = tracker.observe(DepthFrame(no_floor, intr, 1, 1 / 30))
+    assert first.segmentation.floor_plane is not None and second.segmentation.floor_plane is None
+    np.testing.assert_array_equal(seen[1], first.segmentation.floor_plane)
+    tracker.reset()
+    tracker.observe(DepthFrame(no_floor, intr, 2, 2 / 30))
+    assert seen[2] is None
