@@ -100,14 +100,20 @@ def default_marker_offsets(tpose: bool = False) -> np.ndarray:
 
 
 SOLE_BONES = ("lfoot", "rfoot")
+# the sole point sits this far below the rest floor level: in the frames the contacts find, the
+# true mid-sole point is 1.9 cm up in the median (a walk: the foot is rarely quite flat), so
+# pinning it at 0 drew the legs straight (knees 4-5 deg under-flexed, ankles 3-4 cm low).
+# Tuning motions (edgemocap eval): 0 / 1.5 / 2 / 2.5 / 4 cm: 6.72 / 6.50 / 6.54 / 6.55 / 6.71
+# deg, 45.8 / 45.3 / 45.6 / 45.6 / 45.6 mm.
+SOLE_DROP_M = 0.02
 
 
 def sole_points(skeleton: Skeleton, forward_fraction: float = 0.5) -> PointSet:
     """The two sole points (left, right) for floor contacts (`edgemocap.contacts`): under the
     foot bone at `forward_fraction` of its length from the ankle, at floor level when the
     skeleton stands at rest (its ankles ANKLE_HEIGHT_FRACTION of the standing height up, as
-    calibration stands it). Tuning motions (edgemocap eval): fraction 0 / 0.25 / 0.5 / 0.75
-    gave 47.6 / 46.6 / 45.5 / 45.7 mm."""
+    calibration stands it), less SOLE_DROP_M. Tuning motions (edgemocap eval): fraction
+    0 / 0.25 / 0.5 / 0.75 gave 47.6 / 46.6 / 45.5 / 45.7 mm."""
     from edgemocap.calibration.fit import ANKLE_HEIGHT_FRACTION, standing_height
 
     ankle_height = ANKLE_HEIGHT_FRACTION * standing_height(skeleton)
@@ -115,5 +121,5 @@ def sole_points(skeleton: Skeleton, forward_fraction: float = 0.5) -> PointSet:
     offsets = np.empty((2, 3))
     for i, b in enumerate(bones):
         half = forward_fraction * skeleton.lengths[b] * skeleton.directions[b]
-        offsets[i] = (half[0], -ankle_height, half[2])
+        offsets[i] = (half[0], -ankle_height - SOLE_DROP_M, half[2])
     return PointSet(bones, offsets)

@@ -7,7 +7,7 @@ import numpy as np
 from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.contacts import ContactParams, foot_contacts, low_points
-from edgemocap.markerset import sole_points
+from edgemocap.markerset import SOLE_DROP_M, sole_points
 from edgemocap.segmentation import segment_person
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import N_DOF, POSE_DOFS
@@ -40,7 +40,8 @@ def test_standing_foot_found_raised_foot_not():
     pose[_dof("ltibia", "rx")] = 1.4
     depth, intr, camera, pose, skeleton = _scene(pose)
     true_world = PointKinematics(skeleton, sole_points(skeleton)).positions(pose)
-    assert true_world[0, 1] > 0.15 and abs(true_world[1, 1]) < 0.03  # the scene is as meant
+    # the scene is as meant: left foot up, right sole point at its rest place on the floor
+    assert true_world[0, 1] > 0.15 and abs(true_world[1, 1] + SOLE_DROP_M) < 0.03
 
     seg = segment_person(depth, intr)
     points = low_points(depth, seg, intr)
@@ -48,7 +49,7 @@ def test_standing_foot_found_raised_foot_not():
     assert np.all(points[:, 1] <= ContactParams().max_height_m)
     # the seg world frame is the floor's: carry the true soles into it
     soles = _soles_in(seg.world_from_camera, _soles_in(camera.camera_from_world, true_world))
-    assert abs(soles[1, 1]) < 0.04  # the segmentation's floor is the render's
+    assert abs(soles[1, 1] + SOLE_DROP_M) < 0.04  # the segmentation's floor is the render's
     legs_low = soles + np.array([0.0, 0.25, 0.0])  # lower-leg markers ~25 cm above the soles
     observed, present = foot_contacts(points, soles, legs_low, np.ones(2, bool))
     assert present.tolist() == [False, True]
