@@ -9,7 +9,7 @@ the solver's anchor point is printed too), the share of markers nearer the mirro
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
 forest's own.
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning] [--no-smooth]
+       [--motions heldout|tuning] [--no-smooth] [--cut-legs]
 """
 
 import argparse
@@ -41,6 +41,10 @@ def main(argv=None):
     ap.add_argument("--tpose", action="store_true", help="evaluate on T-pose frames only")
     ap.add_argument("--motions", choices=("heldout", "tuning"), default="heldout",
                     help="the held-out motions (reported) or the tuning ones (for choosing)")
+    ap.add_argument("--cut-legs", action="store_true",
+                    help="after each motion's first frame, blank everything below mid-thigh "
+                         "and the floor (a performer close to the camera); that frame's floor "
+                         "is the only one the tracker sees")
     ap.add_argument("--no-smooth", action="store_true",
                     help="the forest's own labels (TrackerOptions.smooth_labels off)")
     args = ap.parse_args(argv)
@@ -66,8 +70,10 @@ def main(argv=None):
         body = scene_body(scene)
         tracker.reset()
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
+            if args.cut_legs and i > 0:
+                depth, labels = _cut_legs(depth, labels)
             obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))
-            if obs.parts is None:
+            if obs.parts is None or (args.cut_legs and i == 0):
                 continue
             p = obs.parts
             lab = labels[p.rows, p.cols].astype(int)
@@ -117,6 +123,19 @@ def main(argv=None):
         print(f"{name:12s} {100 * per_part[j]:7.1f} {100 * np.median(e):9.1f} {100 * np.percentile(e, 90):7.1f} "
               f"{100 * missing[j] / max(visible[j], 1):9.1f} {100 * swapped[j] / n_ok:10.1f}")
     return 0
+
+
+def _cut_legs(depth, labels):
+    """The frame with the body cut at 55% of its image height and no background below its
+    middle (so no floor is in view)."""
+    rows = np.flatnonzero(labels.any(axis=1))
+    if rows.size == 0:
+        return depth, labels
+    top, bottom = rows[0], rows[-1]
+    r = np.arange(depth.shape[0])[:, None]
+    keep = (r < top + 0.55 * (bottom - top)) & ((labels > 0) | (r < top + 0.5 * (bottom - top)))
+    depth = np.where(keep, depth, 0.0).astype(np.float32)
+    return depth, np.where(depth > 0, labels, 0).astype(labels.dtype)
 
 
 if __name__ == "__main__":
