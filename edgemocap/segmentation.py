@@ -69,6 +69,11 @@ class SegmentationParams:
     connect_dz_per_m: float = 0.03  # ... plus this much per metre of depth (slanted surfaces)
     eight_connected: bool = False  # 4-connectivity is ~1.5x cheaper; limbs are cells wide
     min_height_m: float = 0.8  # person-like vertical extent
+    # ... or this much for a part at least half on the previous frame's mask (see _segment):
+    # the performer came close and the legs left the view (held-out frames cut at mid-thigh,
+    # no floor in view, 10 fps: the person was lost or another component taken in 42 of 128
+    # frames before, 17 with this; whole frames unchanged)
+    min_height_tracked_m: float = 0.45
     max_height_m: float = 2.3
     max_width_m: float = 2.4  # across the view: the T-pose arm span of a 1.95 m performer
     max_depth_extent_m: float = 1.5  # along the view (rejects side walls)
@@ -427,10 +432,11 @@ def _full_mask(depth, fx, fy, cx, cy, plane, has_floor, margin, max_depth, zgrid
 
 
 @jit
-def _choose_component(stats, width, cx, limits, min_height, excluded):
-    """Index of the best person-like component at least `min_height` tall and not
-    `excluded`, or -1. limits: min_cells, min/max height, max width, max depth extent, max
-    centre offset, max fill, previous bonus."""
+def _choose_component(stats, width, cx, limits, min_height, excluded, min_overlap=0.0):
+    """Index of the best person-like component at least `min_height` tall, not `excluded` and
+    with at least `min_overlap` of its cells on the previous mask, or -1. limits: min_cells,
+    min/max height, max width, max depth extent, max centre offset, max fill, previous bonus,
+    tracked min height."""
     best = -1
     best_score = -1.0
     for k in range(stats.shape[0]):
@@ -438,7 +444,7 @@ def _choose_component(stats, width, cx, limits, min_height, excluded):
             continue
         s = stats[k]
         count = 2.0 * s[0]  # stats visit every second grid row
-        if count < limits[0]:
+        if count < limits[0] or s[12] < min_overlap * s[0]:
             continue
         height = s[9] - s[8]
         if height < min_height or height > limits[2]:
@@ -512,8 +518,9 @@ def _merge_split_parts(zgrid, comp, stats, label, limits, merge):
 
 
 @jit
-def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has_prev, margin,
-             max_depth, dz0, dz1, eight, limits, merge, zgrid, comp, parent, mask):
+def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has_prev,
+             prev_pixels, margin, max_depth, dz0, dz1, eight, limits, merge, zgrid, comp, parent,
+             mask):
     """Grid candidates -> components -> choice -> merge of split parts -> full-resolution
     mask, in one call. Returns (n_pixels, top, left, bottom, right)."""
     _h, w = depth.shape
@@ -524,6 +531,17 @@ def _segment(depth, fx, fy, cx, cy, plane, has_floor, rot, trans, prev_mask, has
     # height are tried too, best first, and the first whose merged union is tall enough wins
     excluded = np.zeros(n_comp, np.bool_)
     label = _choose_component(stats, w, cx, limits, limits[1], excluded)
+    # the person tracked last frame may now be shorter than a person (close to the camera,
+    # the legs out of view or cut by the image edge): a part at least limits[8] tall, mostly
+    # on the last mask and at least 30% of the last person's size (a scrap left where the
+    # person was is not them) is taken when no full-height part is found, or instead of a
+    # smaller full-height part off the last mask (a box or a wall strip)
+    if has_prev and (label < 0 or stats[label, 12] < 0.2 * stats[label, 0]):
+        tracked = _choose_component(stats, w, cx, limits, limits[8], excluded, 0.5)
+        # 2x2-pixel cells, every second grid row visited: 8 pixels per counted cell
+        if tracked >= 0 and 8.0 * stats[tracked, 0] >= 0.3 * prev_pixels and (
+                label < 0 or stats[tracked, 0] > stats[label, 0]):
+            label = tracked
     if label >= 0:
         keep, r0, r1, c0, c1, _height = _merge_split_parts(zgrid, comp, stats, label, limits, merge)
     else:
@@ -705,11 +723,13 @@ def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
     has_prev = previous is not None and previous.n_pixels > 0 and previous.mask.shape == depth.shape
     prev_mask = previous.mask if has_prev else _NO_MASK
     limits = np.array([p.min_cells, p.min_height_m, p.max_height_m, p.max_width_m,
-                       p.max_depth_extent_m, p.max_center_offset, p.max_fill, p.previous_bonus])
+                       p.max_depth_extent_m, p.max_center_offset, p.max_fill, p.previous_bonus,
+                       p.min_height_tracked_m])
     mask = np.zeros((h, w), np.bool_)
     n_pixels, top, left, bottom, right = _segment(
         depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, world[:3, :3].copy(),
-        world[:3, 3].copy(), prev_mask, has_prev, p.floor_margin_m, p.max_depth_m,
+        world[:3, 3].copy(), prev_mask, has_prev,
+        float(previous.n_pixels) if has_prev else 0.0, p.floor_margin_m, p.max_depth_m,
         p.connect_dz_m, p.connect_dz_per_m, p.eight_connected, limits,
         np.array([p.merge_dz_m, p.merge_depth_margin_m, p.merge_min_cells], np.float64),
         buf.zgrid, buf.comp, buf.parent, mask)
