@@ -26,3 +26,17 @@ TUNING_MOTIONS = (
     "cmu/49/49_02.amc",  # jump, hop on one foot
     "cmu/05/05_04.amc",  # dance
 )
+
+# A second tuning set (added after the first proved too small to tell changes of 0.2 deg /
+# 0.5 mm apart: one kick moved its mean by several mm). Also in the forest's training set.
+# Checked on it: floor contacts 52.8 -> 51.1 mm (a gain on both sets); the sole-point drop
+# and the tracked marker-offset table were ties.
+TUNING_MOTIONS_2 = (
+    "cmu/03/03_01.amc",  # walk (subject 03)
+    "cmu/127/127_31.amc",  # run
+    "cmu/16/16_03.amc",  # jump
+    "cmu/135/135_11.amc",  # kick
+    "cmu/05/05_12.amc",  # dance
+    "cmu/49/49_19.amc",  # exercise
+    "cmu/16/16_14.amc",  # walk
+)

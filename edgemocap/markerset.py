@@ -104,7 +104,8 @@ SOLE_BONES = ("lfoot", "rfoot")
 # true mid-sole point is 1.9 cm up in the median (a walk: the foot is rarely quite flat), so
 # pinning it at 0 drew the legs straight (knees 4-5 deg under-flexed, ankles 3-4 cm low).
 # Tuning motions (edgemocap eval): 0 / 1.5 / 2 / 2.5 / 4 cm: 6.72 / 6.50 / 6.54 / 6.55 / 6.71
-# deg, 45.8 / 45.3 / 45.6 / 45.6 / 45.6 mm.
+# deg, 45.8 / 45.3 / 45.6 / 45.6 / 45.6 mm; on the second tuning set (heldout.TUNING_MOTIONS_2)
+# 0 / 2 cm gave 7.73 / 7.84 deg, 50.7 / 51.1 mm: over both sets a tie, kept for the reason above.
 SOLE_DROP_M = 0.02
 
 
