@@ -2,8 +2,8 @@
 
 The 15 markers say little about the feet: the lower-leg part carries shin and foot, and its
 marker is 10 cm from the part's centre in the median (tools/eval_forest.py). Tracking then
-left the ankles 40-60 mm too high on average and 100-150 mm off overall, the largest error of
-the pose. The floor plane, found anyway, adds what the markers lack: a foot whose sole is on
+left the ankles 100-150 mm off (and 4-5 cm too low on average, the knees under-flexed), the
+largest error of the pose. The floor plane, found anyway, adds what the markers lack: a foot whose sole is on
 the floor has visible points just above the segmentation's floor margin, a lifted foot has not.
 
 Per frame (`low_points`): the person's pixels in the lowest `search_fraction` of the mask's

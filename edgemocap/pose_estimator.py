@@ -282,7 +282,8 @@ class PoseEstimator:
         q = self.db_poses[0]
         pts = self.solver.positions(q)
         m = Markers(pts[:N_PARTS], np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
-        floor = np.zeros((0, 3)) if pts.shape[0] == N_PARTS else pts[N_PARTS:].repeat(8, axis=0)
+        # floor points under the soles, enough of them for `foot_contacts` to run its full path
+        floor = pts[N_PARTS:].repeat(self.params.contacts.min_points, axis=0)
         for _ in range(3):
             self.estimate(m, floor)
         self._history, self._neighbours, self._last_pose = saved

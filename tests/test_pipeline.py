@@ -14,7 +14,7 @@ import bvhio
 import numpy as np
 import pytest
 
-from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.body.scene import cut_body, prepare_motion, render_scene
 from edgemocap.errors import BadFileError
 from edgemocap.evaluation import frame_camera
 from edgemocap.frames import DepthFrame
@@ -163,16 +163,6 @@ def test_frames_without_a_floor_use_the_streams_last_one(tracker, walk_scene, wa
     assert seen[2] is None
 
 
-def _cut_at_the_hips(depth, labels):
-    """The body cut at 45% of its image height (under 0.8 m of it left), no background below
-    40% (no floor in view)."""
-    rows = np.flatnonzero(labels.any(axis=1))
-    top, bottom = rows[0], rows[-1]
-    r = np.arange(depth.shape[0])[:, None]
-    keep = (r < top + 0.45 * (bottom - top)) & ((labels > 0) | (r < top + 0.4 * (bottom - top)))
-    return np.where(keep, depth, 0.0).astype(np.float32), np.where(keep, labels, 0)
-
-
 def test_person_still_found_when_the_legs_leave_the_view(walk_scene, walk_frames):
     """A performer tracked whole, then seen only from the hips up with no floor in view, is
     still the person (shorter than a person, but on the last mask); without that rule the
@@ -185,7 +175,8 @@ def test_person_still_found_when_the_legs_leave_the_view(walk_scene, walk_frames
         previous = segment_person(walk_frames[0][0], intr, None, params)
         found = []
         for depth, labels, _truth, _t in walk_frames[1:6]:
-            depth, labels = _cut_at_the_hips(depth, labels)
+            # cut at 45% of the body's image height (under 0.8 m of it left), no floor in view
+            depth, labels = cut_body(depth, labels, 0.45, 0.4)
             seg = segment_person(depth, intr, previous, params)
             body = labels > 0
             found.append((seg.mask & body).sum() / max((seg.mask | body).sum(), 1) > 0.8)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.body.model import BodyShape
-from edgemocap.body.scene import prepare_motion, render_scene, scene_body
+from edgemocap.body.scene import cut_body, prepare_motion, render_scene, scene_body
 from edgemocap.evaluation import frame_camera
 from edgemocap.frames import BODY_PARTS, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
@@ -71,7 +71,7 @@ def main(argv=None):
         tracker.reset()
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
             if args.cut_legs and i > 0:
-                depth, labels = _cut_legs(depth, labels)
+                depth, labels = cut_body(depth, labels, 0.55, 0.5)  # cut at mid-thigh
             obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))
             if obs.parts is None or (args.cut_legs and i == 0):
                 continue
@@ -123,19 +123,6 @@ def main(argv=None):
         print(f"{name:12s} {100 * per_part[j]:7.1f} {100 * np.median(e):9.1f} {100 * np.percentile(e, 90):7.1f} "
               f"{100 * missing[j] / max(visible[j], 1):9.1f} {100 * swapped[j] / n_ok:10.1f}")
     return 0
-
-
-def _cut_legs(depth, labels):
-    """The frame with the body cut at 55% of its image height and no background below its
-    middle (so no floor is in view)."""
-    rows = np.flatnonzero(labels.any(axis=1))
-    if rows.size == 0:
-        return depth, labels
-    top, bottom = rows[0], rows[-1]
-    r = np.arange(depth.shape[0])[:, None]
-    keep = (r < top + 0.55 * (bottom - top)) & ((labels > 0) | (r < top + 0.5 * (bottom - top)))
-    depth = np.where(keep, depth, 0.0).astype(np.float32)
-    return depth, np.where(depth > 0, labels, 0).astype(labels.dtype)
 
 
 if __name__ == "__main__":

@@ -95,7 +95,8 @@ def main(argv=None):
         fk = forward_kinematics(skel, q)
         if args.tpose:
             _boundary_errors(obs, frame, skel, fk, cam, boundary_errors)
-        _add_offsets(obs.markers_camera, skel, q, fk, cam, offsets)
+        _add_offsets(obs.markers_camera, PointKinematics(skel, anchor_points(skel)), q, fk, cam,
+                     offsets)
     bias = np.array([np.median(o, axis=0) if len(o) else np.zeros(3) for o in offsets])
     spread = np.array([np.median(np.abs(np.asarray(o) - b), axis=0) if len(o) else np.zeros(3)
                        for o, b in zip(offsets, bias)])
@@ -122,10 +123,11 @@ def main(argv=None):
     return 0
 
 
-def _add_offsets(markers, skel, q, fk, cam, offsets) -> None:
-    """Append each present marker's offset from its anchor (anchor bone's rest frame)."""
-    points = anchor_points(skel)
-    anchors = PointKinematics(skel, points).positions(q)
+def _add_offsets(markers, kin, q, fk, cam, offsets) -> None:
+    """Append each present marker's offset from its anchor (anchor bone's rest frame); kin:
+    the performer's `PointKinematics` of the anchor points."""
+    points = kin.points
+    anchors = kin.positions(q)
     rot = fk.bone_rotation
     cw = cam.camera_from_world
     for i in np.flatnonzero(markers.present):
@@ -147,6 +149,7 @@ def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
         rows = np.flatnonzero(db.motion_id == m)[:args.frames]
         skel = random_performer(base, rng, ViewRanges())
         body = BodyModel(skel, BodyShape(girth=float(rng.uniform(0.85, 1.3))))
+        kin = PointKinematics(skel, anchor_points(skel))
         heading = rng.uniform(-1.0, 1.0)
         cam = Camera.looking_at(rng.uniform(2.4, 3.4), rng.uniform(0.8, 1.3), 0.0,
                                 rng.uniform(0.0, 8.0), (0, 0, 0), intr)
@@ -157,11 +160,14 @@ def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
         tracker.reset()
         for i, row in enumerate(rows):
             q = apply_heading(db.poses[row].astype(float), heading, np.zeros(2))[0]
-            q[1] -= body.primitives(q).lowest_point()
-            depth, _ = renderer.render(body.primitives(q))
+            prims = body.primitives(q)
+            lift = np.eye(4)  # feet (or whatever is lowest) on the floor
+            lift[1, 3] = -prims.lowest_point()
+            q[1] += lift[1, 3]
+            depth, _ = renderer.render(prims.transformed(lift))
             obs = tracker.observe(DepthFrame(sensor.apply(depth, rng), intr, i, i / 30.0))
             if obs.markers_camera is not None:
-                _add_offsets(obs.markers_camera, skel, q, forward_kinematics(skel, q), cam,
+                _add_offsets(obs.markers_camera, kin, q, forward_kinematics(skel, q), cam,
                              offsets)
         sys.stderr.write(f"\rtracked {n + 1}/{args.motions} motions")
     sys.stderr.write("\n")

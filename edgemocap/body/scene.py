@@ -184,3 +184,20 @@ def render_motion(amc_path, asf_path, distance: float = 2.8, height: float = 1.0
     scene = prepare_motion(amc_path, asf_path, distance, height, yaw_deg, pitch_deg, fps,
                            tpose_frames, shape, max_frames, intrinsics)
     return render_scene(scene, noise, room, seed)
+
+
+def cut_body(depth: np.ndarray, labels: np.ndarray, body_fraction: float,
+             background_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rendered frame as a camera too close would see it: the body kept down to
+    `body_fraction` of its image height (legs out of view), the background only above
+    `background_fraction` of it (no floor in view). Frames without a body come back as they
+    are. For evaluations and tests of partial bodies."""
+    rows = np.flatnonzero(labels.any(axis=1))
+    if rows.size == 0:
+        return depth, labels
+    top, bottom = rows[0], rows[-1]
+    r = np.arange(depth.shape[0])[:, None]
+    keep = (r < top + body_fraction * (bottom - top)) & (
+        (labels > 0) | (r < top + background_fraction * (bottom - top)))
+    depth = np.where(keep, depth, 0.0).astype(np.float32)
+    return depth, np.where(depth > 0, labels, 0).astype(labels.dtype)
