@@ -7,6 +7,11 @@ with the original. Ablation (Fig. 9): markers only (IK), markers + prior, all th
 Metrics per run: joint-angle error (degrees, mean over the 30 body DoFs and frames, and per
 joint), MPJPE (mm, camera frame, no alignment), mAP@10cm (share of joints within 10 cm),
 tracked share of frames, per-stage milliseconds.
+
+Error split (`feed`): the same run with an image stage replaced by the truth, so a figure can be
+put on the stages: "labels" feeds the rendered part labels (a perfect forest; segmentation and
+mean-shift still run), "anchors" the solver's own marker points on the true pose (perfect
+markers; what is left is the pose stages: KNN, prior, solve).
 """
 
 from __future__ import annotations
@@ -19,7 +24,9 @@ import numpy as np
 
 from edgemocap.body.render import Camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
-from edgemocap.frames import CameraIntrinsics, DepthFrame
+from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
+from edgemocap.markerset import anchor_points
+from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, POSE_DOFS
 from edgemocap.tracker import STAGES, Tracker, TrackerOptions
 
@@ -28,6 +35,43 @@ ABLATIONS = {
     "markers + prior": dict(use_prior=True, use_smoothness=False),
     "all three terms": dict(use_prior=True, use_smoothness=True),
 }
+
+FEEDS = {"forest": "", "labels": ", true labels", "anchors": ", true markers"}
+
+
+class TruthFedTracker(Tracker):
+    """The tracker with one image stage replaced by the truth (module doc, "error split").
+    Diagnosis only: call `show` with the frame's truth before each `process`."""
+
+    feed = "labels"
+    _labels = _anchors_camera = None
+
+    def show(self, labels: np.ndarray, anchors_camera: np.ndarray) -> None:
+        """labels: (H, W) uint8 rendered part labels (0 = none, else BODY_PARTS index + 1);
+        anchors_camera: (15, 3) the marker anchors on the true pose, camera frame."""
+        self._labels, self._anchors_camera = labels, anchors_camera
+
+    def _classify(self, frame, depth, seg, forest, stride, floor_plane):
+        parts = super()._classify(frame, depth, seg, forest, stride, floor_plane)
+        if self.feed == "labels":
+            part = self._labels[parts.rows, parts.cols].astype(np.int64) - 1
+            parts.probs[:] = 0.0  # the workspace's buffer: overwritten by the next frame anyway
+            on_body = np.flatnonzero(part >= 0)
+            parts.probs[on_body, part[on_body]] = 1.0
+        return parts
+
+    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
+                           stride=None, floor_plane=None):
+        obs = super()._parts_and_markers(frame, depth, seg, forest, previous, timings, stride,
+                                         floor_plane)
+        if self.feed != "anchors":
+            return obs
+        present = np.ones(len(BODY_PARTS), dtype=bool)
+        confidence = np.ones(len(BODY_PARTS))
+        rot, trans = seg.world_from_camera[:3, :3], seg.world_from_camera[:3, 3]
+        cam = self._anchors_camera
+        return replace(obs, markers_camera=Markers(cam, present, confidence),
+                       markers_world=Markers(cam @ rot.T + trans, present, confidence))
 
 
 def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 4.2,
@@ -129,28 +173,40 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                tracker: Tracker | None = None, max_frames: int | None = 150, seed: int = 0,
                noise: str = "kinect", motion_name: str | None = None,
                skeleton_mode: str = "true", shape=None, progress=None,
-               treadmill: bool = True) -> RunResult:
+               treadmill: bool = True, feed: str = "forest") -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
-    treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view."""
+    treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
+    feed: "forest" (the product), or "labels" / "anchors" (`TruthFedTracker`; a new tracker)."""
+    if feed not in FEEDS:
+        raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
     scene = prepare_motion(amc, asf, fps=30.0, shape=shape, max_frames=max_frames)
     if treadmill:
         scene = on_treadmill(scene)
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
-    if tracker is None:
+    if tracker is None or feed != "forest":
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",), **ABLATIONS[condition])
         skeleton = scene.skeleton if skeleton_mode == "true" else None
-        tracker = Tracker.load(options=options, skeleton=skeleton)
+        tracker = (Tracker if feed == "forest" else TruthFedTracker).load(options=options,
+                                                                           skeleton=skeleton)
+        tracker.feed = feed
         tracker.warmup()
     tracker.reset()
+    if feed != "forest":  # the truth fed: its own anchor points (marker offsets) on the true body
+        true_anchors = PointKinematics(scene.skeleton,
+                                       anchor_points(scene.skeleton, tracker.marker_offsets))
+    camera_from_world = scene.camera.camera_from_world
     intrinsics = scene.camera.intrinsics
     angle_err, joint_err = [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
     from edgemocap.skeleton.joints import JOINT_NAMES
 
-    for index, (depth, _labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
+    for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
+        if feed != "forest":
+            anchors = true_anchors.positions(np.asarray(truth["pose"]))
+            tracker.show(labels, anchors @ camera_from_world[:3, :3].T + camera_from_world[:3, 3])
         result = tracker.process(DepthFrame(depth, intrinsics, index, t))
         for k in timings:
             timings[k].append(result.timings_ms.get(k, 0.0))
@@ -167,8 +223,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                    for n in JOINT_NAMES]))
         if progress:
             progress(index, len(scene))
-    return RunResult(motion_name, condition, len(scene), tracked, np.array(angle_err),
-                     np.array(joint_err), timings)
+    return RunResult(motion_name, condition + FEEDS[feed], len(scene), tracked,
+                     np.array(angle_err), np.array(joint_err), timings)
 
 
 def markdown_table(rows: list[dict]) -> str:

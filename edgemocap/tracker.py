@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import pose_record
 from edgemocap.skeleton.pose import angles_by_bone
 from edgemocap.skeleton.skeleton import Skeleton
+
+if TYPE_CHECKING:  # the stages are imported where used
+    from edgemocap.forest.kernel import PartProbabilities
 
 STAGES = ("segment", "forest", "markers", "knn", "prior", "solve")
 
@@ -116,8 +120,8 @@ class Tracker:
             self._tpose_forest = load_forest(path) if path.exists() else False
         return self._tpose_forest or None
 
-    @staticmethod
-    def load(actor_path=None, forest_path=None, database_path=None,
+    @classmethod
+    def load(cls, actor_path=None, forest_path=None, database_path=None,
              options: TrackerOptions = TrackerOptions(), skeleton: Skeleton | None = None,
              log=None) -> Tracker:
         """Build a tracker from model files (defaults: the bundled forest and database).
@@ -151,7 +155,7 @@ class Tracker:
                 log("no actor file: tracking with the standard skeleton "
                     f"({skeleton_height(skeleton):.2f} m); run `edgemocap calibrate` for a "
                     "performer's own bone lengths")
-        return Tracker(skeleton, forest, database, offsets, options, actor)
+        return cls(skeleton, forest, database, offsets, options, actor)
 
     def reset(self) -> None:
         """Forget the stream: the next frame initialises from the database."""
@@ -228,12 +232,9 @@ class Tracker:
         return self._parts_and_markers(frame, obs.depth, obs.segmentation, forest, None, {},
                                        stride, obs.segmentation.floor_plane)
 
-    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride: int | None = None, floor_plane=None) -> Observation:
+    def _classify(self, frame, depth, seg, forest, stride, floor_plane) -> PartProbabilities:
         from edgemocap.forest.kernel import ForestWorkspace, classify_pixels, smooth_probabilities
-        from edgemocap.markers import find_markers
 
-        t1 = time.perf_counter()
         if stride is None or stride == self.options.stride:
             ws = self._workspace_for(*depth.shape)
         else:  # a one-off (calibration): not kept
@@ -242,6 +243,14 @@ class Tracker:
                                 floor_plane)
         if self.options.smooth_labels:
             parts = smooth_probabilities(parts, ws)
+        return parts
+
+    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
+                           stride: int | None = None, floor_plane=None) -> Observation:
+        from edgemocap.markers import find_markers
+
+        t1 = time.perf_counter()
+        parts = self._classify(frame, depth, seg, forest, stride, floor_plane)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,

@@ -2,6 +2,7 @@
 
 --experiment crossval: every held-out motion, all three terms (Fig. 8).
 --experiment ablation: markers only (IK) / markers + prior / all three terms (Fig. 9).
+--feed labels / anchors: the same with a perfect forest / perfect markers (the error split).
 Prints a Markdown table, writes it and PNG plots to --output.
 """
 
@@ -24,6 +25,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="frames per motion (30 fps)")
     parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
     parser.add_argument("-o", "--output", default="eval-results")
+    parser.add_argument("--feed", choices=("forest", "labels", "anchors"), default="forest",
+                        help="split the error between the stages: feed the tracker the true part "
+                             "labels (a perfect forest) or the true marker points (perfect "
+                             "markers) instead of the forest's output")
     parser.add_argument("--travel", action="store_true",
                         help="keep the motions' horizontal travel (default: on a treadmill, so a "
                              "static camera keeps walks and runs in range)")
@@ -51,11 +56,12 @@ def run(args) -> int:
             raise BadFileError(f"{amc}: motion or its .asf not found (pass --mocap)")
         name = rel.removeprefix("cmu/")
         result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
-                            motion_name=name, treadmill=not args.travel)
+                            motion_name=name, treadmill=not args.travel,
+                            feed=args.feed)
         results.append(result)
         rows.append(result.summary())
         r = rows[-1]
-        print(f"{name:<14} {condition:<18} tracked {r['tracked_pct']:5.1f}%  angle "
+        print(f"{name:<14} {r['condition']:<18} tracked {r['tracked_pct']:5.1f}%  angle "
               f"{r['angle_err_deg']:5.2f} deg  MPJPE {r['mpjpe_mm']:5.0f} mm  "
               f"mAP@10 {r['map10_pct']:5.1f}%  {r['total_ms']:.1f} ms", flush=True)
     table = markdown_table(rows)
