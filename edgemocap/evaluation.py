@@ -61,9 +61,9 @@ class TruthFedTracker(Tracker):
         return parts
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride=None, floor_plane=None):
+                           stride=None, floor_plane=None, predicted_legs=None):
         obs = super()._parts_and_markers(frame, depth, seg, forest, previous, timings, stride,
-                                         floor_plane)
+                                         floor_plane, predicted_legs)
         if self.feed != "anchors":
             return obs
         present = np.ones(len(BODY_PARTS), dtype=bool)
@@ -186,7 +186,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         scene = on_treadmill(scene)
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     if tracker is None or feed != "forest":
-        options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",), **ABLATIONS[condition])
+        # the true labels as they are: the leg-side step could only move them off the truth
+        options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
+                                 leg_sides=feed == "forest", **ABLATIONS[condition])
         skeleton = scene.skeleton if skeleton_mode == "true" else None
         tracker = (Tracker if feed == "forest" else TruthFedTracker).load(options=options,
                                                                            skeleton=skeleton)

@@ -32,7 +32,7 @@ from edgemocap.contacts import ContactParams, foot_contacts
 from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
 from edgemocap.markerset import anchor_points, mirrored_part, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
-from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
 from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.solver import PoseSolver, SolverParams
@@ -166,6 +166,13 @@ class PoseEstimator:
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
+        # per side: upper-leg anchor, lower-leg anchor, sole point (`predicted_legs`)
+        anchors, soles = anchor_points(skeleton, marker_offsets), sole_points(skeleton)
+        rows = [PART_INDEX["l_upper_leg"], PART_INDEX["l_lower_leg"], N_PARTS,
+                PART_INDEX["r_upper_leg"], PART_INDEX["r_lower_leg"], N_PARTS + 1]
+        self._leg_kinematics = PointKinematics(skeleton, PointSet(
+            np.concatenate([anchors.bone, soles.bone])[rows],
+            np.concatenate([anchors.offset, soles.offset])[rows]))
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
 
@@ -178,6 +185,13 @@ class PoseEstimator:
     @property
     def tracking(self) -> bool:
         return bool(self._history)
+
+    def predicted_legs(self) -> np.ndarray | None:
+        """(2, 3, 3) world points of the left and right leg on the last tracked pose (upper-leg
+        and lower-leg marker anchors, sole point: `leg_sides`), None when not tracking."""
+        if not self.tracking:
+            return None
+        return self._leg_kinematics.positions(self._history[-1]).reshape(2, 3, 3)
 
     def _to_local(self, poses, yaw, origin):
         c, s = np.cos(-yaw), np.sin(-yaw)

@@ -49,7 +49,8 @@ class TrackerOptions:
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy. min_person_pixels: smaller masks are "no person".
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
-    depth before mean-shift (`smooth_probabilities`)."""
+    depth before mean-shift (`smooth_probabilities`). leg_sides: while tracking, give lower-leg
+    pixels to the leg the previous pose puts them on (`edgemocap.leg_sides`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
@@ -57,6 +58,7 @@ class TrackerOptions:
     use_smoothness: bool = True
     min_person_pixels: int = 1500
     smooth_labels: bool = True
+    leg_sides: bool = True
 
 
 @dataclass(frozen=True)
@@ -166,12 +168,13 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, markers, segmentation
+        from edgemocap import contacts, leg_sides, markers, segmentation
         from edgemocap import forest as forest_pkg
         from edgemocap.skeleton import kinematics
 
         kinematics.warmup()
         contacts.warmup()
+        leg_sides.warmup()
         segmentation.warmup()
         forest_pkg.warmup()
         markers.warmup()
@@ -217,8 +220,12 @@ class Tracker:
         if seg.floor_plane is not None:
             self._last_floor = seg.floor_plane
         floor = seg.floor_plane if seg.floor_plane is not None else self._last_floor
+        legs = self.estimator.predicted_legs() if self.options.leg_sides else None
+        if legs is not None:  # world -> this frame's camera
+            camera_from_world = invert_rigid(seg.world_from_camera)
+            legs = legs @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
         obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings,
-                                      floor_plane=floor)
+                                      floor_plane=floor, predicted_legs=legs)
         self._markers = obs.markers_camera
         return obs
 
@@ -246,11 +253,17 @@ class Tracker:
         return parts
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride: int | None = None, floor_plane=None) -> Observation:
+                           stride: int | None = None, floor_plane=None,
+                           predicted_legs=None) -> Observation:
+        """predicted_legs: (2, 3, 3) camera-frame leg points of the previous pose, or None
+        (`edgemocap.leg_sides`)."""
+        from edgemocap.leg_sides import assign_leg_sides
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
         parts = self._classify(frame, depth, seg, forest, stride, floor_plane)
+        if predicted_legs is not None:
+            assign_leg_sides(parts, depth, frame.intrinsics, predicted_legs)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,

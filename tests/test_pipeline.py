@@ -182,3 +182,35 @@ def test_person_still_found_when_the_legs_leave_the_view(walk_scene, walk_frames
             found.append((seg.mask & body).sum() / max((seg.mask | body).sum(), 1) > 0.8)
             previous = seg
         assert all(found) if should_find else not any(found), found
+
+
+def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
+    """Share of the true lower-leg pixels whose larger lower-leg probability is the right side."""
+    from edgemocap.frames import PART_INDEX
+
+    sides = np.array([PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]])
+    tracker.reset()
+    right = total = 0
+    for i, (depth, labels, _truth, t) in enumerate(walk_frames):
+        frame = DepthFrame(depth, walk_scene.camera.intrinsics, i, t)
+        parts = tracker.observe(frame).parts  # before `process` poses this frame
+        tracker.process(frame)
+        if parts is None or i == 0:
+            continue
+        true_part = labels[parts.rows, parts.cols].astype(int) - 1
+        on_leg = np.isin(true_part, sides)
+        guess = sides[np.argmax(parts.probs[on_leg][:, sides], axis=1)]
+        right += int(np.sum(guess == true_part[on_leg]))
+        total += int(on_leg.sum())
+    return right / total
+
+
+def test_tracked_legs_give_lower_leg_pixels_their_side(tracker, walk_scene, walk_frames):
+    with_sides = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
+    tracker.options = replace(tracker.options, leg_sides=False)
+    try:
+        forest_only = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
+    finally:
+        tracker.options = replace(tracker.options, leg_sides=True)
+    print(f"lower-leg pixels on the right side: {forest_only:.3f} -> {with_sides:.3f}")
+    assert with_sides > forest_only + 0.03
