@@ -26,6 +26,7 @@ from edgemocap.body.render import Camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.markerset import anchor_points
+from edgemocap.skeleton.joints import JOINT_NAMES
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, POSE_DOFS
 from edgemocap.tracker import STAGES, Tracker, TrackerOptions
@@ -153,7 +154,15 @@ class RunResult:
             "map10_pct": 100.0 * float(np.mean(np.nan_to_num(self.joint_err_m, nan=1.0) < 0.10)),
             "total_ms": float(np.median(self.timings_ms["total"])) if self.timings_ms["total"]
             else float("nan"),
+            "joint_mpjpe_mm": self.per_joint_mpjpe_mm(),
         }
+
+    def per_joint_mpjpe_mm(self) -> dict:
+        """Mean 3D error per joint (mm, tracked frames)."""
+        if not np.isfinite(self.joint_err_m).any():
+            return {}
+        return {n: round(1000 * float(np.nanmean(self.joint_err_m[:, j])), 1)
+                for j, n in enumerate(JOINT_NAMES)}
 
     def per_joint_angle_error(self) -> dict:
         """Mean degrees per bone (averaged over its DoFs and the tracked frames)."""
@@ -203,8 +212,6 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     angle_err, joint_err = [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
-    from edgemocap.skeleton.joints import JOINT_NAMES
-
     for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
         if feed != "forest":
             anchors = true_anchors.positions(np.asarray(truth["pose"]))

@@ -164,6 +164,7 @@ class Tracker:
         self._segmentation = None
         self._markers: Markers | None = None
         self._last_floor = None  # the stream's last floor plane (see _parts_and_markers)
+        self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
 
     def warmup(self) -> None:
@@ -279,6 +280,7 @@ class Tracker:
         t_start = time.perf_counter()
         timings = dict.fromkeys(STAGES, 0.0)
         obs = self.observe(frame, timings)
+        self.last_observation = obs  # for tools that look inside a tracked frame
         world_from_camera = obs.segmentation.world_from_camera
         if obs.markers_world is None:
             self.estimator.reset()

@@ -61,3 +61,4 @@ def test_the_predicted_foot_segment_counts_too():
 def test_bad_leg_points_are_refused():
     with pytest.raises(ValueError, match=r"\(2, 3, 3\)"):
         assign_leg_sides(_pixels([40]), DEPTH, INTRINSICS, np.zeros((2, 2, 3)))
+

@@ -7,9 +7,9 @@ volume-weighted centroid of the part's body-model primitives, camera frame; the 
 the solver's anchor point is printed too), the share of markers nearer the mirrored part
 (left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels).
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
-forest's own.
+forest's own; --tracked those of a tracked stream (then also `leg_sides`).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning] [--no-smooth] [--cut-legs]
+       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-leg-sides]]
 """
 
 import argparse
@@ -47,9 +47,16 @@ def main(argv=None):
                          "is the only one the tracker sees")
     ap.add_argument("--no-smooth", action="store_true",
                     help="the forest's own labels (TrackerOptions.smooth_labels off)")
+    ap.add_argument("--tracked", action="store_true",
+                    help="track each motion (30 fps, its own skeleton, left out of the pose "
+                         "database) and score the labels and markers as tracking leaves them "
+                         "(with the leg sides from the previous pose); default: the image "
+                         "stages alone, 10 fps")
+    ap.add_argument("--no-leg-sides", action="store_true",
+                    help="with --tracked: without the leg sides (TrackerOptions.leg_sides off)")
     args = ap.parse_args(argv)
-    tracker = Tracker.load(forest_path=args.forest,
-                           options=TrackerOptions(smooth_labels=not args.no_smooth))
+    options = TrackerOptions(smooth_labels=not args.no_smooth, leg_sides=not args.no_leg_sides)
+    tracker = Tracker.load(forest_path=args.forest, options=options)
     tracker.warmup()
     correct = total = 0
     conf = np.zeros((15, 15), np.int64)
@@ -63,16 +70,24 @@ def main(argv=None):
         asf = sorted(amc.parent.glob("*.asf"))[0]
         shape = SHAPES[m_i % len(SHAPES)]
         n_t = args.frames if args.tpose else 0
-        scene = prepare_motion(amc, asf, fps=10.0, shape=shape, tpose_frames=n_t,
-                               max_frames=args.frames)
+        scene = prepare_motion(amc, asf, fps=30.0 if args.tracked else 10.0, shape=shape,
+                               tpose_frames=n_t, max_frames=args.frames)
         scene = replace(scene, camera=frame_camera(scene))
+        if args.tracked:
+            tracker = Tracker.load(forest_path=args.forest, skeleton=scene.skeleton,
+                                   options=replace(options, exclude_motions=(rel,)))
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
         body = scene_body(scene)
         tracker.reset()
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
             if args.cut_legs and i > 0:
                 depth, labels = cut_body(depth, labels, 0.55, 0.5)  # cut at mid-thigh
-            obs = tracker.observe(DepthFrame(depth, scene.camera.intrinsics, i, t))
+            frame = DepthFrame(depth, scene.camera.intrinsics, i, t)
+            if args.tracked:
+                tracker.process(frame)
+                obs = tracker.last_observation
+            else:
+                obs = tracker.observe(frame)
             if obs.parts is None or (args.cut_legs and i == 0):
                 continue
             p = obs.parts
