@@ -87,6 +87,10 @@ class SegmentationParams:
     merge_dz_m: float = 0.45
     merge_depth_margin_m: float = 0.3
     merge_min_cells: int = 12
+    # when no component is person-like, one retry with the connection step scaled by this: an
+    # outstretched hand near a wall joins the performer to it at the normal step (a T-pose
+    # 3.2 m away, 1.4 m off the camera's axis: the person was lost in 8 of 12 frames)
+    retry_connect_scale: float = 0.4
 
     def __post_init__(self):
         for f in fields(self):
@@ -103,6 +107,8 @@ class SegmentationParams:
             raise ConfigError("segmentation.min_height_m must be below max_height_m")
         if self.max_depth_m <= 0:
             raise ConfigError("segmentation.max_depth_m must be > 0")
+        if self.retry_connect_scale > 1.0:
+            raise ConfigError("segmentation.retry_connect_scale must be in [0, 1] (0 or 1: no retry)")
 
 
 @dataclass(frozen=True)
@@ -726,13 +732,16 @@ def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
                        p.max_depth_extent_m, p.max_center_offset, p.max_fill, p.previous_bonus,
                        p.min_height_tracked_m])
     mask = np.zeros((h, w), np.bool_)
-    n_pixels, top, left, bottom, right = _segment(
-        depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, world[:3, :3].copy(),
-        world[:3, 3].copy(), prev_mask, has_prev,
-        float(previous.n_pixels) if has_prev else 0.0, p.floor_margin_m, p.max_depth_m,
-        p.connect_dz_m, p.connect_dz_per_m, p.eight_connected, limits,
-        np.array([p.merge_dz_m, p.merge_depth_margin_m, p.merge_min_cells], np.float64),
-        buf.zgrid, buf.comp, buf.parent, mask)
+    merge = np.array([p.merge_dz_m, p.merge_depth_margin_m, p.merge_min_cells], np.float64)
+    for scale in (1.0, p.retry_connect_scale):  # the retry: see retry_connect_scale
+        n_pixels, top, left, bottom, right = _segment(
+            depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor,
+            world[:3, :3].copy(), world[:3, 3].copy(), prev_mask, has_prev,
+            float(previous.n_pixels) if has_prev else 0.0, p.floor_margin_m, p.max_depth_m,
+            scale * p.connect_dz_m, scale * p.connect_dz_per_m, p.eight_connected, limits,
+            merge, buf.zgrid, buf.comp, buf.parent, mask)
+        if n_pixels > 0 or not 0.0 < p.retry_connect_scale < 1.0:
+            break
     return Segmentation(mask, plane, world, int(n_pixels), (int(top), int(left), int(bottom),
                         int(right)), floor_count)
 

@@ -172,3 +172,29 @@ def _above_floor(depth, intr, plane, margin):
     x = (cols - intr.cx) / intr.fx * depth
     y = (rows - intr.cy) / intr.fy * depth
     return (plane[0] * x + plane[1] * y + plane[2] * depth + plane[3]) > margin
+
+
+def test_a_t_pose_with_a_hand_near_a_wall_is_found():
+    """An outstretched hand 4 cm from a side wall joins the performer to the wall at the normal
+    connection step (one component, too big for a person); the tighter retry separates them."""
+    from edgemocap.body.model import BodyModel
+    from edgemocap.body.render import Camera as BodyCamera
+    from edgemocap.body.render import Renderer, Room
+    from edgemocap.body.scene import tpose_pose
+    from edgemocap.skeleton.standard import standard_skeleton
+
+    model = BodyModel(standard_skeleton())
+    pose = tpose_pose(model.skeleton, 0.0)
+    pose[1] -= model.primitives(pose).lowest_point()
+    camera = BodyCamera.looking_at(3.0, 1.0, pitch_deg=5.0)
+    prims = model.primitives(pose)
+    depth, labels = Renderer(camera, Room(side_walls=None)).render(prims)
+    rows, cols = np.nonzero(labels > 0)
+    k = camera.intrinsics
+    hand_x = float(np.max(np.abs((cols - k.cx) * depth[rows, cols] / k.fx)))
+    depth, labels = Renderer(camera, Room(side_walls=hand_x + 0.04)).render(prims)
+    person = labels > 0
+    found = segment_person(depth, k)
+    assert found.n_pixels > 0.9 * person.sum() and not found.mask[~person].any()
+    no_retry = segment_person(depth, k, params=SegmentationParams(retry_connect_scale=1.0))
+    assert no_retry.n_pixels == 0  # the case the retry is for
