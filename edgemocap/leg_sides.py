@@ -40,6 +40,9 @@ class LegSideParams:
 
     margin_m: float = 0.10
     reach_m: float = 0.25
+    # pixels whose two lower-leg probabilities sum to less are skipped (most of the body):
+    # below mean-shift's prob_threshold (MarkerParams, 0.1) the move would change no marker
+    min_leg_probability: float = 0.1
 
 
 @jit
@@ -55,11 +58,12 @@ def _segment_distance(px, py, pz, a, b):
 
 
 @jit
-def _assign(rows, cols, probs, depth, fx, fy, cx, cy, legs, margin, reach, left, right):
+def _assign(rows, cols, probs, depth, fx, fy, cx, cy, legs, margin, reach, min_probability,
+            left, right):
     moved = 0.0
     for i in range(rows.shape[0]):
         p_left, p_right = probs[i, left], probs[i, right]
-        if p_left + p_right <= 0.0:
+        if p_left + p_right < min_probability or p_left + p_right <= 0.0:
             continue
         z = depth[rows[i], cols[i]]
         px, py = (cols[i] - cx) * z / fx, (rows[i] - cy) * z / fy
@@ -92,7 +96,8 @@ def assign_leg_sides(parts, depth: np.ndarray, intrinsics, legs_camera: np.ndarr
         raise ValueError(f"legs_camera must be (2, 3, 3), got {legs.shape}")
     return float(_assign(parts.rows, parts.cols, parts.probs, depth, float(intrinsics.fx),
                          float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy), legs,
-                         params.margin_m, params.reach_m, _LEFT, _RIGHT))
+                         params.margin_m, params.reach_m, params.min_leg_probability, _LEFT,
+                         _RIGHT))
 
 
 def warmup() -> None:
@@ -101,4 +106,4 @@ def warmup() -> None:
     legs = np.zeros((2, 3, 3))
     legs[1] += 1.0
     _assign(np.zeros(1, np.int32), np.zeros(1, np.int32), probs, np.ones((1, 1), np.float32),
-            1.0, 1.0, 0.0, 0.0, legs, 0.1, 0.25, _LEFT, _RIGHT)
+            1.0, 1.0, 0.0, 0.0, legs, 0.1, 0.25, 0.1, _LEFT, _RIGHT)
