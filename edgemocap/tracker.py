@@ -1,6 +1,7 @@
 """The tracker: one depth frame in, one pose out. Wires the stages; does no I/O.
 
-    segment_person -> classify_pixels (forest) -> find_markers (mean-shift) -> camera-to-world
+    segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_leg_sides]
+    -> find_markers (mean-shift) -> camera-to-world
     -> PoseEstimator (KNN + local PCA prior + LM) -> PoseResult (joints in the camera frame)
 
 Owns the per-stream state (previous segmentation, markers, pose history, buffers), so use one
@@ -192,7 +193,9 @@ class Tracker:
     def observe(self, frame: DepthFrame, timings: dict | None = None) -> Observation:
         """The image stages: segmentation, forest, mean-shift markers (camera and world frame).
 
-        Updates the per-stream state (previous mask and markers). `timings` gets the stage ms.
+        Updates the per-stream state (previous mask and markers). While the estimator tracks
+        (`process`), the lower-leg labels also get their side from its last pose
+        (`edgemocap.leg_sides`). `timings` gets the stage ms.
         """
         from edgemocap.segmentation import segment_person
 

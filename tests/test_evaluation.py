@@ -1,6 +1,6 @@
 """The error split of `edgemocap eval --feed`: the tracker fed a perfect forest or perfect markers.
 
-On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 40 mm,
+On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 36 mm,
 true labels 29 mm, true markers 10 mm MPJPE; the bounds leave room for noise but fail if the
 truth is not what reaches the solver (it would then track like the forest).
 """
