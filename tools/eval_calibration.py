@@ -9,6 +9,7 @@ Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 
 """
 
 import argparse
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.body.model import BodyShape
-from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.body.scene import prepare_motion, render_scene, tpose_pose
 from edgemocap.calibration.capture import calibrate
 from edgemocap.calibration.fit import standing_height
 from edgemocap.evaluation import frame_camera
@@ -52,6 +53,19 @@ def track(frames, skeleton, offsets, intrinsics, motion, truth_frames):
     return 1000 * float(np.mean(errors)) if errors else float("nan"), len(errors)
 
 
+def _tpose_facing_the_camera(scene):
+    """The scene with its T-pose frames turned to face the camera, as a performer is asked to.
+    The camera is placed for the motion: for the tuning kick 135_07 it stands 54 deg off the
+    performer's start heading, and a T-pose held that way is refused by calibration (arms not
+    spread) or, its back hand at the back wall, not segmented."""
+    back = scene.camera.world_from_camera[:3, 3] - scene.poses[0, :3]  # performer -> camera
+    facing = tpose_pose(scene.skeleton, math.atan2(back[0], back[2]))
+    poses = scene.poses.copy()
+    for i in np.flatnonzero(scene.tpose):
+        poses[i, 3:] = facing[3:]  # same place and height, turned
+    return replace(scene, poses=poses)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--mocap", default=str(Path(__file__).resolve().parents[2] / "shared/mocap"))
@@ -79,6 +93,7 @@ def main(argv=None):
         scene = prepare_motion(amc, asf, distance=3.0, fps=30.0, tpose_frames=12,
                                max_frames=12 + args.frames, shape=shape)
         scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+        scene = _tpose_facing_the_camera(scene)
         rendered = list(render_scene(scene, "kinect", seed=11))
         intr = scene.camera.intrinsics
         tpose = [DepthFrame(d, intr, i, t) for i, (d, _, _, t) in enumerate(rendered[:12])]
