@@ -4,8 +4,11 @@ bone's frame, on synthetic renders (training motions, random performers and view
 
 The median offset per part is the default marker offset v0 (edgemocap/data/marker_bias.json),
 which the tracker uses (actor files keep it too). It is measured while tracking: motion
-sequences (training motions, neither held out nor tuning) at 30 fps through `Tracker.observe`,
-so mean-shift starts from the previous frame's markers as it does in use. Single-view
+sequences (training motions, neither held out nor tuning) at 30 fps through `Tracker.process`,
+so mean-shift starts from the previous frame's markers and the lower legs get their sides
+from the previous pose (`edgemocap.leg_sides`) as in use: without the leg sides the lower-leg
+markers sat 2 cm nearer the body's midline (the other leg's pixels pulled them in); with the
+table measured this way, tuning motions 41.1 -> 40.2 mm, 93.7 -> 93.9% within 10 cm. Single-view
 measurement (`--single`, the earlier way) misses what tracking does to the modes: on the tuning
 motions the upper-leg markers sat 2-3 cm higher and the lower-leg ones 3-4 cm lower (world
 vertical) than its table said, and the solver bent the legs to match (ankles 4-5 cm low).
@@ -137,8 +140,9 @@ def _add_offsets(markers, kin, q, fk, cam, offsets) -> None:
 
 def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
     """Offsets from tracked sequences: random training motions (neither held out nor tuning),
-    random performer, heading and camera per sequence, markers from `Tracker.observe` frame
-    after frame (the database poses are canonical: facing one way, on a treadmill)."""
+    random performer, heading and camera per sequence, tracked frame after frame by
+    `Tracker.process` (standard skeleton), markers as it found them (the database poses are
+    canonical: facing one way, on a treadmill)."""
     from edgemocap.heldout import TUNING_MOTIONS
 
     names = np.asarray(db.motions)
@@ -165,7 +169,8 @@ def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
             lift[1, 3] = -prims.lowest_point()
             q[1] += lift[1, 3]
             depth, _ = renderer.render(prims.transformed(lift))
-            obs = tracker.observe(DepthFrame(sensor.apply(depth, rng), intr, i, i / 30.0))
+            tracker.process(DepthFrame(sensor.apply(depth, rng), intr, i, i / 30.0))
+            obs = tracker.last_observation  # as tracking labels it (with the leg sides)
             if obs.markers_camera is not None:
                 _add_offsets(obs.markers_camera, kin, q, forward_kinematics(skel, q), cam,
                              offsets)
