@@ -10,7 +10,13 @@ labels alone, so a prediction that is a little off is not enforced there; the up
 which the forest seldom confuses (2% of markers), are not touched.
 
 The predicted leg of a side is two segments through the solver's own points on the previous
-pose (`PoseSolver.positions`): upper-leg marker anchor -> lower-leg anchor -> sole point.
+pose (`PoseEstimator.predicted_legs`): upper-leg marker anchor -> lower-leg anchor -> sole.
+
+The failure mode: a pose tracked with its legs swapped is kept (the step enforces what the
+pose says). Scored per frame on held-out runs that cross the view (`tools/eval_forest.py
+--tracked`), lower-leg marker swaps rose from 9.5% to 17%, though tracking was still better on
+average; skipping frames where the forest's sides disagree with the prediction did worse on
+the tuning motions (42.0-42.7 vs 41.1 mm), so there is no such check.
 
 Chosen on the tuning motions (heldout.TUNING_MOTIONS and TUNING_MOTIONS_2, 14 motions, 90
 frames each, never the held-out ones): without this step 45.8 mm MPJPE, 7.13 deg, mAP@10cm
