@@ -29,6 +29,7 @@ def require_cmu():
 
 @cache
 def subject():
+    require_cmu()  # every reader below starts here, so a missing ../shared skips, never fails
     asf = read_asf(CMU / SUBJECT / f"{SUBJECT}.asf")
     return asf, Skeleton.from_asf(asf)
 
@@ -37,7 +38,7 @@ def subject():
 def motion(name: str, step: int = 4) -> np.ndarray:
     """World poses (F, 36) of one motion, every `step`-th frame of 120 fps."""
     asf, sk = subject()
-    amc = read_amc(CMU / SUBJECT / f"{name}.amc", asf)
+    amc = read_amc(require_shared(CMU / SUBJECT / f"{name}.amc"), asf)
     return pose_from_amc(amc, sk)[::step].copy()
 
 

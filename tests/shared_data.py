@@ -13,7 +13,9 @@ CMU = SHARED_MOCAP / "cmu"
 SKIP_REASON = "../shared/mocap is not present (developer/CI data only)"
 
 # for tests that need subject 02's skeleton and walk (the bundled demo's source)
-needs_cmu = pytest.mark.skipif(not (CMU / "02" / "02.asf").is_file(), reason=SKIP_REASON)
+needs_cmu = pytest.mark.skipif(
+    not all((CMU / "02" / name).is_file() for name in ("02.asf", "02_01.amc")),
+    reason=SKIP_REASON)
 
 
 def require_shared(path: Path = SHARED_MOCAP) -> Path:
