@@ -105,6 +105,9 @@ class EstimateResult:
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
+# rows of `PoseEstimator._prediction` per side: upper-leg anchor, lower-leg anchor, sole point
+_LEG_ROWS = [PART_INDEX["l_upper_leg"], PART_INDEX["l_lower_leg"], N_PARTS,
+             PART_INDEX["r_upper_leg"], PART_INDEX["r_lower_leg"], N_PARTS + 1]
 LATERAL_PAIRS = tuple((BODY_PARTS.index(p), BODY_PARTS.index(mirrored_part(p)))
                       for p in BODY_PARTS if p.startswith("l_"))
 
@@ -166,19 +169,19 @@ class PoseEstimator:
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
-        # per side: upper-leg anchor, lower-leg anchor, sole point (`predicted_legs`)
+        # where this frame's markers, soles and legs should be: the 15 marker anchors and the
+        # 2 sole points on the last pose, posed once per pose (`_prediction`)
         anchors, soles = anchor_points(skeleton, marker_offsets), sole_points(skeleton)
-        rows = [PART_INDEX["l_upper_leg"], PART_INDEX["l_lower_leg"], N_PARTS,
-                PART_INDEX["r_upper_leg"], PART_INDEX["r_lower_leg"], N_PARTS + 1]
-        self._leg_kinematics = PointKinematics(skeleton, PointSet(
-            np.concatenate([anchors.bone, soles.bone])[rows],
-            np.concatenate([anchors.offset, soles.offset])[rows]))
+        self._prediction_kinematics = PointKinematics(skeleton, PointSet(
+            np.concatenate([anchors.bone, soles.bone]),
+            np.concatenate([anchors.offset, soles.offset])))
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
 
     def reset(self) -> None:
         """Forget the history: the next frame initialises from the database."""
         self._history: list[np.ndarray] = []
+        self._predicted: np.ndarray | None = None  # `_prediction` of _history[-1]
         self._neighbours: np.ndarray | None = None
         self._last_pose = np.full(N_DOF, np.nan)
 
@@ -186,12 +189,20 @@ class PoseEstimator:
     def tracking(self) -> bool:
         return bool(self._history)
 
+    def _prediction(self) -> np.ndarray:
+        """(17, 3) world marker anchors then sole points (left, right) on the last tracked
+        pose; posed on first use after each new pose (the tracker's leg sides, then the side
+        check and the contacts of `estimate`, read it in one frame). Only while tracking."""
+        if self._predicted is None:
+            self._predicted = self._prediction_kinematics.positions(self._history[-1])
+        return self._predicted
+
     def predicted_legs(self) -> np.ndarray | None:
         """(2, 3, 3) world points of the left and right leg on the last tracked pose (upper-leg
         and lower-leg marker anchors, sole point: `leg_sides`), None when not tracking."""
         if not self.tracking:
             return None
-        return self._leg_kinematics.positions(self._history[-1]).reshape(2, 3, 3)
+        return self._prediction()[_LEG_ROWS].reshape(2, 3, 3)
 
     def _to_local(self, poses, yaw, origin):
         c, s = np.cos(-yaw), np.sin(-yaw)
@@ -209,7 +220,7 @@ class PoseEstimator:
         tracking = self.tracking
         n_side_fixes = 0
         # the last pose's marker anchors (and sole points), where this frame's should be near
-        predicted = self.solver.positions(self._history[-1]) if tracking else None
+        predicted = self._prediction() if tracking else None
         if tracking and p.side_check:
             present, n_side_fixes = drop_duplicate_sides(positions, present, predicted,
                                                          p.side_duplicate_m)
@@ -275,6 +286,7 @@ class PoseEstimator:
             return self._lost(residual, timings, n_iter, model, found.indices)
         pose = transform_root(result.pose, yaw, origin, self.root_axis)
         self._history = (self._history + [pose])[-2:]
+        self._predicted = None
         self._last_pose = pose
         return EstimateResult(pose.copy(), True, residual, timings, n_iter,
                               "ok" if tracking else "init", model.k, model.b, found.indices,
@@ -282,6 +294,7 @@ class PoseEstimator:
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
         self._history = []
+        self._predicted = None
         self._neighbours = None
         return EstimateResult(self._last_pose.copy(), False, float(residual), timings, n_iter,
                               "lost", model.k if model else 0, model.b if model else 0,
@@ -292,7 +305,7 @@ class PoseEstimator:
         knn_mod.warmup()
         prior_mod.warmup()
         self.solver.warmup()
-        saved = (self._history, self._neighbours, self._last_pose)
+        saved = (self._history, self._neighbours, self._last_pose, self._predicted)
         q = self.db_poses[0]
         pts = self.solver.positions(q)
         m = Markers(pts[:N_PARTS], np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
@@ -300,7 +313,7 @@ class PoseEstimator:
         floor = pts[N_PARTS:].repeat(self.params.contacts.min_points, axis=0)
         for _ in range(3):
             self.estimate(m, floor)
-        self._history, self._neighbours, self._last_pose = saved
+        self._history, self._neighbours, self._last_pose, self._predicted = saved
 
 
 __all__ = ["BODY_ANGLES", "EstimateResult", "EstimatorParams", "PoseEstimator"]
