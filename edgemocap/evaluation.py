@@ -26,7 +26,7 @@ from edgemocap.body.render import Camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.markerset import anchor_points
-from edgemocap.skeleton.joints import JOINT_NAMES
+from edgemocap.skeleton.joints import JOINT_NAMES, transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, POSE_DOFS
 from edgemocap.tracker import STAGES, Tracker, TrackerOptions
@@ -69,10 +69,10 @@ class TruthFedTracker(Tracker):
             return obs
         present = np.ones(len(BODY_PARTS), dtype=bool)
         confidence = np.ones(len(BODY_PARTS))
-        rot, trans = seg.world_from_camera[:3, :3], seg.world_from_camera[:3, 3]
         cam = self._anchors_camera
         return replace(obs, markers_camera=Markers(cam, present, confidence),
-                       markers_world=Markers(cam @ rot.T + trans, present, confidence))
+                       markers_world=Markers(transform_points(seg.world_from_camera, cam),
+                                             present, confidence))
 
 
 def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 4.2,
@@ -215,7 +215,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
         if feed != "forest":
             anchors = true_anchors.positions(np.asarray(truth["pose"]))
-            tracker.show(labels, anchors @ camera_from_world[:3, :3].T + camera_from_world[:3, 3])
+            tracker.show(labels, transform_points(camera_from_world, anchors))
         result = tracker.process(DepthFrame(depth, intrinsics, index, t))
         for k in timings:
             timings[k].append(result.timings_ms.get(k, 0.0))

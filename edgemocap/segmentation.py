@@ -733,10 +733,11 @@ def segment_person(depth: np.ndarray, intrinsics: CameraIntrinsics,
                        p.min_height_tracked_m])
     mask = np.zeros((h, w), np.bool_)
     merge = np.array([p.merge_dz_m, p.merge_depth_margin_m, p.merge_min_cells], np.float64)
+    rot, trans = world[:3, :3].copy(), world[:3, 3].copy()
     for scale in (1.0, p.retry_connect_scale):  # the retry: see retry_connect_scale
         n_pixels, top, left, bottom, right = _segment(
-            depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor,
-            world[:3, :3].copy(), world[:3, 3].copy(), prev_mask, has_prev,
+            depth, intr.fx, intr.fy, intr.cx, intr.cy, plane_arr, has_floor, rot, trans,
+            prev_mask, has_prev,
             float(previous.n_pixels) if has_prev else 0.0, p.floor_margin_m, p.max_depth_m,
             scale * p.connect_dz_m, scale * p.connect_dz_per_m, p.eight_connected, limits,
             merge, buf.zgrid, buf.comp, buf.parent, mask)

@@ -21,7 +21,7 @@ import numpy as np
 from edgemocap.contacts import low_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
-from edgemocap.skeleton.joints import pose_record
+from edgemocap.skeleton.joints import pose_record, transform_points
 from edgemocap.skeleton.pose import angles_by_bone
 from edgemocap.skeleton.skeleton import Skeleton
 
@@ -226,8 +226,7 @@ class Tracker:
         floor = seg.floor_plane if seg.floor_plane is not None else self._last_floor
         legs = self.estimator.predicted_legs() if self.options.leg_sides else None
         if legs is not None:  # world -> this frame's camera
-            camera_from_world = invert_rigid(seg.world_from_camera)
-            legs = legs @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+            legs = transform_points(invert_rigid(seg.world_from_camera), legs)
         obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings,
                                       floor_plane=floor, predicted_legs=legs)
         self._markers = obs.markers_camera
@@ -273,9 +272,8 @@ class Tracker:
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
                                    parts.stride, previous)
         timings["markers"] = (time.perf_counter() - t2) * 1e3
-        rot, trans = seg.world_from_camera[:3, :3], seg.world_from_camera[:3, 3]
-        markers_world = Markers(markers_cam.positions @ rot.T + trans, markers_cam.present,
-                                markers_cam.confidence)
+        markers_world = Markers(transform_points(seg.world_from_camera, markers_cam.positions),
+                                markers_cam.present, markers_cam.confidence)
         return Observation(depth, seg, parts, markers_cam, markers_world)
 
     def process(self, frame: DepthFrame) -> PoseResult:
