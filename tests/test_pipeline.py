@@ -193,8 +193,8 @@ def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
     right = total = 0
     for i, (depth, labels, _truth, t) in enumerate(walk_frames):
         frame = DepthFrame(depth, walk_scene.camera.intrinsics, i, t)
-        parts = tracker.observe(frame).parts  # before `process` poses this frame
         tracker.process(frame)
+        parts = tracker.last_observation.parts  # labelled before this frame was posed
         if parts is None or i == 0:
             continue
         true_part = labels[parts.rows, parts.cols].astype(int) - 1
