@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edgemocap.body.render import Camera
+from edgemocap.body.render import Camera, Room, room_from_camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.markerset import anchor_points
@@ -113,6 +113,19 @@ def frame_camera(scene: MotionScene, min_depth: float = 2.0, max_depth: float = 
     yaw_deg, distance = best
     return Camera.looking_at(distance, height, yaw_deg, 0.0, target=(centre[0], 0.0, centre[1]),
                              intrinsics=intrinsics)
+
+
+def room_around(scene: MotionScene, clearance_m: float = 1.0) -> Room:
+    """The default room (`Room()`), its back and side walls moved out where the motion comes
+    nearer to them than `clearance_m` from the root (the body and its reach): a walk framed
+    by `frame_camera` may end 4.2 m away, where the default back wall stands, and a performer
+    walking into a wall is a scene no camera sees (it merged with the wall and was lost)."""
+    room = Room()
+    axes, origin = room_from_camera(scene.camera)
+    roots = transform_points(scene.camera.camera_from_world, scene.poses[:, :3]) @ axes.T + origin
+    back = max(room.back_wall, float(roots[:, 2].max()) + clearance_m)
+    side = max(room.side_walls, float(np.abs(roots[:, 0]).max()) + clearance_m)
+    return replace(room, back_wall=back, side_walls=side)
 
 
 def on_treadmill(scene: MotionScene, window_s: float = 1.0) -> MotionScene:
@@ -212,7 +225,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     angle_err, joint_err = [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
-    for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, seed=seed)):
+    for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, room_around(scene),
+                                                                    seed=seed)):
         if feed != "forest":
             anchors = true_anchors.positions(np.asarray(truth["pose"]))
             tracker.show(labels, transform_points(camera_from_world, anchors))

@@ -7,8 +7,14 @@ kinematics of the canonical pose on the actor's skeleton); R(a, a_n): the rotati
 world Y axis plus translation that aligns a_n onto a in the least-squares sense over the
 present markers (closed form: 2D Procrustes in XZ, mean offset in Y); rho(e) =
 sum_i log(1 + |e_i|^2 / (2 sigma^2)) over present markers. The smoothness term uses the body
-angles only (`BODY_ANGLES`, radians), since database poses have no heading. Missing markers are
-dropped from both the alignment and rho.
+angles only (`BODY_ANGLES`, radians), since database poses have no heading; the root heading's
+share is taken from the alignment instead: while tracking, beta * 2 (1 - cos(yaw_n - h)) with
+h = 2 h_{-1} - h_{-2} the predicted heading (`heading`), so a match turned away from the last
+poses costs what the paper's term would charge for it. Measured (tuning motions, 14 x 120
+frames): 43.4 -> 43.1 mm, 7.16 -> 7.14 deg, the kick 106 -> 101 mm; a walk crossing the room
+seen from behind still flips front/back (the forest mirrors its left/right labels there, and
+the flipped pose fits them), so this is not the cure for that. Missing markers are dropped
+from both the alignment and rho.
 
 Speed (exact, no approximation). The distance of every pose is first computed in float32,
 vectorised over a chunk of poses on a structure-of-arrays copy of the database: the
@@ -169,7 +175,8 @@ def _heap_push(heap_d, heap_i, size, d, idx):
 def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt):
     """Exact Lorentzian rho of pose n (float64) against centred observed markers obs_c.
 
-    If want_rt, writes yaw, then the centred-frame translation (3,) into out_rt[0:4]."""
+    Writes cos and sin of the aligning yaw into out_rt[4:6]; if want_rt, also the yaw, then the
+    centred-frame translation (3,) into out_rt[0:4]."""
     b = aos[n]
     n_present = 0
     cbx = 0.0
@@ -214,6 +221,8 @@ def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt):
             rho += np.log(prod)
             prod = 1.0
     rho += np.log(prod)
+    out_rt[4] = ct
+    out_rt[5] = st
     if want_rt:
         out_rt[0] = np.arctan2(s, c)
         # observed centroid is 0 here: t = -R cb (the caller adds the observed centroid back)
@@ -231,6 +240,13 @@ def _smooth_one(angles, n, pred):
         e = np.float64(row[j]) - pred[j]
         acc += e * e
     return acc
+
+
+@jit
+def _heading_penalty(cos_yaw, sin_yaw, heading_cs):
+    """2 (1 - cos(yaw - predicted heading)): the squared heading change for small ones, smooth
+    and bounded across +-pi. heading_cs: (cos, sin) of the predicted heading."""
+    return 2.0 * (1.0 - (cos_yaw * heading_cs[0] + sin_yaw * heading_cs[1]))
 
 
 @jit
@@ -267,15 +283,16 @@ def _accumulate_lorentz(ax, ay, az, bxs, bys, bzs, ct, st, cx, cy, cz, inv_2s2, 
 
 @jit
 def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
-                alpha, beta, two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size,
-                work, n_exact):
+                heading_cs, use_heading, alpha, beta, two_sigma2, threshold0, block_start,
+                heap_d, heap_i, heap_size, work, n_exact):
     """Block b scans poses block_start[b]:block_start[b+1] chunk by chunk.
 
     Per chunk, vectorised over poses in float32: the least-squares yaw (S, C) and centroid of
     the present markers, then the Lorentzian in product form P = prod_i (1 + x_i), so that
     rho = log P needs no logarithm per pose; P <= exp(thr / alpha) (1 + slack) selects the
     candidates, which then get the smoothness bound, the exact smoothness and the float64
-    Lorentzian."""
+    Lorentzian. The heading term (use_heading) is added to the exact distance only: the
+    float32 yaw of a near-degenerate marker set is no safe bound for it."""
     n_markers = obs_c.shape[0]
     n_present = 0
     for i in range(n_markers):
@@ -292,7 +309,7 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
     size = 0
     exact_count = 0
     acc = work[b]  # (8, CHUNK) float32
-    rt = np.empty(4)
+    rt = np.empty(6)
     thr = threshold0
     # rho > thr / alpha  <=>  P > exp(thr / alpha); the float32 P gets a relative slack
     p_thr = np.exp(thr / alpha + _LOG_SLACK)
@@ -365,6 +382,8 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
             exact_count += 1
             d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False)
             d += beta * smooth
+            if use_heading:
+                d += beta * _heading_penalty(rt[4], rt[5], heading_cs)
             if d > thr:
                 continue
             size = _heap_push(hd, hi, size, d, n)
@@ -378,34 +397,36 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
 
 @pjit
 def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
-                alpha, beta, two_sigma2, threshold0, block_start, heap_d, heap_i, heap_size,
-                work, n_exact):
+                heading_cs, use_heading, alpha, beta, two_sigma2, threshold0, block_start,
+                heap_d, heap_i, heap_size, work, n_exact):
     """The blocks in parallel (prange), one heap each."""
     for b in prange(block_start.shape[0] - 1):
         _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                    use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
-                    heap_i, heap_size, work, n_exact)
+                    use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+                    block_start, heap_d, heap_i, heap_size, work, n_exact)
 
 
 @jit
 def _knn_blocks_serial(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                       use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
-                       heap_i, heap_size, work, n_exact):
+                       use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+                       block_start, heap_d, heap_i, heap_size, work, n_exact):
     """The blocks one after the other on the calling thread."""
     for b in range(block_start.shape[0] - 1):
         _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                    use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
-                    heap_i, heap_size, work, n_exact)
+                    use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+                    block_start, heap_d, heap_i, heap_size, work, n_exact)
 
 
 @jit
-def _exact_many(aos, angles, indices, obs_c, present, pred, use_smooth, alpha, beta,
-                two_sigma2, out_d, out_rt):
+def _exact_many(aos, angles, indices, obs_c, present, pred, use_smooth, heading_cs,
+                use_heading, alpha, beta, two_sigma2, out_d, out_rt):
     for r in range(indices.shape[0]):
         n = indices[r]
         d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, out_rt[r], True)
         if use_smooth:
             d += beta * _smooth_one(angles, n, pred)
+        if use_heading:
+            d += beta * _heading_penalty(out_rt[r, 4], out_rt[r, 5], heading_cs)
         out_d[r] = d
 
 
@@ -423,7 +444,8 @@ def _body(pose) -> np.ndarray:
 
 
 def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None, k: int = 50,
-               *, seed=None, alpha: float = ALPHA, beta: float = BETA, sigma: float = SIGMA_M,
+               *, seed=None, heading: float | None = None, alpha: float = ALPHA,
+               beta: float = BETA, sigma: float = SIGMA_M,
                n_blocks: int | None = None, parallel: bool | None = None,
                stats: dict | None = None) -> KnnResult:
     """The k database poses nearest to the observed markers, nearest first.
@@ -432,7 +454,10 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     with db_angles (N, 30 or 36); preparing costs a copy, so prepare once for repeated queries.
     observed (15, 3) metres, present (15,) bool (at least 2 present, NaN rows ignored).
     prev1, prev2: the last two reconstructed poses (36,) or body angles (30,); the smoothness
-    term is used only when both are given. seed: optional database rows (e.g. the previous
+    term is used only when both are given. heading: the predicted heading (radians about +Y,
+    e.g. 2 h_{-1} - h_{-2} of the last two poses) of the aligned pose: adds
+    beta * 2 (1 - cos(yaw_n - heading)), the smoothness term's share for the root heading
+    (module docstring); None leaves it out. seed: optional database rows (e.g. the previous
     neighbours) whose exact distances, with those of a strided sample of the database,
     initialise the pruning threshold; the result is exact either way. parallel: scan the
     database on numba's threads (None: when numba has more than one thread and the database has
@@ -456,6 +481,11 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
         raise ValueError(f"k must be in 1..{n}, got {k}")
     use_smooth = prev1 is not None and prev2 is not None and beta != 0.0
     pred = 2.0 * _body(prev1) - _body(prev2) if use_smooth else np.zeros(N_BODY)
+    use_heading = heading is not None and beta != 0.0
+    if use_heading and not np.isfinite(heading):
+        raise ValueError("knn_search: heading must be finite")
+    heading_cs = (np.array([np.cos(heading), np.sin(heading)]) if use_heading
+                  else np.zeros(2))
     obs_centroid = observed[present].mean(axis=0)
     obs_c = np.where(present[:, None], observed - obs_centroid, 0.0)
     two_sigma2 = 2.0 * sigma * sigma
@@ -470,9 +500,9 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     probe = np.unique(probe)
     if probe.shape[0] >= k:
         sd = np.empty(probe.shape[0])
-        srt = np.empty((probe.shape[0], 4))
+        srt = np.empty((probe.shape[0], 6))
         _exact_many(db.markers_aos, db.angles, probe, obs_c, present, pred, use_smooth,
-                    alpha, beta, two_sigma2, sd, srt)
+                    heading_cs, use_heading, alpha, beta, two_sigma2, sd, srt)
         threshold0 = float(np.partition(sd, k - 1)[k - 1])
 
     if parallel is None:
@@ -489,8 +519,8 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     pred_proj = db.angle_basis.T @ pred
     kernel = _knn_blocks if parallel else _knn_blocks_serial
     kernel(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, pred,
-           pred_proj, use_smooth, alpha, beta, two_sigma2, threshold0, block_start, heap_d,
-           heap_i, heap_size, work, n_exact)
+           pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+           block_start, heap_d, heap_i, heap_size, work, n_exact)
     sizes = heap_size.tolist()
     cand_d = np.concatenate([heap_d[b, :sizes[b]] for b in range(n_blocks)])
     cand_i = np.concatenate([heap_i[b, :sizes[b]] for b in range(n_blocks)])
@@ -500,9 +530,9 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
         stats["n_exact"] = int(n_exact.sum())
     # yaw and translation of the winners (cheap, serial)
     dist = np.empty(idx.shape[0])
-    rt = np.empty((idx.shape[0], 4))
-    _exact_many(db.markers_aos, db.angles, idx, obs_c, present, pred, use_smooth, alpha,
-                beta, two_sigma2, dist, rt)
+    rt = np.empty((idx.shape[0], 6))
+    _exact_many(db.markers_aos, db.angles, idx, obs_c, present, pred, use_smooth, heading_cs,
+                use_heading, alpha, beta, two_sigma2, dist, rt)
     yaw = rt[:, 0].copy()
     c, s = np.cos(yaw), np.sin(yaw)
     cen = db.centroids[idx]
@@ -525,4 +555,4 @@ def warmup() -> None:
     for parallel in (False, True):
         knn_search(db, None, markers[0], present, k=2, parallel=parallel)
         knn_search(db, None, markers[0], present, angles[0], angles[1], k=2, seed=np.arange(4),
-                   parallel=parallel)
+                   heading=0.5, parallel=parallel)

@@ -67,6 +67,8 @@ class EstimatorParams:
     init_candidates: int = 3
     side_check: bool = True
     side_duplicate_m: float = 0.06
+    # the KNN's smoothness term covers the root heading too (`knn.knn_search`'s heading)
+    heading_continuity: bool = True
     floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
@@ -232,10 +234,16 @@ class PoseEstimator:
             seed = np.concatenate([self._neighbours, np.minimum(self._neighbours + 1,
                                                                 self.db.n_poses - 1)])
 
+        predicted_heading = None
+        if smooth and p.heading_continuity:  # 2 h_-1 - h_-2, the step taken across +-pi
+            h1, h2 = heading(np.stack([prev1, prev2]), self.root_axis)
+            predicted_heading = float(h1 + np.angle(np.exp(1j * (h1 - h2))))
+
         t0 = time.perf_counter()
         found = knn_mod.knn_search(self.db, None, positions, present, prev1, prev2,
-                                   self.k_search, seed=seed, alpha=p.alpha,
-                                   beta=p.beta if smooth else 0.0, sigma=p.sigma_m)
+                                   self.k_search, seed=seed, heading=predicted_heading,
+                                   alpha=p.alpha, beta=p.beta if smooth else 0.0,
+                                   sigma=p.sigma_m)
         t1 = time.perf_counter()
         best = transform_root(self.db_poses[found.indices[0]], found.yaw[0],
                               found.translation[0], self.root_axis)

@@ -20,24 +20,30 @@ def align_yaw_translation(observed, present, markers):
 
 
 def knn_distances(db_markers, db_angles, observed, present, prev1=None, prev2=None,
-                  alpha=0.75, beta=0.25, sigma=0.05):
-    """(N,) distances d of every database pose (full loop, float64)."""
+                  alpha=0.75, beta=0.25, sigma=0.05, heading=None):
+    """(N,) distances d of every database pose (full loop, float64). heading: the predicted
+    heading; the aligning yaw's squared chord distance to it, 2 (1 - cos), joins the
+    smoothness term."""
     db_markers = np.asarray(db_markers, dtype=np.float64)
     db_angles = np.asarray(db_angles, dtype=np.float64)
     out = np.empty(db_markers.shape[0])
     for n in range(db_markers.shape[0]):
-        _, rot, t = align_yaw_translation(observed, present, db_markers[n])
+        theta, rot, t = align_yaw_translation(observed, present, db_markers[n])
         e = observed[present] - (db_markers[n][present] @ rot.T + t)
         d = alpha * np.sum(np.log1p(np.sum(e * e, axis=1) / (2 * sigma * sigma)))
         if prev1 is not None and prev2 is not None:
             d += beta * np.sum((db_angles[n] - 2 * prev1 + prev2) ** 2)
+        if heading is not None:
+            d += beta * np.sum((np.array([np.cos(theta), np.sin(theta)])
+                                - [np.cos(heading), np.sin(heading)]) ** 2)
         out[n] = d
     return out
 
 
-def knn_reference(db_markers, db_angles, observed, present, prev1=None, prev2=None, k=10):
+def knn_reference(db_markers, db_angles, observed, present, prev1=None, prev2=None, k=10,
+                  heading=None):
     """Indices (k,) by a full sort (stable, ties by index), their distances, yaw, translation."""
-    d = knn_distances(db_markers, db_angles, observed, present, prev1, prev2)
+    d = knn_distances(db_markers, db_angles, observed, present, prev1, prev2, heading=heading)
     idx = np.argsort(d, kind="stable")[:k]
     yaw, trans = [], []
     for n in idx:

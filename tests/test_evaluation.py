@@ -35,3 +35,41 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
 def test_an_unknown_feed_is_refused():
     with pytest.raises(ValueError, match="feed must be one of"):
         _run("oracle")
+
+
+def test_a_walk_across_the_room_is_rendered_with_its_walls_clear_of_it():
+    """`room_around`: the default room's back wall stands 4.2 m from the camera, where a walk
+    framed by `frame_camera` ends; rendered in the default room the walker reaches the wall
+    and is lost or merged with it, in the room moved out around the walk every frame's
+    person is found. A walk on a treadmill keeps the default room."""
+    from dataclasses import replace
+
+    from edgemocap.body.render import Room, room_from_camera
+    from edgemocap.body.scene import prepare_motion, render_scene
+    from edgemocap.evaluation import frame_camera, on_treadmill, room_around
+    from edgemocap.segmentation import segment_person
+    from edgemocap.skeleton.joints import transform_points
+
+    walk = prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", fps=30.0)
+    scene = replace(walk, camera=frame_camera(walk, min_depth=2.6))
+    room = room_around(scene)
+    axes, origin = room_from_camera(scene.camera)
+    roots = transform_points(scene.camera.camera_from_world, scene.poses[:, :3]) @ axes.T + origin
+    assert room.back_wall >= roots[:, 2].max() + 1.0 - 1e-9 > Room().back_wall
+    treadmill = on_treadmill(walk)
+    assert room_around(replace(treadmill, camera=frame_camera(treadmill, min_depth=2.6))) == Room()
+
+    def found(rendered_room):
+        hits = []
+        for depth, labels, _truth, _t in render_scene(scene, "kinect", rendered_room, seed=0):
+            seg = segment_person(depth, scene.camera.intrinsics)
+            body = labels > 0
+            if body[:, :8].any() or body[:, -8:].any():
+                continue  # partly out of view
+            ok = seg.mask is not None and (seg.mask & body).sum() > 0.9 * max(seg.mask.sum(),
+                                                                              body.sum())
+            hits.append(bool(ok))
+        return hits
+
+    assert all(found(room))
+    assert not all(found(Room()))

@@ -37,25 +37,47 @@ def _observe(markers, n, rng, yaw=2.4, shift=(1.5, 0.05, -3.0), noise=0.01):
 
 
 @pytest.mark.parametrize("missing", [(), (0, 6, 13), (1, 2, 3, 4, 5, 6, 7, 8)])
-@pytest.mark.parametrize("smooth", [False, True])
+@pytest.mark.parametrize("smooth", [False, True, "heading"])
 def test_topk_matches_full_sort(database, missing, smooth):
     markers, poses = database
-    rng = np.random.default_rng(len(missing) + 10 * smooth)
+    rng = np.random.default_rng(len(missing) + 10 * bool(smooth))
     obs = _observe(markers, 321, rng)
     present = np.ones(15, dtype=bool)
     present[list(missing)] = False
     obs[~present] = np.nan
     prev = (poses[320, 6:].astype(float), poses[319, 6:].astype(float)) if smooth else (None, None)
+    # the observed yaw is 2.4 rad; a predicted heading 1 rad away reorders the near matches
+    heading = 1.4 if smooth == "heading" else None
     ref_idx, ref_d, ref_yaw, ref_t = knn_reference(markers, poses[:, 6:], obs, present, *prev,
-                                                   k=30)
+                                                   k=30, heading=heading)
     stats = {}
-    got = knn_search(markers, poses, obs, present, *prev, k=30, stats=stats)
+    got = knn_search(markers, poses, obs, present, *prev, k=30, stats=stats, heading=heading)
     np.testing.assert_array_equal(got.indices, ref_idx)
     np.testing.assert_allclose(got.distances, ref_d, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(got.yaw, ref_yaw, atol=1e-5)
     np.testing.assert_allclose(got.translation, ref_t, atol=1e-5)
     assert np.all(np.diff(got.distances) >= 0)
     assert stats["n_exact"] <= markers.shape[0]
+
+
+def test_heading_term_prefers_matches_turned_like_the_last_poses(database):
+    """Two database poses that fit the markers equally, one turned 180 deg (a pose and its
+    copy rotated by pi give the same markers under the other alignment): the predicted
+    heading picks the one turned like the last poses."""
+    markers, poses = database
+    rng = np.random.default_rng(5)
+    turned = (markers[100].astype(np.float64) @ _ry(np.pi).T).astype(np.float32)
+    db_markers = np.concatenate([markers[:200], turned[None]])
+    db_angles = np.concatenate([poses[:200], poses[100:101]])
+    obs = _observe(db_markers, 100, rng, yaw=0.3, noise=0.0)
+    present = np.ones(15, dtype=bool)
+    prev = (poses[100, 6:].astype(float), poses[100, 6:].astype(float))
+    for heading, winner in ((0.3, 100), (0.3 + np.pi, 200)):
+        got = knn_search(db_markers, db_angles, obs, present, *prev, k=2, heading=heading)
+        assert got.indices[0] == winner
+        ref = knn_reference(db_markers, db_angles[:, 6:], obs, present, *prev, k=2,
+                            heading=heading)
+        np.testing.assert_array_equal(got.indices, ref[0])
 
 
 def test_seed_and_blocks_do_not_change_result(database):

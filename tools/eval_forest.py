@@ -21,7 +21,7 @@ import numpy as np
 
 from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import cut_body, prepare_motion, render_scene, scene_body
-from edgemocap.evaluation import frame_camera
+from edgemocap.evaluation import frame_camera, room_around
 from edgemocap.frames import BODY_PARTS, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
 from edgemocap.markerset import anchor_points, mirrored_part
@@ -79,7 +79,8 @@ def main(argv=None):
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
         body = scene_body(scene)
         tracker.reset()
-        for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, seed=m_i + 100)):
+        for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, room=room_around(scene),
+                                                                   seed=m_i + 100)):
             if args.cut_legs and i > 0:
                 depth, labels = cut_body(depth, labels, 0.55, 0.5)  # cut at mid-thigh
             frame = DepthFrame(depth, scene.camera.intrinsics, i, t)
