@@ -8,6 +8,9 @@ Metrics per run: joint-angle error (degrees, mean over the 30 body DoFs and fram
 joint), MPJPE (mm, camera frame, no alignment), mAP@10cm (share of joints within 10 cm),
 tracked share of frames, per-stage milliseconds.
 
+Scenes: the motions' horizontal travel removed (`on_treadmill`, the default) or kept, and
+optionally turned in place (`turning`: the forest's hard case, a performer's back).
+
 Error split (`feed`): the same run with an image stage replaced by the truth, so a figure can be
 put on the stages: "labels" feeds the rendered part labels (a perfect forest; segmentation and
 mean-shift still run), "anchors" the solver's own marker points on the true pose (perfect
@@ -26,6 +29,7 @@ from edgemocap.body.render import Camera, Room, room_from_camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.markerset import anchor_points
+from edgemocap.posedb import apply_heading, canonicalise
 from edgemocap.skeleton.joints import JOINT_NAMES, transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import BODY_ANGLES, POSE_DOFS
@@ -143,6 +147,16 @@ def on_treadmill(scene: MotionScene, window_s: float = 1.0) -> MotionScene:
     return replace(scene, poses=poses)
 
 
+def turning(scene: MotionScene, deg_per_s: float) -> MotionScene:
+    """The motion turned in place about the vertical through its root, its heading growing by
+    `deg_per_s` from the first frame on (the camera is not moved: frame it before), so the
+    performer shows the camera their side, then their back, then their front again."""
+    canonical, heading, root_xz = canonicalise(scene.poses)
+    t = np.arange(len(scene.poses)) / scene.fps
+    return replace(scene, poses=apply_heading(canonical, heading + math.radians(deg_per_s) * t,
+                                              root_xz))
+
+
 @dataclass
 class RunResult:
     motion: str
@@ -195,11 +209,14 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                tracker: Tracker | None = None, max_frames: int | None = 150, seed: int = 0,
                noise: str = "kinect", motion_name: str | None = None,
                skeleton_mode: str = "true", shape=None, progress=None,
-               treadmill: bool = True, feed: str = "forest") -> RunResult:
+               treadmill: bool = True, feed: str = "forest",
+               turn_deg_per_s: float = 0.0) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
-    feed: "forest" (the product), or "labels" / "anchors" (`TruthFedTracker`; a new tracker)."""
+    feed: "forest" (the product), or "labels" / "anchors" (`TruthFedTracker`; a new tracker).
+    turn_deg_per_s: turn the performer in place at this rate (`turning`), the camera framed
+    on the motion before the turn."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
@@ -207,6 +224,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if treadmill:
         scene = on_treadmill(scene)
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+    if turn_deg_per_s:
+        scene = turning(scene, turn_deg_per_s)
     if tracker is None or feed != "forest":
         # the true labels as they are: the leg-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),

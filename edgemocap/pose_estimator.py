@@ -13,6 +13,11 @@ waist, legs) on the same blob mean the forest labelled one limb both sides; the 
 previous pose predicts farther away is dropped (`drop_duplicate_sides`): a wrong marker
 costs the solver more than a missing one.
 
+Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
+turned away from the camera as if facing it, left as right; while tracking, when the swapped
+left/right markers lie nearer the last pose than the markers as labelled, all pairs are swapped
+(`labels_mirrored`).
+
 States: "init" on the first frame and after a loss (start from the best aligned database match,
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
 "lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
@@ -45,7 +50,8 @@ class EstimatorParams:
     residual (metres) above which tracking is declared lost; init_candidates: database matches
     tried as starting poses when (re)initialising (the best solve is kept).
     side_check / side_duplicate_m: drop one of two lateral markers on one blob while tracking
-    (`drop_duplicate_sides`).
+    (`drop_duplicate_sides`). mirror_check: swap every left/right marker pair while tracking
+    when the swapped set lies nearer the last pose (`labels_mirrored`).
 
     single_thread_blas: limit BLAS/LAPACK to one thread for the whole process (threadpoolctl),
     on purpose. The only BLAS work per frame is the local model's eigendecompositions (20 x 20
@@ -69,6 +75,7 @@ class EstimatorParams:
     side_duplicate_m: float = 0.06
     # the KNN's smoothness term covers the root heading too (`knn.knn_search`'s heading)
     heading_continuity: bool = True
+    mirror_check: bool = True  # while tracking, un-mirror a left/right-mirrored labelling
     floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
@@ -92,7 +99,8 @@ class EstimateResult:
     markers (NaN if not solved). timings_ms: {knn, prior, solve}. n_iterations: LM
     linearisations. state: "init" | "ok" | "lost". k, b: the local model chosen.
     neighbours: (K,) database rows found by the KNN search. side_fixes: lateral markers
-    `drop_duplicate_sides` dropped this frame."""
+    `drop_duplicate_sides` dropped this frame. mirrored: the left/right markers were swapped
+    (`labels_mirrored`)."""
 
     pose: np.ndarray
     ok: bool
@@ -104,12 +112,39 @@ class EstimateResult:
     b: int = 0
     neighbours: np.ndarray | None = None
     side_fixes: int = 0
+    mirrored: bool = False
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
 # rows of `PoseEstimator._prediction` per side: upper-leg anchor, lower-leg anchor, sole point
 _LEG_ROWS = [PART_INDEX["l_upper_leg"], PART_INDEX["l_lower_leg"], N_PARTS,
              PART_INDEX["r_upper_leg"], PART_INDEX["r_lower_leg"], N_PARTS + 1]
+# each part's index on the other side (central parts map to themselves)
+MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
+_LATERAL = MIRRORED != np.arange(len(BODY_PARTS))
+
+
+def labels_mirrored(positions: np.ndarray, present: np.ndarray, predicted: np.ndarray) -> bool:
+    """True when the present left/right markers (15, 3) lie nearer the `predicted` (15, 3)
+    marker positions of the other side than of their own, summed over them: the forest took
+    the performer's back for their front and labelled left as right throughout.
+
+    In this depth model front and back hardly differ (the body is near-symmetric front to
+    back; the feet and the bend of knees and elbows tell them apart), so the forest labels a
+    performer who turns their back on the camera as if facing it, mirrored. The pose that
+    fits such markers is the mirror image turned 180 deg; tracking knows better from the last
+    pose. Measured (`edgemocap eval --turn 90`: treadmill motions turned in place at 90
+    deg/s, 120 frames; `--travel`: the walks crossing the room): tuning motions turning 134 -> 111 mm
+    (at a stricter rule, mirrored fit < 0.7 / 0.85 / 0.95 x the own fit: 131 / 119 / 117 mm);
+    held-out turning 108 -> 89 mm, travelling 105 -> 94 mm; treadmill motions unchanged to
+    the 0.1 mm (there the forest is right and the swapped set never fits better)."""
+    use = present & _LATERAL
+    if not use.any():
+        return False
+    own = np.linalg.norm(positions[use] - predicted[use], axis=1).sum()
+    other = np.linalg.norm(positions[use] - predicted[MIRRORED][use], axis=1).sum()
+    return bool(other < own)
+
 LATERAL_PAIRS = tuple((BODY_PARTS.index(p), BODY_PARTS.index(mirrored_part(p)))
                       for p in BODY_PARTS if p.startswith("l_"))
 
@@ -223,6 +258,11 @@ class PoseEstimator:
         n_side_fixes = 0
         # the last pose's marker anchors (and sole points), where this frame's should be near
         predicted = self._prediction() if tracking else None
+        mirrored = False
+        if tracking and p.mirror_check:
+            mirrored = labels_mirrored(positions, present, predicted[:N_PARTS])
+            if mirrored:
+                positions, present = positions[MIRRORED], present[MIRRORED]
         if tracking and p.side_check:
             present, n_side_fixes = drop_duplicate_sides(positions, present, predicted,
                                                          p.side_duplicate_m)
@@ -298,7 +338,7 @@ class PoseEstimator:
         self._last_pose = pose
         return EstimateResult(pose.copy(), True, residual, timings, n_iter,
                               "ok" if tracking else "init", model.k, model.b, found.indices,
-                              n_side_fixes)
+                              n_side_fixes, mirrored)
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
         self._history = []

@@ -129,3 +129,56 @@ def test_one_blob_labelled_both_sides_keeps_the_side_the_pose_predicts():
     positions[l_leg] = predicted[r_leg] + [0.10, 0, 0]
     ok, dropped = drop_duplicate_sides(positions, present, predicted, duplicate_m=0.06)
     assert dropped == 0 and ok.all()
+
+
+def test_labels_mirrored_when_the_other_side_fits_the_last_pose():
+    from edgemocap.pose_estimator import MIRRORED, labels_mirrored
+
+    rng = np.random.default_rng(1)
+    predicted = rng.normal(scale=0.3, size=(15, 3))
+    present = np.ones(15, bool)
+    noisy = predicted + rng.normal(scale=0.02, size=(15, 3))
+    assert not labels_mirrored(noisy, present, predicted)
+    assert labels_mirrored(noisy[MIRRORED], present, predicted)
+    # only central parts seen: nothing to decide on
+    central = MIRRORED == np.arange(15)
+    assert not labels_mirrored(noisy[MIRRORED], central, predicted)
+
+
+def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setup):
+    """The held-out walk turned in place at 90 deg/s; while the back faces the camera (+Z),
+    the markers come mirrored, left labelled right, as the forest gives them (front and back
+    look alike in depth). The mirror check follows the turn; without it the tracker takes the
+    mirrored markers at their word and turns the body the wrong way."""
+    from edgemocap.posedb import apply_heading, canonicalise
+    from edgemocap.pose_estimator import MIRRORED
+    from edgemocap.prior import heading
+
+    sk, db_poses, truth, _ = setup
+    canonical, head, root_xz = canonicalise(truth)
+    t = np.arange(len(truth)) / 30.0
+    turned = apply_heading(canonical, np.radians(90.0) * t, root_xz)
+    anchors = PointKinematics(sk, anchor_points(sk)).positions(turned)
+    facing_away = np.cos(heading(turned)) < 0
+    assert 15 < facing_away.sum() < len(truth) - 15
+
+    def joint_error(check):
+        est = PoseEstimator(sk, db_poses, params=EstimatorParams(mirror_check=check))
+        rng = np.random.default_rng(2)
+        errors, swaps = [], 0
+        for f, a in enumerate(anchors):
+            pos = a + rng.normal(scale=0.01, size=a.shape)
+            if facing_away[f]:
+                pos = pos[MIRRORED]
+            r = est.estimate(Markers(pos, np.ones(15, bool), np.ones(15)))
+            assert r.ok
+            swaps += r.mirrored
+            errors.append(np.linalg.norm(est.solver.positions(r.pose)[:15] - a, axis=1).mean())
+        return np.mean(errors), swaps
+
+    checked, swaps = joint_error(True)
+    unchecked, no_swaps = joint_error(False)
+    print(f"marker error {1000 * checked:.0f} mm with the mirror check ({swaps} frames swapped), "
+          f"{1000 * unchecked:.0f} mm without")
+    assert no_swaps == 0 and swaps >= 0.8 * facing_away.sum()
+    assert checked < 0.04 and checked < 0.5 * unchecked

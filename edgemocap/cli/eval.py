@@ -3,6 +3,7 @@
 --experiment crossval: every held-out motion, all three terms (Fig. 8).
 --experiment ablation: markers only (IK) / markers + prior / all three terms (Fig. 9).
 --feed labels / anchors: the same with a perfect forest / perfect markers (the error split).
+--travel keeps the motions' travel across the room; --turn DEG_PER_S turns the performers.
 Prints a Markdown table, writes it and PNG plots to --output.
 """
 
@@ -32,6 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--travel", action="store_true",
                         help="keep the motions' horizontal travel (default: on a treadmill, so a "
                              "static camera keeps walks and runs in range)")
+    parser.add_argument("--turn", type=float, default=0.0, metavar="DEG_PER_S",
+                        help="turn each performer in place at this rate (e.g. 90: a full turn "
+                             "in 4 s), so the camera sees their side and back")
 
 
 def run(args) -> int:
@@ -57,7 +61,7 @@ def run(args) -> int:
         name = rel.removeprefix("cmu/")
         result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
                             motion_name=name, treadmill=not args.travel,
-                            feed=args.feed)
+                            feed=args.feed, turn_deg_per_s=args.turn)
         results.append(result)
         rows.append(result.summary())
         r = rows[-1]
