@@ -505,7 +505,8 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
     return Markers(pos, present, conf)
 
 
-def _alignment_distances(db_markers, db_body, observed, present, pred, alpha, beta, sigma):
+def _alignment_distances(db_markers, db_body, observed, present, pred, heading, alpha, beta,
+                         sigma):
     """d(a, q_n) of every pose of a chunk (NumPy, float64)."""
     a = observed[present]
     a0 = a - a.mean(axis=0)
@@ -521,17 +522,20 @@ def _alignment_distances(db_markers, db_body, observed, present, pred, alpha, be
     d = alpha * np.log1p((ex * ex + ey * ey + ez * ez) / (2.0 * sigma * sigma)).sum(axis=1)
     if pred is not None:
         d += beta * np.sum((db_body - pred) ** 2, axis=1)
+    if heading is not None and beta != 0.0:  # the aligned yaw against the predicted heading
+        d += beta * 2.0 * (1.0 - np.cos(theta - heading))
     return d
 
 
 def numpy_knn(db_markers, db_body, observed, present, prev1=None, prev2=None, k: int = 50,
               alpha: float = 0.75, beta: float = 0.25, sigma: float = 0.05,
-              chunk: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+              chunk: int = 65536, heading: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Brute-force KNN: (indices (k,), distances (k,)), nearest first, ties by index.
 
     db_markers (N, 15, 3) float64 canonical markers; db_body (N, 30) body angles; observed
     (15, 3) world markers; present (15,). The smoothness term is used when both prev poses are
-    given and beta != 0 (as `edgemocap.knn.knn_search`)."""
+    given and beta != 0, the heading term when `heading` is given and beta != 0 (as
+    `edgemocap.knn.knn_search`)."""
     observed = np.asarray(observed, np.float64)
     present = np.asarray(present, bool) & np.isfinite(observed).all(axis=1)
     pred = None
@@ -545,7 +549,7 @@ def numpy_knn(db_markers, db_body, observed, present, prev1=None, prev2=None, k:
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
         d[s:e] = _alignment_distances(db_markers[s:e], db_body[s:e], observed, present, pred,
-                                      alpha, beta, sigma)
+                                      heading, alpha, beta, sigma)
     part = np.argpartition(d, k - 1)[:k]
     order = np.lexsort((part, d[part]))
     idx = part[order]
@@ -776,7 +780,7 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
             ref_args = (db_markers, db_body, a["observed"], a["present"], a["prev1"], a["prev2"],
                         k, a["alpha"], a["beta"], a["sigma"])
             ours_k, (ref_idx, _ref_d) = pair("knn", f, (knn_search, args, kwargs),
-                                             (numpy_knn, ref_args, {}))
+                                             (numpy_knn, ref_args, {"heading": a["heading"]}))
             agree["knn_topk_equal"].append(float(np.array_equal(ours_k.indices, ref_idx)))
             agree["knn_overlap"].append(len(np.intersect1d(ours_k.indices, ref_idx)) / k)
         for args, kwargs, _res in calls["prior"][f]:

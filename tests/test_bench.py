@@ -70,12 +70,12 @@ def _database(n: int = 3000):
     return poses, markers, prepare_database(markers, poses)
 
 
-@pytest.mark.parametrize("smooth", [False, True])
+@pytest.mark.parametrize("smooth", [False, True, "heading"])
 def test_numpy_knn_equals_knn_search(smooth):
     from edgemocap.knn import knn_search
 
     poses, markers, db = _database()
-    rng = np.random.default_rng(7 + smooth)
+    rng = np.random.default_rng(7 + bool(smooth))
     target = 1234
     yaw = 0.7
     c, s = np.cos(yaw), np.sin(yaw)
@@ -90,8 +90,10 @@ def test_numpy_knn_equals_knn_search(smooth):
         prev1 = poses[target] + rng.normal(0, 0.02, poses.shape[1])
         prev2 = poses[target] + rng.normal(0, 0.02, poses.shape[1])
     k = 50
-    ours = knn_search(db, None, observed, present, prev1, prev2, k)
-    idx, dist = numpy_knn(markers, poses[:, 6:], observed, present, prev1, prev2, k, chunk=700)
+    heading = 1.5 if smooth == "heading" else None  # 0.8 rad off the observed yaw
+    ours = knn_search(db, None, observed, present, prev1, prev2, k, heading=heading)
+    idx, dist = numpy_knn(markers, poses[:, 6:], observed, present, prev1, prev2, k, chunk=700,
+                          heading=heading)
     np.testing.assert_array_equal(ours.indices, idx)
     np.testing.assert_allclose(ours.distances, dist, rtol=1e-5, atol=1e-6)
 
