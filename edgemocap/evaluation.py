@@ -66,9 +66,9 @@ class TruthFedTracker(Tracker):
         return parts
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride=None, floor_plane=None, predicted_legs=None):
+                           stride=None, floor_plane=None, predicted_limbs=None, all_limbs=False):
         obs = super()._parts_and_markers(frame, depth, seg, forest, previous, timings, stride,
-                                         floor_plane, predicted_legs)
+                                         floor_plane, predicted_limbs, all_limbs)
         if self.feed != "anchors":
             return obs
         present = np.ones(len(BODY_PARTS), dtype=bool)
@@ -229,7 +229,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if tracker is None or feed != "forest":
         # the true labels as they are: the leg-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
-                                 leg_sides=feed == "forest", **ABLATIONS[condition])
+                                 limb_sides=feed == "forest", **ABLATIONS[condition])
         skeleton = scene.skeleton if skeleton_mode == "true" else None
         tracker = (Tracker if feed == "forest" else TruthFedTracker).load(options=options,
                                                                            skeleton=skeleton)

@@ -116,9 +116,34 @@ class EstimateResult:
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
-# rows of `PoseEstimator._prediction` per side: upper-leg anchor, lower-leg anchor, sole point
-_LEG_ROWS = [PART_INDEX["l_upper_leg"], PART_INDEX["l_lower_leg"], N_PARTS,
-             PART_INDEX["r_upper_leg"], PART_INDEX["r_lower_leg"], N_PARTS + 1]
+# rows of `PoseEstimator._prediction`: the 15 marker anchors, then the soles, then the hands
+_SOLES = [N_PARTS, N_PARTS + 1]
+_HANDS = {"l": N_PARTS + 2, "r": N_PARTS + 3}
+# the hand point: the far end of this bone, or of the next one found up the arm
+_HAND_BONES = ("hand", "wrist", "radius")
+
+
+def _limb_rows() -> np.ndarray:
+    """(6, 2, 3) rows of `_prediction` along each limb of `limb_sides.LIMBS`, per side."""
+    from edgemocap.limb_sides import LIMBS
+
+    def row(name, side):
+        if name == "sole":
+            return _SOLES[0] if side == "l" else _SOLES[1]
+        if name == "hand":
+            return _HANDS[side]
+        return PART_INDEX[f"{side}_{name}"]
+
+    path = {"lower_leg": ("upper_leg", "lower_leg", "sole"),
+            "shoulder": ("shoulder", "shoulder", "upper_arm"),
+            "upper_arm": ("shoulder", "upper_arm", "lower_arm"),
+            "lower_arm": ("upper_arm", "lower_arm", "hand"),
+            "waist": ("waist", "waist", "upper_leg"),
+            "upper_leg": ("waist", "upper_leg", "lower_leg")}
+    return np.array([[[row(n, side) for n in path[limb]] for side in "lr"] for limb in LIMBS])
+
+
+_LIMB_ROWS = _limb_rows()
 # each part's index on the other side (central parts map to themselves)
 MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
 _LATERAL = MIRRORED != np.arange(len(BODY_PARTS))
@@ -137,7 +162,9 @@ def labels_mirrored(positions: np.ndarray, present: np.ndarray, predicted: np.nd
     deg/s, 120 frames; `--travel`: the walks crossing the room): tuning motions turning 134 -> 111 mm
     (at a stricter rule, mirrored fit < 0.7 / 0.85 / 0.95 x the own fit: 131 / 119 / 117 mm);
     held-out turning 108 -> 89 mm, travelling 105 -> 94 mm; treadmill motions unchanged to
-    the 0.1 mm (there the forest is right and the swapped set never fits better)."""
+    the 0.1 mm (there the forest is right and the swapped set never fits better). Measured
+    before the limb sides covered every part when turned away (`edgemocap.limb_sides`);
+    with them it changes nothing on the tuning runs (turning 72.4 mm with or without)."""
     use = present & _LATERAL
     if not use.any():
         return False
@@ -206,12 +233,15 @@ class PoseEstimator:
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
-        # where this frame's markers, soles and legs should be: the 15 marker anchors and the
-        # 2 sole points on the last pose, posed once per pose (`_prediction`)
+        # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
+        # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
         anchors, soles = anchor_points(skeleton, marker_offsets), sole_points(skeleton)
+        hands = np.array([next(skeleton.index(side + b) for b in _HAND_BONES
+                               if side + b in skeleton.names) for side in "lr"], dtype=np.int32)
+        hand_ends = skeleton.lengths[hands, None] * skeleton.directions[hands]
         self._prediction_kinematics = PointKinematics(skeleton, PointSet(
-            np.concatenate([anchors.bone, soles.bone]),
-            np.concatenate([anchors.offset, soles.offset])))
+            np.concatenate([anchors.bone, soles.bone, hands]),
+            np.concatenate([anchors.offset, soles.offset, hand_ends])))
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
 
@@ -227,19 +257,28 @@ class PoseEstimator:
         return bool(self._history)
 
     def _prediction(self) -> np.ndarray:
-        """(17, 3) world marker anchors then sole points (left, right) on the last tracked
-        pose; posed on first use after each new pose (the tracker's leg sides, then the side
-        check and the contacts of `estimate`, read it in one frame). Only while tracking."""
+        """(19, 3) world marker anchors, sole points (left, right) and hands (left, right) on
+        the last tracked pose; posed on first use after each new pose (the tracker's limb
+        sides, then the mirror and side checks and the contacts of `estimate`, read it in one
+        frame). Only while tracking."""
         if self._predicted is None:
             self._predicted = self._prediction_kinematics.positions(self._history[-1])
         return self._predicted
 
-    def predicted_legs(self) -> np.ndarray | None:
-        """(2, 3, 3) world points of the left and right leg on the last tracked pose (upper-leg
-        and lower-leg marker anchors, sole point: `leg_sides`), None when not tracking."""
+    def predicted_limbs(self) -> np.ndarray | None:
+        """(6, 2, 3, 3) world points along each left/right limb of `limb_sides.LIMBS` on the
+        last tracked pose (e.g. the lower leg: upper-leg and lower-leg marker anchors, sole
+        point), None when not tracking."""
         if not self.tracking:
             return None
-        return self._prediction()[_LEG_ROWS].reshape(2, 3, 3)
+        return self._prediction()[_LIMB_ROWS]
+
+    def predicted_heading(self) -> float | None:
+        """The last tracked pose's heading (radians about +Y; 0 faces the camera, whose side of
+        the world is +Z), None when not tracking."""
+        if not self.tracking:
+            return None
+        return float(heading(self._history[-1], self.root_axis)[0])
 
     def _to_local(self, poses, yaw, origin):
         c, s = np.cos(-yaw), np.sin(-yaw)
@@ -302,7 +341,7 @@ class PoseEstimator:
         if p.floor_contacts:  # the soles of standing feet join the markers (timed as solve)
             soles, on_floor = np.zeros((2, 3)), np.zeros(2, dtype=bool)
             if tracking and floor_points is not None:
-                soles, on_floor = foot_contacts(floor_points, predicted[N_PARTS:],
+                soles, on_floor = foot_contacts(floor_points, predicted[_SOLES],
                                                 positions[_LOWER_LEGS], present[_LOWER_LEGS],
                                                 p.contacts)
             positions = np.concatenate([positions, soles])

@@ -1,6 +1,6 @@
 """The tracker: one depth frame in, one pose out. Wires the stages; does no I/O.
 
-    segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_leg_sides]
+    segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_limb_sides]
     -> find_markers (mean-shift) -> camera-to-world
     -> PoseEstimator (KNN + local PCA prior + LM) -> PoseResult (joints in the camera frame)
 
@@ -50,8 +50,9 @@ class TrackerOptions:
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy. min_person_pixels: smaller masks are "no person".
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
-    depth before mean-shift (`smooth_probabilities`). leg_sides: while tracking, give lower-leg
-    pixels to the leg the previous pose puts them on (`edgemocap.leg_sides`)."""
+    depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give lower-leg
+    pixels (and every left/right part's, when the performer is turned away from the camera)
+    to the side the previous pose puts them on (`edgemocap.limb_sides`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
@@ -59,7 +60,7 @@ class TrackerOptions:
     use_smoothness: bool = True
     min_person_pixels: int = 1500
     smooth_labels: bool = True
-    leg_sides: bool = True
+    limb_sides: bool = True
 
 
 @dataclass(frozen=True)
@@ -170,13 +171,13 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, leg_sides, markers, segmentation
+        from edgemocap import contacts, limb_sides, markers, segmentation
         from edgemocap import forest as forest_pkg
         from edgemocap.skeleton import kinematics
 
         kinematics.warmup()
         contacts.warmup()
-        leg_sides.warmup()
+        limb_sides.warmup()
         segmentation.warmup()
         forest_pkg.warmup()
         markers.warmup()
@@ -194,8 +195,8 @@ class Tracker:
         """The image stages: segmentation, forest, mean-shift markers (camera and world frame).
 
         Updates the per-stream state (previous mask and markers). While the estimator tracks
-        (`process`), the lower-leg labels also get their side from its last pose
-        (`edgemocap.leg_sides`). `timings` gets the stage ms.
+        (`process`), the limb labels also get their side from its last pose
+        (`edgemocap.limb_sides`). `timings` gets the stage ms.
         """
         from edgemocap.segmentation import segment_person
 
@@ -224,11 +225,16 @@ class Tracker:
         if seg.floor_plane is not None:
             self._last_floor = seg.floor_plane
         floor = seg.floor_plane if seg.floor_plane is not None else self._last_floor
-        legs = self.estimator.predicted_legs() if self.options.leg_sides else None
-        if legs is not None:  # world -> this frame's camera
-            legs = transform_points(invert_rigid(seg.world_from_camera), legs)
+        limbs = self.estimator.predicted_limbs() if self.options.limb_sides else None
+        all_limbs = False
+        if limbs is not None:  # world -> this frame's camera
+            from edgemocap.limb_sides import turned_away
+
+            limbs = transform_points(invert_rigid(seg.world_from_camera), limbs)
+            all_limbs = turned_away(self.estimator.predicted_heading())
         obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings,
-                                      floor_plane=floor, predicted_legs=legs)
+                                      floor_plane=floor, predicted_limbs=limbs,
+                                      all_limbs=all_limbs)
         self._markers = obs.markers_camera
         return obs
 
@@ -257,16 +263,17 @@ class Tracker:
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
                            stride: int | None = None, floor_plane=None,
-                           predicted_legs=None) -> Observation:
-        """predicted_legs: (2, 3, 3) camera-frame leg points of the previous pose, or None
-        (`edgemocap.leg_sides`)."""
-        from edgemocap.leg_sides import assign_leg_sides
+                           predicted_limbs=None, all_limbs: bool = False) -> Observation:
+        """predicted_limbs: (6, 2, 3, 3) camera-frame limb points of the previous pose, or None;
+        all_limbs: relabel every left/right part, not only the lower legs
+        (`edgemocap.limb_sides`)."""
+        from edgemocap.limb_sides import assign_limb_sides
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
         parts = self._classify(frame, depth, seg, forest, stride, floor_plane)
-        if predicted_legs is not None:
-            assign_leg_sides(parts, depth, frame.intrinsics, predicted_legs)
+        if predicted_limbs is not None:
+            assign_limb_sides(parts, depth, frame.intrinsics, predicted_limbs, all_limbs)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,

@@ -73,3 +73,24 @@ def test_a_walk_across_the_room_is_rendered_with_its_walls_clear_of_it():
 
     assert all(found(room))
     assert not all(found(Room()))
+
+
+def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
+    """The bundled walk turned in place at 90 deg/s (half a turn in the 60 frames): with the
+    performer's back to the camera the forest's sides are a guess, and the limb sides from the
+    last pose carry them (measured: 65 mm MPJPE, 85% within 10 cm; with the lower legs only,
+    as when facing the camera, 131 mm and 69%)."""
+    import edgemocap.limb_sides as limb_sides
+
+    def run():
+        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=60,
+                          motion_name="02/02_01.amc", turn_deg_per_s=90.0).summary()
+
+    all_limbs = run()
+    monkeypatch.setattr(limb_sides, "turned_away", lambda heading, params=None: False)
+    lower_legs_only = run()
+    print(f"turning: {all_limbs['mpjpe_mm']:.0f} mm, lower legs only "
+          f"{lower_legs_only['mpjpe_mm']:.0f} mm")
+    assert all_limbs["tracked_pct"] == 100
+    assert all_limbs["mpjpe_mm"] < 90
+    assert all_limbs["mpjpe_mm"] < 0.7 * lower_legs_only["mpjpe_mm"]

@@ -207,10 +207,10 @@ def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
 
 def test_tracked_legs_give_lower_leg_pixels_their_side(tracker, walk_scene, walk_frames):
     with_sides = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
-    tracker.options = replace(tracker.options, leg_sides=False)
+    tracker.options = replace(tracker.options, limb_sides=False)
     try:
         forest_only = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
     finally:
-        tracker.options = replace(tracker.options, leg_sides=True)
+        tracker.options = replace(tracker.options, limb_sides=True)
     print(f"lower-leg pixels on the right side: {forest_only:.3f} -> {with_sides:.3f}")
     assert with_sides > forest_only + 0.03

@@ -182,3 +182,33 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
           f"{1000 * unchecked:.0f} mm without")
     assert no_swaps == 0 and swaps >= 0.8 * facing_away.sum()
     assert checked < 0.04 and checked < 0.5 * unchecked
+
+
+def test_predicted_limbs_run_through_the_solver_points_of_the_last_pose(setup):
+    """`predicted_limbs`: the lower leg from the upper-leg anchor through the lower-leg anchor
+    to the sole; the lower arm ends at the hand (the hand bone's far end)."""
+    from edgemocap.frames import PART_INDEX
+    from edgemocap.limb_sides import LIMBS
+    from edgemocap.skeleton.kinematics import forward_kinematics
+
+    sk, db_poses, truth, anchors = setup
+    est = PoseEstimator(sk, db_poses)
+    assert est.predicted_limbs() is None and est.predicted_heading() is None
+    for a in anchors[:3]:
+        est.estimate(Markers(a, np.ones(15, bool), np.ones(15)))
+    limbs = est.predicted_limbs()
+    assert limbs.shape == (len(LIMBS), 2, 3, 3)
+    pose = est._history[-1]
+    points = est.solver.positions(pose)  # the 15 anchors, then the 2 soles
+    lower_leg = limbs[LIMBS.index("lower_leg")]
+    np.testing.assert_allclose(lower_leg[0], points[[PART_INDEX["l_upper_leg"],
+                                                     PART_INDEX["l_lower_leg"], 15]], atol=1e-9)
+    np.testing.assert_allclose(lower_leg[1], points[[PART_INDEX["r_upper_leg"],
+                                                     PART_INDEX["r_lower_leg"], 16]], atol=1e-9)
+    hand_ends = forward_kinematics(sk, pose).bone_end.reshape(-1, 3)[
+        [sk.index("lhand"), sk.index("rhand")]]
+    arm = limbs[LIMBS.index("lower_arm")]
+    np.testing.assert_allclose(arm[:, 1], points[[PART_INDEX["l_lower_arm"],
+                                                  PART_INDEX["r_lower_arm"]]], atol=1e-9)
+    np.testing.assert_allclose(arm[:, 2], hand_ends, atol=1e-9)
+    assert np.isfinite(est.predicted_heading())

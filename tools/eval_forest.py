@@ -7,9 +7,9 @@ volume-weighted centroid of the part's body-model primitives, camera frame; the 
 the solver's anchor point is printed too), the share of markers nearer the mirrored part
 (left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels).
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
-forest's own; --tracked those of a tracked stream (then also `leg_sides`).
+forest's own; --tracked those of a tracked stream (then also `limb_sides`).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-leg-sides]]
+       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-limb-sides]]
 """
 
 import argparse
@@ -50,12 +50,12 @@ def main(argv=None):
     ap.add_argument("--tracked", action="store_true",
                     help="track each motion (30 fps, its own skeleton, left out of the pose "
                          "database) and score the labels and markers as tracking leaves them "
-                         "(with the leg sides from the previous pose); default: the image "
+                         "(with the limb sides from the previous pose); default: the image "
                          "stages alone, 10 fps")
-    ap.add_argument("--no-leg-sides", action="store_true",
-                    help="with --tracked: without the leg sides (TrackerOptions.leg_sides off)")
+    ap.add_argument("--no-limb-sides", action="store_true",
+                    help="with --tracked: without the limb sides (TrackerOptions.limb_sides off)")
     args = ap.parse_args(argv)
-    options = TrackerOptions(smooth_labels=not args.no_smooth, leg_sides=not args.no_leg_sides)
+    options = TrackerOptions(smooth_labels=not args.no_smooth, limb_sides=not args.no_limb_sides)
     tracker = Tracker.load(forest_path=args.forest, options=options)
     tracker.warmup()
     correct = total = 0

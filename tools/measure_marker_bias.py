@@ -6,7 +6,7 @@ The median offset per part is the default marker offset v0 (edgemocap/data/marke
 which the tracker uses (actor files keep it too). It is measured while tracking: motion
 sequences (training motions, neither held out nor tuning) at 30 fps through `Tracker.process`,
 so mean-shift starts from the previous frame's markers and the lower legs get their sides
-from the previous pose (`edgemocap.leg_sides`) as in use: without the leg sides the lower-leg
+from the previous pose (`edgemocap.limb_sides`) as in use: without the limb sides the lower-leg
 markers sat 2 cm nearer the body's midline (the other leg's pixels pulled them in); with the
 table measured this way, tuning motions 41.1 -> 40.2 mm, 93.7 -> 93.9% within 10 cm. Single-view
 measurement (`--single`, the earlier way) misses what tracking does to the modes: on the tuning
@@ -170,7 +170,7 @@ def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
             q[1] += lift[1, 3]
             depth, _ = renderer.render(prims.transformed(lift))
             tracker.process(DepthFrame(sensor.apply(depth, rng), intr, i, i / 30.0))
-            obs = tracker.last_observation  # as tracking labels it (with the leg sides)
+            obs = tracker.last_observation  # as tracking labels it (with the limb sides)
             if obs.markers_camera is not None:
                 _add_offsets(obs.markers_camera, kin, q, forward_kinematics(skel, q), cam,
                              offsets)

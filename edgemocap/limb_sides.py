@@ -1,0 +1,149 @@
+"""Left/right limb labels from the tracked pose: which side a limb pixel belongs to.
+
+In depth the two legs look alike, and the forest gives 17-25% of a lower leg's pixels to the
+other one (held-out renders, tools/eval_forest.py); mean-shift then pulls both lower-leg
+markers towards the wrong leg, and the knees and ankles follow. While tracking, the previous
+pose says where each limb is. A pixel clearly nearer one side's predicted limb (by at least
+the margin) and within `reach_m` of it has the other side's probability of that part moved to
+this side. Where the two predicted limbs are close (crossing, feet together) the margin leaves
+the forest's labels alone, so a prediction that is a little off is not enforced there.
+
+Which parts: the lower legs on every tracked frame (`margin_m`). All six left/right parts
+(shoulders, upper and lower arms, waist halves, upper and lower legs; `turned_margin_m`) when
+the last pose is turned more than `turned_away_deg` from the camera: seen from the side or
+behind, front and back look alike in depth and the forest's sides are little better than a
+guess (a performer turning in place: ~60% of side pixels right at 90 deg, mostly mirrored from
+behind), while facing the camera it is right and the step gains nothing (arms, upper legs on
+every frame, tuning motions on a treadmill: 41.5 / 41.2 vs 41.1 mm).
+
+The predicted limb of a side is two segments through the solver's own points on the previous
+pose (`PoseEstimator.predicted_limbs`, `LIMBS`): e.g. upper-leg anchor -> lower-leg anchor ->
+sole for the lower leg, upper-arm anchor -> lower-arm anchor -> hand for the lower arm.
+
+The failure mode: a pose tracked with a limb's sides swapped is kept (the step enforces what
+the pose says). Scored per frame on held-out runs that cross the view (`tools/eval_forest.py
+--tracked`), lower-leg marker swaps rose from 9.5% to 17%, though tracking was still better on
+average; skipping frames where the forest's sides disagree with the prediction did worse on
+the tuning motions (42.0-42.7 vs 41.1 mm), so there is no such check.
+
+Chosen on the tuning motions (heldout.TUNING_MOTIONS and TUNING_MOTIONS_2, 14 motions, never
+the held-out ones). Lower legs (90 frames each): without this step 45.8 mm MPJPE, 7.13 deg,
+mAP@10cm 92.1%; with margin 0.05 / 0.10 / 0.15 m: 42.2 / 41.1 / 41.3 mm (0.10: 7.03 deg,
+93.7%); reach 0.35 instead of 0.25 m: 41.4 mm; no motion got worse by more than 2 mm. All
+parts when turned away (`edgemocap eval --turn 90`, 120 frames each): lower legs only 110.5 mm;
+turned_away_deg 30 / 45 / 60 / 90: 74.5 / 73.8 / 72.4 / 99.6 mm; at 60, turned margin 0.03 /
+0.05 / 0.10 m: 72.2 / 72.4 / 82.8 mm, reach 0.18 / 0.35 m: 75.6 / 73.7 mm (this sweep with the
+forearm line ending a little past the hand; as shipped 72.7 mm); walks crossing the room
+(`--travel`) 96.5 -> 68.8 mm; on a treadmill 43.1 -> 43.1 mm. On the bundled walk the share of
+lower-leg pixels given the right side rose from 89% to 97%, and turning it round at 90 deg/s
+tracks at 65 mm against 131 with the lower legs only (tests).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.frames import PART_INDEX
+
+# the left/right parts, lower legs first (the ones relabelled on every tracked frame)
+LIMBS = ("lower_leg", "shoulder", "upper_arm", "lower_arm", "waist", "upper_leg")
+_LEFT = np.array([PART_INDEX["l_" + limb] for limb in LIMBS], dtype=np.int64)
+_RIGHT = np.array([PART_INDEX["r_" + limb] for limb in LIMBS], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class LimbSideParams:
+    """margin_m: a lower-leg pixel must be this much nearer one predicted leg than the other;
+    reach_m: and at most this far from it (a stray arm pixel is left alone).
+    turned_away_deg / turned_margin_m: beyond this heading from the camera every left/right
+    part is relabelled, with this margin."""
+
+    margin_m: float = 0.10
+    reach_m: float = 0.25
+    turned_away_deg: float = 60.0
+    turned_margin_m: float = 0.05
+    # pixels whose two probabilities of a part sum to less are skipped for it (most of the
+    # body): below mean-shift's prob_threshold (MarkerParams, 0.1) no marker would change
+    min_probability: float = 0.1
+
+
+@jit
+def _segment_distance(px, py, pz, a, b):
+    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    length2 = abx * abx + aby * aby + abz * abz
+    t = 0.0
+    if length2 > 1e-12:
+        t = ((px - a[0]) * abx + (py - a[1]) * aby + (pz - a[2]) * abz) / length2
+        t = min(1.0, max(0.0, t))
+    dx, dy, dz = px - a[0] - t * abx, py - a[1] - t * aby, pz - a[2] - t * abz
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@jit
+def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, reach,
+            min_probability, left, right):
+    moved = 0.0
+    for i in range(rows.shape[0]):
+        z = depth[rows[i], cols[i]]
+        px, py = (cols[i] - cx) * z / fx, (rows[i] - cy) * z / fy
+        for k in range(n_limbs):
+            lk, rk = left[k], right[k]
+            p_left, p_right = probs[i, lk], probs[i, rk]
+            if p_left + p_right < min_probability or p_left + p_right <= 0.0:
+                continue
+            d_left = min(_segment_distance(px, py, z, limbs[k, 0, 0], limbs[k, 0, 1]),
+                         _segment_distance(px, py, z, limbs[k, 0, 1], limbs[k, 0, 2]))
+            d_right = min(_segment_distance(px, py, z, limbs[k, 1, 0], limbs[k, 1, 1]),
+                          _segment_distance(px, py, z, limbs[k, 1, 1], limbs[k, 1, 2]))
+            if d_left + margins[k] < d_right and d_left < reach:
+                probs[i, lk] = p_left + p_right
+                probs[i, rk] = 0.0
+                moved += p_right
+            elif d_right + margins[k] < d_left and d_right < reach:
+                probs[i, rk] = p_left + p_right
+                probs[i, lk] = 0.0
+                moved += p_left
+    return moved
+
+
+def turned_away(heading_rad: float, params: LimbSideParams | None = None) -> bool:
+    """True when a pose's heading (0 = facing the camera, `PoseEstimator.predicted_heading`)
+    is more than `turned_away_deg` from the camera."""
+    params = params or LimbSideParams()
+    return math.cos(heading_rad) < math.cos(math.radians(params.turned_away_deg))
+
+
+def assign_limb_sides(parts, depth: np.ndarray, intrinsics, limbs_camera: np.ndarray,
+                      all_limbs: bool = False, params: LimbSideParams | None = None) -> float:
+    """Move left/right probability to the predicted side, in place (`parts.probs`).
+
+    parts: `PartProbabilities` of this frame; depth: the frame's depth (metres);
+    limbs_camera: (6, 2, 3, 3) per limb of `LIMBS`, per side (left, right), three points of the
+    predicted limb in the camera frame (`PoseEstimator.predicted_limbs`); all_limbs: relabel
+    every limb (the pose is `turned_away`), else the lower legs only. Returns the probability
+    mass moved (pixels' worth).
+    """
+    params = params or LimbSideParams()
+    limbs = np.ascontiguousarray(limbs_camera, dtype=np.float64)
+    if limbs.shape != (len(LIMBS), 2, 3, 3):
+        raise ValueError(f"limbs_camera must be ({len(LIMBS)}, 2, 3, 3), got {limbs.shape}")
+    margins = np.full(len(LIMBS), params.turned_margin_m)
+    margins[0] = params.margin_m
+    return float(_assign(parts.rows, parts.cols, parts.probs, depth, float(intrinsics.fx),
+                         float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
+                         limbs, len(LIMBS) if all_limbs else 1, margins, params.reach_m,
+                         params.min_probability, _LEFT, _RIGHT))
+
+
+def warmup() -> None:
+    probs = np.zeros((1, len(PART_INDEX)), np.float32)
+    probs[0, _LEFT] = probs[0, _RIGHT] = 0.5
+    limbs = np.zeros((len(LIMBS), 2, 3, 3))
+    limbs[:, 1] += 1.0
+    _assign(np.zeros(1, np.int32), np.zeros(1, np.int32), probs, np.ones((1, 1), np.float32),
+            1.0, 1.0, 0.0, 0.0, limbs, len(LIMBS), np.full(len(LIMBS), 0.1), 0.25, 0.1,
+            _LEFT, _RIGHT)
