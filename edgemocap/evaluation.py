@@ -227,7 +227,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if turn_deg_per_s:
         scene = turning(scene, turn_deg_per_s)
     if tracker is None or feed != "forest":
-        # the true labels as they are: the leg-side step could only move them off the truth
+        # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
                                  limb_sides=feed == "forest", **ABLATIONS[condition])
         skeleton = scene.skeleton if skeleton_mode == "true" else None
