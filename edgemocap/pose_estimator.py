@@ -159,8 +159,9 @@ def labels_mirrored(positions: np.ndarray, present: np.ndarray, predicted: np.nd
     performer who turns their back on the camera as if facing it, mirrored. The pose that
     fits such markers is the mirror image turned 180 deg; tracking knows better from the last
     pose. Measured (`edgemocap eval --turn 90`: treadmill motions turned in place at 90
-    deg/s, 120 frames; `--travel`: the walks crossing the room): tuning motions turning 134 -> 111 mm
-    (at a stricter rule, mirrored fit < 0.7 / 0.85 / 0.95 x the own fit: 131 / 119 / 117 mm);
+    deg/s, 120 frames; `--travel`: the walks crossing the room): tuning motions turning
+    134 -> 111 mm (at a stricter rule, mirrored fit < 0.7 / 0.85 / 0.95 x the own fit: 131 /
+    119 / 117 mm);
     held-out turning 108 -> 89 mm, travelling 105 -> 94 mm; treadmill motions unchanged to
     the 0.1 mm (there the forest is right and the swapped set never fits better). Measured
     before the limb sides covered every part when turned away (`edgemocap.limb_sides`);

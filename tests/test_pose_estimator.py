@@ -150,8 +150,8 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     the markers come mirrored, left labelled right, as the forest gives them (front and back
     look alike in depth). The mirror check follows the turn; without it the tracker takes the
     mirrored markers at their word and turns the body the wrong way."""
-    from edgemocap.posedb import apply_heading, canonicalise
     from edgemocap.pose_estimator import MIRRORED
+    from edgemocap.posedb import apply_heading, canonicalise
     from edgemocap.prior import heading
 
     sk, db_poses, truth, _ = setup
