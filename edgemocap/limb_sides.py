@@ -88,13 +88,16 @@ def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, r
             min_probability, left, right):
     moved = 0.0
     for i in range(rows.shape[0]):
-        z = depth[rows[i], cols[i]]
-        px, py = (cols[i] - cx) * z / fx, (rows[i] - cy) * z / fy
+        z = -1.0  # the pixel's point, back-projected when a limb first needs it (most don't)
+        px = py = 0.0
         for k in range(n_limbs):
             lk, rk = left[k], right[k]
             p_left, p_right = probs[i, lk], probs[i, rk]
             if p_left + p_right < min_probability or p_left + p_right <= 0.0:
                 continue
+            if z < 0.0:
+                z = depth[rows[i], cols[i]]
+                px, py = (cols[i] - cx) * z / fx, (rows[i] - cy) * z / fy
             d_left = min(_segment_distance(px, py, z, limbs[k, 0, 0], limbs[k, 0, 1]),
                          _segment_distance(px, py, z, limbs[k, 0, 1], limbs[k, 0, 2]))
             d_right = min(_segment_distance(px, py, z, limbs[k, 1, 0], limbs[k, 1, 1]),

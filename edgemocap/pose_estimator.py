@@ -173,8 +173,8 @@ def labels_mirrored(positions: np.ndarray, present: np.ndarray, predicted: np.nd
     other = np.linalg.norm(positions[use] - predicted[MIRRORED][use], axis=1).sum()
     return bool(other < own)
 
-LATERAL_PAIRS = tuple((BODY_PARTS.index(p), BODY_PARTS.index(mirrored_part(p)))
-                      for p in BODY_PARTS if p.startswith("l_"))
+LATERAL_PAIRS = tuple((i, int(MIRRORED[i])) for i, p in enumerate(BODY_PARTS)
+                      if p.startswith("l_"))
 
 
 def drop_duplicate_sides(positions: np.ndarray, present: np.ndarray, predicted: np.ndarray,
@@ -249,6 +249,7 @@ class PoseEstimator:
     def reset(self) -> None:
         """Forget the history: the next frame initialises from the database."""
         self._history: list[np.ndarray] = []
+        self._headings: list[float] = []  # of the _history poses, taken once per pose
         self._predicted: np.ndarray | None = None  # `_prediction` of _history[-1]
         self._neighbours: np.ndarray | None = None
         self._last_pose = np.full(N_DOF, np.nan)
@@ -279,7 +280,7 @@ class PoseEstimator:
         the world is +Z), None when not tracking."""
         if not self.tracking:
             return None
-        return float(heading(self._history[-1], self.root_axis)[0])
+        return self._headings[-1]
 
     def _to_local(self, poses, yaw, origin):
         c, s = np.cos(-yaw), np.sin(-yaw)
@@ -316,7 +317,7 @@ class PoseEstimator:
 
         predicted_heading = None
         if smooth and p.heading_continuity:  # 2 h_-1 - h_-2, the step taken across +-pi
-            h1, h2 = heading(np.stack([prev1, prev2]), self.root_axis)
+            h2, h1 = self._headings
             predicted_heading = float(h1 + np.angle(np.exp(1j * (h1 - h2))))
 
         t0 = time.perf_counter()
@@ -374,6 +375,7 @@ class PoseEstimator:
             return self._lost(residual, timings, n_iter, model, found.indices)
         pose = transform_root(result.pose, yaw, origin, self.root_axis)
         self._history = (self._history + [pose])[-2:]
+        self._headings = (self._headings + [float(heading(pose, self.root_axis)[0])])[-2:]
         self._predicted = None
         self._last_pose = pose
         return EstimateResult(pose.copy(), True, residual, timings, n_iter,
@@ -382,6 +384,7 @@ class PoseEstimator:
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
         self._history = []
+        self._headings = []
         self._predicted = None
         self._neighbours = None
         return EstimateResult(self._last_pose.copy(), False, float(residual), timings, n_iter,
@@ -393,7 +396,8 @@ class PoseEstimator:
         knn_mod.warmup()
         prior_mod.warmup()
         self.solver.warmup()
-        saved = (self._history, self._neighbours, self._last_pose, self._predicted)
+        saved = (self._history, self._headings, self._neighbours, self._last_pose,
+                 self._predicted)
         q = self.db_poses[0]
         pts = self.solver.positions(q)
         m = Markers(pts[:N_PARTS], np.ones(N_PARTS, dtype=bool), np.ones(N_PARTS))
@@ -401,7 +405,8 @@ class PoseEstimator:
         floor = pts[N_PARTS:].repeat(self.params.contacts.min_points, axis=0)
         for _ in range(3):
             self.estimate(m, floor)
-        self._history, self._neighbours, self._last_pose, self._predicted = saved
+        (self._history, self._headings, self._neighbours, self._last_pose,
+         self._predicted) = saved
 
 
 __all__ = ["BODY_ANGLES", "EstimateResult", "EstimatorParams", "PoseEstimator"]
