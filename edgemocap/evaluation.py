@@ -147,14 +147,15 @@ def on_treadmill(scene: MotionScene, window_s: float = 1.0) -> MotionScene:
     return replace(scene, poses=poses)
 
 
-def turning(scene: MotionScene, deg_per_s: float) -> MotionScene:
+def turning(scene: MotionScene, deg_per_s: float, start_deg: float = 0.0) -> MotionScene:
     """The motion turned in place about the vertical through its root, its heading growing by
-    `deg_per_s` from the first frame on (the camera is not moved: frame it before), so the
-    performer shows the camera their side, then their back, then their front again."""
+    `deg_per_s` from `start_deg` at the first frame on (the camera is not moved: frame it
+    before), so the performer shows the camera their side, then their back, then their front
+    again; start_deg 180 starts with their back to the camera."""
     canonical, heading, root_xz = canonicalise(scene.poses)
     t = np.arange(len(scene.poses)) / scene.fps
-    return replace(scene, poses=apply_heading(canonical, heading + math.radians(deg_per_s) * t,
-                                              root_xz))
+    turn = math.radians(start_deg) + math.radians(deg_per_s) * t
+    return replace(scene, poses=apply_heading(canonical, heading + turn, root_xz))
 
 
 @dataclass
@@ -210,13 +211,14 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                noise: str = "kinect", motion_name: str | None = None,
                skeleton_mode: str = "true", shape=None, progress=None,
                treadmill: bool = True, feed: str = "forest",
-               turn_deg_per_s: float = 0.0) -> RunResult:
+               turn_deg_per_s: float = 0.0, start_heading_deg: float = 0.0) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
     feed: "forest" (the product), or "labels" / "anchors" (`TruthFedTracker`; a new tracker).
     turn_deg_per_s: turn the performer in place at this rate (`turning`), the camera framed
-    on the motion before the turn."""
+    on the motion before the turn; start_heading_deg: the performer turned by this much at
+    the first frame (180: back to the camera), with or without a turn."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
@@ -224,8 +226,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if treadmill:
         scene = on_treadmill(scene)
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
-    if turn_deg_per_s:
-        scene = turning(scene, turn_deg_per_s)
+    if turn_deg_per_s or start_heading_deg:
+        scene = turning(scene, turn_deg_per_s, start_heading_deg)
     if tracker is None or feed != "forest":
         # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),

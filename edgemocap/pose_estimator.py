@@ -16,7 +16,10 @@ costs the solver more than a missing one.
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
 left/right markers lie nearer the last pose than the markers as labelled, all pairs are swapped
-(`labels_mirrored`).
+(`labels_mirrored`). On (re)initialisation there is no last pose: the swapped set is searched
+too, and taken when its best database match is clearly nearer (`init_mirror_ratio`); a body
+seen from behind as if from the front bends its knees and elbows the wrong way, which no
+database pose does.
 
 States: "init" on the first frame and after a loss (start from the best aligned database match,
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
@@ -51,7 +54,9 @@ class EstimatorParams:
     tried as starting poses when (re)initialising (the best solve is kept).
     side_check / side_duplicate_m: drop one of two lateral markers on one blob while tracking
     (`drop_duplicate_sides`). mirror_check: swap every left/right marker pair while tracking
-    when the swapped set lies nearer the last pose (`labels_mirrored`).
+    when the swapped set lies nearer the last pose (`labels_mirrored`). init_mirror_ratio: on
+    (re)initialisation, swap them when the swapped set's best KNN distance is below this times
+    the labelled set's (0 = never).
 
     single_thread_blas: limit BLAS/LAPACK to one thread for the whole process (threadpoolctl),
     on purpose. The only BLAS work per frame is the local model's eigendecompositions (20 x 20
@@ -76,6 +81,11 @@ class EstimatorParams:
     # the KNN's smoothness term covers the root heading too (`knn.knn_search`'s heading)
     heading_continuity: bool = True
     mirror_check: bool = True  # while tracking, un-mirror a left/right-mirrored labelling
+    # Chosen on the tuning motions (TUNING_MOTIONS + _2, 120 frames) started back to the camera
+    # (turning at 45 deg/s): the swapped/labelled distance ratio was 0.52-0.85 on 10 of 14
+    # starts (1.09-1.13 on kicks and a run: stance poses), 0.93-4.1 on starts facing the camera
+    # or side-on (travel, turning, treadmill); 1.0 flipped a side-on walk (81 -> 280 mm).
+    init_mirror_ratio: float = 0.9
     floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
@@ -88,6 +98,8 @@ class EstimatorParams:
             raise ValueError("EstimatorParams.b_max must be in 1..20")
         if not 2 <= self.min_present <= N_PARTS:
             raise ValueError(f"EstimatorParams.min_present must be in 2..{N_PARTS}")
+        if not 0 <= self.init_mirror_ratio <= 1:
+            raise ValueError("EstimatorParams.init_mirror_ratio must be in 0..1")
         if self.lost_residual_m <= 0 or self.init_candidates < 1:
             raise ValueError("EstimatorParams.lost_residual_m and init_candidates must be > 0")
 
@@ -100,7 +112,7 @@ class EstimateResult:
     linearisations. state: "init" | "ok" | "lost". k, b: the local model chosen.
     neighbours: (K,) database rows found by the KNN search. side_fixes: lateral markers
     `drop_duplicate_sides` dropped this frame. mirrored: the left/right markers were swapped
-    (`labels_mirrored`)."""
+    (`labels_mirrored`; on initialisation `EstimatorParams.init_mirror_ratio`)."""
 
     pose: np.ndarray
     ok: bool
@@ -325,6 +337,13 @@ class PoseEstimator:
                                    self.k_search, seed=seed, heading=predicted_heading,
                                    alpha=p.alpha, beta=p.beta if smooth else 0.0,
                                    sigma=p.sigma_m)
+        if not tracking and p.init_mirror_ratio > 0:  # no last pose: ask the database
+            swapped = knn_mod.knn_search(self.db, None, positions[MIRRORED], present[MIRRORED],
+                                         None, None, self.k_search, alpha=p.alpha, beta=0.0,
+                                         sigma=p.sigma_m)
+            if swapped.distances[0] < p.init_mirror_ratio * found.distances[0]:
+                found, mirrored = swapped, True
+                positions, present = positions[MIRRORED], present[MIRRORED]
         t1 = time.perf_counter()
         best = transform_root(self.db_poses[found.indices[0]], found.yaw[0],
                               found.translation[0], self.root_axis)

@@ -7,6 +7,7 @@ truth is not what reaches the solver (it would then track like the forest).
 
 from importlib import resources
 
+import numpy as np
 import pytest
 
 from edgemocap.evaluation import run_motion
@@ -94,3 +95,35 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     assert all_limbs["tracked_pct"] == 100
     assert all_limbs["mpjpe_mm"] < 90
     assert all_limbs["mpjpe_mm"] < 0.7 * lower_legs_only["mpjpe_mm"]
+
+
+def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
+    """The bundled walk turned 180 deg from the first frame on (`start_heading_deg`): the
+    forest labels a back as a mirrored front and at the first frame there is no last pose to
+    correct it; the swapped markers' database match decides (measured, 30 frames: 35 mm MPJPE;
+    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm)."""
+    import functools
+
+    import edgemocap.pose_estimator as pose_estimator
+    from edgemocap.body.scene import heading_of, prepare_motion
+    from edgemocap.evaluation import turning
+
+    scene = prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=3)
+    away = turning(scene, 0.0, start_deg=180.0)
+    for q, q_away in zip(scene.poses, away.poses):
+        turned = heading_of(scene.skeleton, q_away) - heading_of(scene.skeleton, q)
+        assert abs(np.cos(turned) + 1) < 1e-6
+
+    def run():
+        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=30,
+                          motion_name="02/02_01.amc", start_heading_deg=180.0).summary()
+
+    checked = run()
+    monkeypatch.setattr(pose_estimator, "EstimatorParams",
+                        functools.partial(pose_estimator.EstimatorParams, init_mirror_ratio=0.0))
+    unchecked = run()
+    print(f"back to the camera: {checked['mpjpe_mm']:.0f} mm, without the check "
+          f"{unchecked['mpjpe_mm']:.0f} mm")
+    assert checked["tracked_pct"] == 100
+    assert checked["mpjpe_mm"] < 60
+    assert checked["mpjpe_mm"] < 0.4 * unchecked["mpjpe_mm"]

@@ -184,6 +184,38 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     assert checked < 0.04 and checked < 0.5 * unchecked
 
 
+def test_a_first_frame_seen_from_behind_is_initialised_facing_away(setup):
+    """At the first frame there is no last pose to un-mirror by: the held-out walk turned 180
+    deg with its markers mirrored (a back labelled as a front) starts from the swapped set's
+    database match, turned away; the same walk facing the camera, labelled right, is not
+    swapped. Every frame of the walk is a first frame here (the estimator is reset)."""
+    from edgemocap.pose_estimator import MIRRORED
+    from edgemocap.posedb import apply_heading, canonicalise
+    from edgemocap.prior import heading
+
+    sk, db_poses, truth, anchors = setup
+    canonical, head, root_xz = canonicalise(truth)
+    away = apply_heading(canonical, head + np.pi, root_xz)
+    away_anchors = PointKinematics(sk, anchor_points(sk)).positions(away)
+    est = PoseEstimator(sk, db_poses)
+    rng = np.random.default_rng(3)
+    frames = range(0, len(truth), 6)
+
+    def first_frame(a):
+        est.reset()
+        return est.estimate(Markers(a + rng.normal(scale=0.01, size=a.shape),
+                                    np.ones(15, bool), np.ones(15)))
+
+    facing_away = [first_frame(away_anchors[f][MIRRORED]) for f in frames]
+    facing = [first_frame(anchors[f]) for f in frames]
+    turned = np.array([np.cos(heading(r.pose) - heading(away[f]))
+                       for r, f in zip(facing_away, frames)]).ravel()
+    assert all(r.ok and r.state == "init" for r in facing_away + facing)
+    assert sum(r.mirrored for r in facing_away) >= 0.8 * len(frames)
+    assert np.mean(turned > 0.7) >= 0.8  # the estimate faces the way the performer does
+    assert not any(r.mirrored for r in facing)
+
+
 def test_predicted_limbs_run_through_the_solver_points_of_the_last_pose(setup):
     """`predicted_limbs`: the lower leg from the upper-leg anchor through the lower-leg anchor
     to the sole; the lower arm ends at the hand (the hand bone's far end)."""

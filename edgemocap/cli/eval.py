@@ -3,7 +3,8 @@
 --experiment crossval: every held-out motion, all three terms (Fig. 8).
 --experiment ablation: markers only (IK) / markers + prior / all three terms (Fig. 9).
 --feed labels / anchors: the same with a perfect forest / perfect markers (the error split).
---travel keeps the motions' travel across the room; --turn DEG_PER_S turns the performers.
+--travel keeps the motions' travel across the room; --turn DEG_PER_S turns the performers;
+--start-heading 180 starts them with their back to the camera.
 Prints a Markdown table, writes it and PNG plots to --output.
 """
 
@@ -36,6 +37,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--turn", type=float, default=0.0, metavar="DEG_PER_S",
                         help="turn each performer in place at this rate (e.g. 90: a full turn "
                              "in 4 s), so the camera sees their side and back")
+    parser.add_argument("--start-heading", type=float, default=0.0, metavar="DEG",
+                        help="turn each performer by this much at the first frame (180: their "
+                             "back to the camera), the camera framed as without it")
 
 
 def run(args) -> int:
@@ -61,7 +65,8 @@ def run(args) -> int:
         name = rel.removeprefix("cmu/")
         result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
                             motion_name=name, treadmill=not args.travel,
-                            feed=args.feed, turn_deg_per_s=args.turn)
+                            feed=args.feed, turn_deg_per_s=args.turn,
+                            start_heading_deg=args.start_heading)
         results.append(result)
         rows.append(result.summary())
         r = rows[-1]
