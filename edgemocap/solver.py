@@ -49,15 +49,25 @@ from edgemocap.skeleton.skeleton import Skeleton
 # 5 / 10 / 20 / 40 gave 8.59 / 7.89 / 7.41 / 7.25 / 7.66 deg (MPJPE 52 / 51 / 48 / 48 / 54 mm);
 # 20 is best on 6 of 7 motions (the dance is better at 10). lambda_smooth 0.3 / 1 / 3 at 20:
 # 7.37 / 7.25 / 7.29 deg.
+# The Lorentzian's sigma: the paper's 0.05 m lets a marker 10-20 cm off still pull hard, and
+# ours are often that far off (on the tuning runs, when a fitted lower-leg point is more than
+# 10 cm from the truth its marker is too in ~90% of cases). Halved, with lambda_markers scaled
+# by (0.025 / 0.05)^2 so a well-placed marker weighs what it did (5 / sigma^2 kept), on the
+# tuning motions (14 x 120 frames, treadmill; MPJPE mm / angle deg / mAP %): sigma 0.05
+# 43.09 / 7.13 / 93.07; 0.035 42.08 / 7.05 / 93.11; 0.03 41.81 / 7.01 / 92.99; 0.025 41.46 /
+# 6.94 / 93.00; 0.018 42.89 / 6.98 / 92.41; at 0.025 lambda_markers 0.9 / 1.7: 42.06 / 41.80,
+# lambda_prior 10 / 30: 41.60 / 42.07, lambda_smooth 2: 41.69. Turning at 90 deg/s 72.7 ->
+# 64.7 mm, crossing the room 68.8 -> 67.7 mm. The KNN keeps the paper's 0.05 (`knn.SIGMA_M`).
 LAMBDA_PRIOR = 20.0
-LAMBDA_MARKERS = 5.0
+LAMBDA_MARKERS = 1.25
 LAMBDA_SMOOTH = 1.0
-SIGMA_M = 0.05
+SIGMA_M = 0.025
 
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1; lambda_prior 20 here, see LAMBDA_PRIOR).
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 20, 1.25, 1 with sigma 0.025 m for the
+    paper's 0.05, see LAMBDA_PRIOR and SIGMA_M).
     use_prior / use_smooth switch terms off
     (ablation: markers only = IK; markers + prior; all three). max_iterations caps the
     linearisations per frame; LM stops when the energy decrease is below tolerance * E or below

@@ -77,14 +77,15 @@ def test_a_walk_across_the_room_is_rendered_with_its_walls_clear_of_it():
 
 
 def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
-    """The bundled walk turned in place at 90 deg/s (half a turn in the 60 frames): with the
-    performer's back to the camera the forest's sides are a guess, and the limb sides from the
-    last pose carry them (measured: 65 mm MPJPE, 85% within 10 cm; with the lower legs only,
-    as when facing the camera, 131 mm and 69%)."""
+    """The bundled walk turned in place at 90 deg/s (three quarters of a turn in its 86
+    frames): with the performer's back to the camera the forest's sides are a guess, and the
+    limb sides from the last pose carry them (measured: 70 mm MPJPE, 84% within 10 cm; with the
+    lower legs only, as when facing the camera, 161 mm and 59%; over the first 60 frames, half
+    a turn, 62 and 70 mm: the way back round is where the sides are lost)."""
     import edgemocap.limb_sides as limb_sides
 
     def run():
-        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=60,
+        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=86,
                           motion_name="02/02_01.amc", turn_deg_per_s=90.0).summary()
 
     all_limbs = run()
