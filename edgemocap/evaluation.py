@@ -308,7 +308,11 @@ def save_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
     paths.append(_save(plt, fig, out_dir / "per_joint_angle_error.png"))
     fig, ax = plt.subplots(figsize=(10, 4))
     for r in results:
-        ax.plot(np.nanmean(r.angle_err_deg, axis=1), lw=0.9, label=f"{r.motion} / {r.condition}")
+        # untracked frames (all NaN) leave a gap in the line, without nanmean's warning
+        seen = np.isfinite(r.angle_err_deg).sum(axis=1)
+        per_frame = np.where(seen > 0, np.nansum(r.angle_err_deg, axis=1) / np.maximum(seen, 1),
+                             np.nan)
+        ax.plot(per_frame, lw=0.9, label=f"{r.motion} / {r.condition}")
     ax.set_xlabel("frame")
     ax.set_ylabel("mean angle error (deg)")
     ax.legend(fontsize=6)

@@ -128,3 +128,21 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
     assert checked["tracked_pct"] == 100
     assert checked["mpjpe_mm"] < 60
     assert checked["mpjpe_mm"] < 0.4 * unchecked["mpjpe_mm"]
+
+
+def test_plots_are_written_with_an_untracked_frame(tmp_path):
+    """An untracked frame (all NaN) is a gap in the error-over-time line, not a warning."""
+    import warnings
+
+    pytest.importorskip("matplotlib")
+    from edgemocap.evaluation import RunResult, save_plots
+
+    angle_err = np.full((5, 30), 2.0)
+    angle_err[2] = np.nan
+    result = RunResult("02/02_01.amc", "all three terms", 5, 4, angle_err,
+                       np.full((5, 23), 0.03), {"total": [5.0] * 5})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        paths = save_plots([result], tmp_path)
+    assert [p.name for p in paths] == ["per_joint_angle_error.png", "angle_error_over_time.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
