@@ -78,7 +78,13 @@ class SegmentationParams:
     max_width_m: float = 2.4  # across the view: the T-pose arm span of a 1.95 m performer
     max_depth_extent_m: float = 1.5  # along the view (rejects side walls)
     min_cells: int = 60  # components smaller than this (on the 2x grid) are ignored
-    max_center_offset: float = 0.85  # |column centroid - cx| / (width / 2)
+    # |column centroid - cx| / (width / 2): beyond it a component is not the performer. A
+    # performer walking into view from the side has its centroid near the edge while most of the
+    # body is in view (the bundled walk 83% in view at 0.91); 0.85 lost such frames. Tuning
+    # motions crossing the room (`eval --travel`, 14 x 120 frames): 0.85 / 0.90 / 0.95 / 1.0 gave
+    # 77.8 / 79.0 / 79.7 / 79.5% within 10 cm (67.7 / 66.4 / 67.7 / 74.6 mm on tracked frames);
+    # treadmill runs unchanged. Central components still win by the score's offset factor.
+    max_center_offset: float = 0.95
     max_fill: float = 0.8  # components covering more of their image bounding box are boxes
     previous_bonus: float = 4.0  # score multiplier for full overlap with the previous mask
     # self-occlusion can split the person (a kick: the raised leg in front of the hips cuts the

@@ -198,3 +198,28 @@ def test_a_t_pose_with_a_hand_near_a_wall_is_found():
     assert found.n_pixels > 0.9 * person.sum() and not found.mask[~person].any()
     no_retry = segment_person(depth, k, params=SegmentationParams(retry_connect_scale=1.0))
     assert no_retry.n_pixels == 0  # the case the retry is for
+
+
+def test_a_performer_at_the_edge_of_the_view_is_found():
+    """The bundled walk's first pose 3 m away with the camera aimed 1.7 m to its side: the
+    body is cut by the image border (83% of it in view) and its centroid sits at 0.91 of the
+    half-width. It is found; the earlier limit (0.85) lost it, as it lost performers walking
+    into view in `eval --travel`."""
+    from importlib import resources
+
+    from edgemocap.body.render import Camera as BodyCamera
+    from edgemocap.body.render import Renderer, Room
+    from edgemocap.body.scene import prepare_motion, scene_body
+
+    data = resources.files("edgemocap") / "data"
+    scene = prepare_motion(data / "demo_walk.amc", data / "demo_subject.asf", max_frames=1)
+    pose = scene.poses[0]
+    camera = BodyCamera.looking_at(3.0, 1.0, 0.0, 0.0, target=(pose[0] + 1.7, 0.0, pose[2]))
+    depth, labels = Renderer(camera, Room()).render(scene_body(scene).primitives(pose))
+    person = labels > 0
+    assert person[:, 0].any() or person[:, -1].any()  # cut by the border
+    found = segment_person(depth, camera.intrinsics)
+    assert found.n_pixels > 0.95 * person.sum() and not found.mask[~person].any()
+    strict = segment_person(depth, camera.intrinsics,
+                            params=SegmentationParams(max_center_offset=0.85))
+    assert strict.n_pixels == 0
