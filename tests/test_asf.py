@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from conftest import DATA
 from numpy.testing import assert_allclose
+from shared_data import require_shared_glob
 
 from edgemocap.errors import BadFileError
 from edgemocap.skeleton.asf import read_amc, read_asf
@@ -94,6 +95,6 @@ def test_malformed_amc_names_file_and_line(tmp_path):
 
 
 def test_every_shared_asf_parses(shared_mocap):
-    for path in sorted((shared_mocap / "skeletons").glob("*.asf")):
+    for path in require_shared_glob(shared_mocap / "skeletons", "*.asf"):
         skel = Skeleton.from_asf(path)
         assert 1.3 < skel.height_estimate() < 2.0, path

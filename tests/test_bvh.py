@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from conftest import DATA
 from numpy.testing import assert_allclose
+from shared_data import require_shared, require_shared_glob
 
 from edgemocap.bvh import (
     BvhLayout,
@@ -109,8 +110,8 @@ def test_convert_user_errors_exit_1(tmp_path):
 def test_convert_every_shared_motion_of_a_subject(shared_mocap, tmp_path):
     """Full-length real motions (one per category sample) convert and match bvhio."""
     for rel in ("cmu/02/02_05.amc", "cmu/05/05_02.amc"):
-        amc = shared_mocap / rel
-        asf = next(amc.parent.glob("*.asf"))
+        amc = require_shared(shared_mocap / rel)
+        asf = require_shared_glob(amc.parent, "*.asf")[0]
         out = tmp_path / (amc.stem + ".bvh")
         assert run_convert(amc, "--asf", asf, "-o", out, "--fps", "30").returncode == 0
         skel = Skeleton.from_asf(asf)

@@ -5,6 +5,7 @@ any stage (forest, markers, KNN, prior, solver) fails it, noise does not.
 """
 
 import pytest
+from shared_data import require_shared
 
 from edgemocap.evaluation import run_motion
 
@@ -12,8 +13,8 @@ pytestmark = pytest.mark.slow
 
 
 def test_crossval_and_ablation_on_a_held_out_walk(shared_mocap):
-    amc = shared_mocap / "cmu" / "16" / "16_16.amc"
-    asf = shared_mocap / "cmu" / "16" / "16.asf"
+    amc = require_shared(shared_mocap / "cmu" / "16" / "16_16.amc")
+    asf = require_shared(shared_mocap / "cmu" / "16" / "16.asf")
     full = run_motion(amc, asf, "all three terms", max_frames=60, motion_name="16/16_16.amc")
     ik = run_motion(amc, asf, "markers only (IK)", max_frames=60, motion_name="16/16_16.amc")
     s_full, s_ik = full.summary(), ik.summary()

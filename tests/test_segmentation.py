@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from reference_scenes import SECOND_PERSON, Camera, Scene, living_room
 from reference_segmentation import components, same_partition
+from shared_data import require_shared
 
 from edgemocap import segmentation as seg_mod
 from edgemocap.errors import ConfigError
@@ -146,9 +147,10 @@ def test_person_split_by_a_kick_is_merged_back(shared_mocap):
     from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.evaluation import frame_camera, on_treadmill
 
-    amc = shared_mocap / "cmu/135/135_07.amc"
+    amc = require_shared(shared_mocap / "cmu/135/135_07.amc")
+    asf = require_shared(amc.parent / "135.asf")
     # the camera placement depends on the whole clip: the 120 frames `edgemocap eval` renders
-    scene = on_treadmill(prepare_motion(amc, amc.parent / "135.asf", fps=30.0, max_frames=120))
+    scene = on_treadmill(prepare_motion(amc, asf, fps=30.0, max_frames=120))
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     intr = scene.camera.intrinsics
     no_merge = SegmentationParams(merge_dz_m=0.0)
