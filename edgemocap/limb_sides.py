@@ -36,7 +36,7 @@ turned_away_deg 30 / 45 / 60 / 90: 74.5 / 73.8 / 72.4 / 99.6 mm; at 60, turned m
 forearm line ending a little past the hand; as shipped 72.7 mm); walks crossing the room
 (`--travel`) 96.5 -> 68.8 mm; on a treadmill 43.1 -> 43.1 mm. On the bundled walk the share of
 lower-leg pixels given the right side rose from 89% to 97%, and turning it round at 90 deg/s
-tracks at 65 mm against 131 with the lower legs only (tests).
+tracks at 70 mm against 161 with the lower legs only (tests; 86 frames, solver sigma 2.5 cm).
 """
 
 from __future__ import annotations

@@ -185,6 +185,7 @@ def labels_mirrored(positions: np.ndarray, present: np.ndarray, predicted: np.nd
     other = np.linalg.norm(positions[use] - predicted[MIRRORED][use], axis=1).sum()
     return bool(other < own)
 
+
 LATERAL_PAIRS = tuple((i, int(MIRRORED[i])) for i, p in enumerate(BODY_PARTS)
                       if p.startswith("l_"))
 
@@ -260,11 +261,15 @@ class PoseEstimator:
 
     def reset(self) -> None:
         """Forget the history: the next frame initialises from the database."""
+        self._stop_tracking()
+        self._last_pose = np.full(N_DOF, np.nan)
+
+    def _stop_tracking(self) -> None:
+        """Drop the tracked history and what is derived from it (the last pose stays)."""
         self._history: list[np.ndarray] = []
         self._headings: list[float] = []  # of the _history poses, taken once per pose
         self._predicted: np.ndarray | None = None  # `_prediction` of _history[-1]
         self._neighbours: np.ndarray | None = None
-        self._last_pose = np.full(N_DOF, np.nan)
 
     @property
     def tracking(self) -> bool:
@@ -402,10 +407,7 @@ class PoseEstimator:
                               n_side_fixes, mirrored)
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
-        self._history = []
-        self._headings = []
-        self._predicted = None
-        self._neighbours = None
+        self._stop_tracking()
         return EstimateResult(self._last_pose.copy(), False, float(residual), timings, n_iter,
                               "lost", model.k if model else 0, model.b if model else 0,
                               neighbours)

@@ -15,13 +15,21 @@ from edgemocap.evaluation import run_motion
 DATA = resources.files("edgemocap") / "data"
 
 
-def _run(feed):
-    return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=20,
-                      motion_name="02/02_01.amc", feed=feed).summary()
+def _walk(max_frames=20, **kwargs):
+    """The summary of the bundled walk tracked (left out of the database) with `kwargs`."""
+    return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=max_frames,
+                      motion_name="02/02_01.amc", **kwargs).summary()
+
+
+def _shipped_and_patched(monkeypatch, target, name, value, **kwargs):
+    """`_walk(**kwargs)` as shipped, then again with `target.name` replaced by `value`."""
+    shipped = _walk(**kwargs)
+    monkeypatch.setattr(target, name, value)
+    return shipped, _walk(**kwargs)
 
 
 def test_feeding_the_truth_splits_the_error_between_the_stages():
-    forest, labels, anchors = (_run(feed) for feed in ("forest", "labels", "anchors"))
+    forest, labels, anchors = (_walk(feed=feed) for feed in ("forest", "labels", "anchors"))
     assert forest["condition"] == "all three terms"
     assert labels["condition"] == "all three terms, true labels"
     assert anchors["condition"] == "all three terms, true markers"
@@ -35,7 +43,7 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
 
 def test_an_unknown_feed_is_refused():
     with pytest.raises(ValueError, match="feed must be one of"):
-        _run("oracle")
+        _walk(feed="oracle")
 
 
 def test_a_walk_across_the_room_is_rendered_with_its_walls_clear_of_it():
@@ -84,13 +92,9 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     a turn, 62 and 70 mm: the way back round is where the sides are lost)."""
     import edgemocap.limb_sides as limb_sides
 
-    def run():
-        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=86,
-                          motion_name="02/02_01.amc", turn_deg_per_s=90.0).summary()
-
-    all_limbs = run()
-    monkeypatch.setattr(limb_sides, "turned_away", lambda heading, params=None: False)
-    lower_legs_only = run()
+    all_limbs, lower_legs_only = _shipped_and_patched(
+        monkeypatch, limb_sides, "turned_away", lambda heading, params=None: False,
+        max_frames=86, turn_deg_per_s=90.0)
     print(f"turning: {all_limbs['mpjpe_mm']:.0f} mm, lower legs only "
           f"{lower_legs_only['mpjpe_mm']:.0f} mm")
     assert all_limbs["tracked_pct"] == 100
@@ -101,8 +105,8 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
 def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
     """The bundled walk turned 180 deg from the first frame on (`start_heading_deg`): the
     forest labels a back as a mirrored front and at the first frame there is no last pose to
-    correct it; the swapped markers' database match decides (measured, 30 frames: 35 mm MPJPE;
-    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm)."""
+    correct it; the swapped markers' database match decides (measured, 30 frames: 33 mm MPJPE;
+    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 268 mm)."""
     import functools
 
     import edgemocap.pose_estimator as pose_estimator
@@ -115,14 +119,10 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
         turned = heading_of(scene.skeleton, q_away) - heading_of(scene.skeleton, q)
         assert abs(np.cos(turned) + 1) < 1e-6
 
-    def run():
-        return run_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", max_frames=30,
-                          motion_name="02/02_01.amc", start_heading_deg=180.0).summary()
-
-    checked = run()
-    monkeypatch.setattr(pose_estimator, "EstimatorParams",
-                        functools.partial(pose_estimator.EstimatorParams, init_mirror_ratio=0.0))
-    unchecked = run()
+    checked, unchecked = _shipped_and_patched(
+        monkeypatch, pose_estimator, "EstimatorParams",
+        functools.partial(pose_estimator.EstimatorParams, init_mirror_ratio=0.0),
+        max_frames=30, start_heading_deg=180.0)
     print(f"back to the camera: {checked['mpjpe_mm']:.0f} mm, without the check "
           f"{unchecked['mpjpe_mm']:.0f} mm")
     assert checked["tracked_pct"] == 100
