@@ -28,6 +28,15 @@ def _shipped_and_patched(monkeypatch, target, name, value, **kwargs):
     return shipped, _walk(**kwargs)
 
 
+def _assert_shipped_tracks_better(what, shipped, patched, max_mm, max_ratio):
+    """Every frame tracked as shipped, under max_mm MPJPE and under max_ratio x patched."""
+    print(f"{what}: {shipped['mpjpe_mm']:.0f} mm as shipped, {patched['mpjpe_mm']:.0f} mm "
+          "patched")
+    assert shipped["tracked_pct"] == 100
+    assert shipped["mpjpe_mm"] < max_mm
+    assert shipped["mpjpe_mm"] < max_ratio * patched["mpjpe_mm"]
+
+
 def test_feeding_the_truth_splits_the_error_between_the_stages():
     forest, labels, anchors = (_walk(feed=feed) for feed in ("forest", "labels", "anchors"))
     assert forest["condition"] == "all three terms"
@@ -95,11 +104,8 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     all_limbs, lower_legs_only = _shipped_and_patched(
         monkeypatch, limb_sides, "turned_away", lambda heading, params=None: False,
         max_frames=86, turn_deg_per_s=90.0)
-    print(f"turning: {all_limbs['mpjpe_mm']:.0f} mm, lower legs only "
-          f"{lower_legs_only['mpjpe_mm']:.0f} mm")
-    assert all_limbs["tracked_pct"] == 100
-    assert all_limbs["mpjpe_mm"] < 90
-    assert all_limbs["mpjpe_mm"] < 0.7 * lower_legs_only["mpjpe_mm"]
+    _assert_shipped_tracks_better("turning (patched: lower legs only)", all_limbs,
+                                  lower_legs_only, max_mm=90, max_ratio=0.7)
 
 
 def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
@@ -123,11 +129,8 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
         monkeypatch, pose_estimator, "EstimatorParams",
         functools.partial(pose_estimator.EstimatorParams, init_mirror_ratio=0.0),
         max_frames=30, start_heading_deg=180.0)
-    print(f"back to the camera: {checked['mpjpe_mm']:.0f} mm, without the check "
-          f"{unchecked['mpjpe_mm']:.0f} mm")
-    assert checked["tracked_pct"] == 100
-    assert checked["mpjpe_mm"] < 60
-    assert checked["mpjpe_mm"] < 0.4 * unchecked["mpjpe_mm"]
+    _assert_shipped_tracks_better("back to the camera (patched: no first-frame check)",
+                                  checked, unchecked, max_mm=60, max_ratio=0.4)
 
 
 def test_plots_are_written_with_an_untracked_frame(tmp_path):
