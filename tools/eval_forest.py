@@ -5,11 +5,15 @@ Per-pixel part accuracy (argmax vs. the rendered label, over the person's classi
 marker error (distance from each marker to the same part's centre on the true body: the
 volume-weighted centroid of the part's body-model primitives, camera frame; the distance to
 the solver's anchor point is printed too), the share of markers nearer the mirrored part
-(left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels).
+(left/right swaps) and missing rate where the part is visible (>= 150 labelled pixels),
+overall and by view: the performer facing the camera (within 45 deg), side-on, or from behind
+(over 135 deg), from the true pelvis heading, with the pixel accuracy also counted with either
+side right ("either side": a left part taken for its right twin counts): in depth front and
+back look alike, so side-on and behind is where the forest's left and right fail.
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
 forest's own; --tracked those of a tracked stream (then also `limb_sides`).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-limb-sides]]
+       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-limb-sides]] [--true-labels]
 """
 
 import argparse
@@ -20,17 +24,31 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.body.model import BodyShape
-from edgemocap.body.scene import cut_body, prepare_motion, render_scene, scene_body
+from edgemocap.body.scene import cut_body, heading_of, prepare_motion, render_scene, scene_body
 from edgemocap.evaluation import frame_camera, room_around
 from edgemocap.frames import BODY_PARTS, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
+from edgemocap.markers import find_markers
 from edgemocap.markerset import anchor_points, mirrored_part
 from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.tracker import Tracker, TrackerOptions
 
+VIEWS = ("facing (< 45 deg)", "side-on (45-135)", "from behind (> 135)")
 SHAPES = [BodyShape(girth=0.85, height_scale=0.95), BodyShape(girth=1.3, torso_depth=1.1),
           BodyShape(girth=1.05, height_scale=1.08)]
+
+
+def view_of(scene, pose) -> int:
+    """0 facing the camera, 1 side-on, 2 from behind (`VIEWS`): the angle between the pelvis'
+    forward direction and the direction to the camera, on the floor."""
+    h = heading_of(scene.skeleton, pose)
+    forward = np.array([np.sin(h), 0.0, np.cos(h)])
+    world_from_camera = np.linalg.inv(scene.camera.camera_from_world)
+    to_camera = world_from_camera[:3, 3] - pose[:3]
+    cos = (forward[[0, 2]] @ to_camera[[0, 2]]) / max(np.linalg.norm(to_camera[[0, 2]]), 1e-9)
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return 0 if angle < 45 else (1 if angle <= 135 else 2)
 
 
 def main(argv=None):
@@ -54,6 +72,10 @@ def main(argv=None):
                          "stages alone, 10 fps")
     ap.add_argument("--no-limb-sides", action="store_true",
                     help="with --tracked: without the limb sides (TrackerOptions.limb_sides off)")
+    ap.add_argument("--true-labels", action="store_true",
+                    help="markers from the rendered labels (one-hot, same pixels, same "
+                         "mean-shift) instead of the forest's: the floor of the marker error "
+                         "that no forest can go below")
     args = ap.parse_args(argv)
     options = TrackerOptions(smooth_labels=not args.no_smooth, limb_sides=not args.no_limb_sides)
     tracker = Tracker.load(forest_path=args.forest, options=options)
@@ -64,6 +86,9 @@ def main(argv=None):
     part_err = [[] for _ in BODY_PARTS]
     mirror = np.array([BODY_PARTS.index(mirrored_part(n)) for n in BODY_PARTS])
     swapped = np.zeros(15)
+    by_view = [{"frames": 0, "correct": 0, "either_side": 0, "total": 0, "err": []}
+               for _ in VIEWS]
+    side_free = np.minimum(np.arange(15), mirror)  # a left/right part and its mirror alike
     motions = HELD_OUT_MOTIONS if args.motions == "heldout" else TUNING_MOTIONS
     for m_i, rel in enumerate(motions):
         amc = Path(args.mocap) / rel
@@ -79,6 +104,7 @@ def main(argv=None):
         kin = PointKinematics(scene.skeleton, anchor_points(scene.skeleton))
         body = scene_body(scene)
         tracker.reset()
+        previous_true = None
         for i, (depth, labels, _truth, t) in enumerate(render_scene(scene, room=room_around(scene),
                                                                    seed=m_i + 100)):
             if args.cut_legs and i > 0:
@@ -95,6 +121,13 @@ def main(argv=None):
             lab = labels[p.rows, p.cols].astype(int)
             on_body = lab > 0
             pred = np.argmax(p.probs, axis=1) + 1
+            mk = obs.markers_camera
+            if args.true_labels:
+                one_hot = np.zeros_like(p.probs)
+                one_hot[np.flatnonzero(on_body), lab[on_body] - 1] = 1.0
+                mk = find_markers(p.rows, p.cols, one_hot, depth, scene.camera.intrinsics,
+                                  p.stride, previous_true)
+                previous_true = mk
             correct += int(np.sum(pred[on_body] == lab[on_body]))
             total += int(on_body.sum())
             np.add.at(conf, (lab[on_body] - 1, pred[on_body] - 1), 1)
@@ -104,7 +137,6 @@ def main(argv=None):
                                        body.primitives(scene.poses[i]).part_centres())
             counts = np.bincount(labels.ravel(), minlength=16)[1:]
             vis = counts >= 150
-            mk = obs.markers_camera
             visible += vis
             missing += vis & ~mk.present
             ok = vis & mk.present
@@ -114,17 +146,35 @@ def main(argv=None):
             err_mirror = np.linalg.norm(mk.positions - centres[mirror], axis=1)
             swapped += ok & (mirror != np.arange(15)) & (err_mirror < 0.5 * err_i)
             marker_err.append(err_i[ok])
+            view = by_view[view_of(scene, scene.poses[i])]
+            view["frames"] += 1
+            view["correct"] += int(np.sum(pred[on_body] == lab[on_body]))
+            view["either_side"] += int(np.sum(side_free[pred[on_body] - 1]
+                                              == side_free[lab[on_body] - 1]))
+            view["total"] += int(on_body.sum())
+            view["err"].append(err_i[ok])
             for j in np.flatnonzero(ok):
                 part_err[j].append(err_i[j])
     err = np.concatenate(marker_err)
     err_anchor = np.concatenate(anchor_err)
-    print(f"{args.motions} motions, {'T-pose' if args.tpose else 'motion'} frames")
+    print(f"{args.motions} motions, {'T-pose' if args.tpose else 'motion'} frames"
+          + (", markers from the rendered labels (pixel figures: the forest's)"
+             if args.true_labels else ""))
     print(f"per-pixel accuracy {100 * correct / max(total, 1):.1f}% over {total} pixels")
     print(f"marker error (to the part centre) median {100 * np.median(err):.1f} cm, 90th pct "
           f"{100 * np.percentile(err, 90):.1f} cm; missing where visible "
           f"{100 * missing.sum() / max(visible.sum(), 1):.1f}%")
     print(f"marker to the solver's anchor point: median {100 * np.median(err_anchor):.1f} cm, "
           f"90th pct {100 * np.percentile(err_anchor, 90):.1f} cm")
+    print(f"by view: {'view':20s} {'frames':>6s} {'pixel %':>7s} {'either side %':>13s} "
+          f"{'median cm':>9s} {'p90 cm':>6s}")
+    for name, view in zip(VIEWS, by_view):
+        if view["frames"]:
+            e = np.concatenate(view["err"])
+            n = max(view["total"], 1)
+            print(f"         {name:20s} {view['frames']:6d} {100 * view['correct'] / n:7.1f} "
+                  f"{100 * view['either_side'] / n:13.1f} {100 * np.median(e):9.1f} "
+                  f"{100 * np.percentile(e, 90):6.1f}")
     per_part = conf.diagonal() / np.maximum(conf.sum(axis=1), 1)
     print("per part:", " ".join(f"{n}={100 * a:.0f}" for n, a in zip(BODY_PARTS, per_part)))
     rates = conf / np.maximum(conf.sum(axis=1, keepdims=True), 1)
