@@ -57,6 +57,18 @@ BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.12, 0.12, 0.12, 0.
 # approximate radius of each part (adult): how far the surface mode sits in front of the bone
 PUSH_BACK_M = np.array([0.09, 0.05, 0.05, 0.05, 0.045, 0.045, 0.035, 0.035, 0.10, 0.08, 0.08,
                         0.07, 0.07, 0.05, 0.05])
+# The weakest mode (density, m^2) kept per part when the frame shows no floor: the performer is
+# close and the legs leave the view, and the forest labels the cut-off thighs' lower edge as
+# lower legs (held-out renders cut at mid-thigh, `tools/eval_forest.py --cut-legs`: markers
+# reported for 38% of the parts with no pixel in view, tuning motions). A whole lower leg in
+# view gives 0.01-0.02 (median 0.016). Applied only then: on every frame it also drops raised
+# and turned lower legs (0.006 on every frame, tuning motions: kicks on a treadmill 87.6 ->
+# 91.8 and 62.2 -> 67.9 mm, turning at 90 deg/s 64.7 -> 78.0 mm). Chosen on the tuning motions
+# tracked with the legs cut off at mid-thigh after the first frame (14 x 90 frames, MPJPE):
+# 68.3 mm without; lower legs 0.006 / 0.01 / all dropped: 64.2 / 63.6 / 63.7 mm; upper legs at
+# 0.003 too: 64.3 mm. At 0.01 the markers reported out of view fall from 37.7% to 17.0%, and
+# the missing where visible rise from 2.3% to 2.6% (slivers of shin 36-56 cm off, median).
+NO_FLOOR_MIN_CONFIDENCE_M2 = np.array([0.0] * 13 + [0.01, 0.01])
 _CUTOFF_SIGMAS = 3.0
 
 
@@ -74,6 +86,8 @@ class MarkerParams:
     push_back_m: tuple = tuple(PUSH_BACK_M)
     # the previous marker's mode wins unless another mode is this many times denser
     previous_stickiness: float = 1.5  # chosen on tuning motions, not the held-out ones
+    # per part, BODY_PARTS order: weaker modes are reported missing when no floor is in view
+    no_floor_min_confidence_m2: tuple = tuple(NO_FLOOR_MIN_CONFIDENCE_M2)
 
     def __post_init__(self):
         if not (np.isfinite(self.previous_stickiness) and self.previous_stickiness >= 1.0):
@@ -87,12 +101,14 @@ class MarkerParams:
         for name in ("min_points", "n_seeds", "max_iterations"):
             if int(getattr(self, name)) < (0 if name == "n_seeds" else 1):
                 raise ConfigError(f"markers.{name} must be >= 1")
-        for name in ("bandwidth_m", "push_back_m"):
+        for name in ("bandwidth_m", "push_back_m", "no_floor_min_confidence_m2"):
             a = np.asarray(getattr(self, name), dtype=np.float64)
             if a.shape != (N_PARTS,) or not np.all(np.isfinite(a)):
                 raise ConfigError(f"markers.{name} needs {N_PARTS} finite values (BODY_PARTS order)")
         if np.any(np.asarray(self.bandwidth_m) <= 0):
             raise ConfigError("markers.bandwidth_m values must be > 0")
+        if np.any(np.asarray(self.no_floor_min_confidence_m2) < 0):
+            raise ConfigError("markers.no_floor_min_confidence_m2 values must be >= 0")
 
 
 @jit
@@ -257,9 +273,11 @@ def _markers(points, probs, area, thr, bandwidth, n_seeds, max_iter, tol, merge,
 
 def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
                         previous: Markers | None = None,
-                        params: MarkerParams = MarkerParams()) -> Markers:
+                        params: MarkerParams = MarkerParams(),
+                        floor_in_view: bool = True) -> Markers:
     """Markers from 3D points (n, 3) metres (camera frame), their part probabilities (n, 15)
-    and the surface area each point stands for (n,) m^2 (see module doc)."""
+    and the surface area each point stands for (n,) m^2 (see module doc). floor_in_view=False
+    (the frame shows no floor) reports modes weaker than `no_floor_min_confidence_m2` missing."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     probs = np.ascontiguousarray(probs, dtype=np.float32)
     area = np.ascontiguousarray(area, dtype=np.float64)
@@ -287,15 +305,20 @@ def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
              prev_pos, prev_ok, push,
              float(p.min_support_m2), int(p.min_points), float(p.previous_stickiness), pos,
              present, conf)
+    if not floor_in_view:
+        weak = present & (conf < np.asarray(p.no_floor_min_confidence_m2))
+        present[weak] = False
+        pos[weak] = np.nan
+        conf[weak] = 0.0
     return Markers(pos, present, conf)
 
 
 def find_markers(rows: np.ndarray, cols: np.ndarray, probs: np.ndarray, depth: np.ndarray,
                  intrinsics: CameraIntrinsics, stride: int = 1, previous: Markers | None = None,
-                 params: MarkerParams = MarkerParams()) -> Markers:
+                 params: MarkerParams = MarkerParams(), floor_in_view: bool = True) -> Markers:
     """Markers from the forest's output (e.g. `PartProbabilities` fields): pixels (rows, cols)
     with depth > 0 in `depth` (H, W) float32 metres, probabilities (n, 15); each pixel stands for
-    stride x stride image pixels."""
+    stride x stride image pixels. floor_in_view: see `markers_from_points`."""
     rows = np.ascontiguousarray(rows, dtype=np.int32)
     cols = np.ascontiguousarray(cols, dtype=np.int32)
     depth = np.ascontiguousarray(depth, dtype=np.float32)
@@ -315,7 +338,7 @@ def find_markers(rows: np.ndarray, cols: np.ndarray, probs: np.ndarray, depth: n
     valid = points[:, 2] > 0
     if not valid.all():
         points, area, probs = points[valid], area[valid], np.asarray(probs)[valid]
-    return markers_from_points(points, probs, area, previous, params)
+    return markers_from_points(points, probs, area, previous, params, floor_in_view)
 
 
 def markers_as_dict(markers: Markers) -> dict:

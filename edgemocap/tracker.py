@@ -276,8 +276,10 @@ class Tracker:
             assign_limb_sides(parts, depth, frame.intrinsics, predicted_limbs, all_limbs)
         t2 = time.perf_counter()
         timings["forest"] = (t2 - t1) * 1e3
+        # without a floor in view the legs are often cut off: weak lower-leg modes are dropped
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
-                                   parts.stride, previous)
+                                   parts.stride, previous,
+                                   floor_in_view=seg.floor_plane is not None)
         timings["markers"] = (time.perf_counter() - t2) * 1e3
         markers_world = Markers(transform_points(seg.world_from_camera, markers_cam.positions),
                                 markers_cam.present, markers_cam.confidence)

@@ -93,6 +93,29 @@ def test_missing_parts():
     assert not empty.present.any() and empty.positions.shape == (15, 3)
 
 
+def test_weak_lower_legs_are_dropped_only_without_a_floor_in_view():
+    """A thin strip of 'lower leg' (a cut-off thigh's lower edge, as the forest labels it in a
+    close-up) is reported missing when the frame shows no floor; a whole lower leg is not, and
+    with the floor in view neither is dropped."""
+    rng = np.random.default_rng(5)
+    leg, strip = PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]
+    whole = rng.normal([0.1, 0.3, 2.5], [0.05, 0.15, 0.02], (600, 3))  # ~0.018 m^2 of shin
+    thin = rng.normal([-0.1, 0.1, 2.5], [0.05, 0.01, 0.02], (100, 3))  # ~0.003 m^2
+    pts = np.concatenate([whole, thin])
+    probs = np.zeros((pts.shape[0], 15), np.float32)
+    probs[:600, leg] = 1.0
+    probs[600:, strip] = 1.0
+    area = np.full(pts.shape[0], 3e-5)
+    in_view = markers_from_points(pts, probs, area)
+    assert in_view.present[leg] and in_view.present[strip]
+    threshold = MarkerParams().no_floor_min_confidence_m2
+    assert in_view.confidence[strip] < threshold[strip] < in_view.confidence[leg]
+    no_floor = markers_from_points(pts, probs, area, floor_in_view=False)
+    assert no_floor.present[leg] and not no_floor.present[strip]
+    assert np.isnan(no_floor.positions[strip]).all() and no_floor.confidence[strip] == 0
+    np.testing.assert_array_equal(no_floor.positions[leg], in_view.positions[leg])
+
+
 def test_single_cluster_agrees_with_sklearn_meanshift():
     rng = np.random.default_rng(4)
     centre = np.array([0.1, -0.2, 2.6])

@@ -184,6 +184,29 @@ def test_person_still_found_when_the_legs_leave_the_view(walk_scene, walk_frames
         assert all(found) if should_find else not any(found), found
 
 
+def test_markers_are_told_when_no_floor_is_in_view(tracker, walk_scene, walk_frames,
+                                                   monkeypatch):
+    """The tracker tells mean-shift whether this frame shows a floor: without one (legs cut
+    off, the performer close) weak lower-leg modes are dropped (`markers.find_markers`)."""
+    import edgemocap.markers as markers_mod
+
+    seen = []
+    real = markers_mod.find_markers
+
+    def spy(*args, floor_in_view=True, **kwargs):
+        seen.append(floor_in_view)
+        return real(*args, floor_in_view=floor_in_view, **kwargs)
+
+    monkeypatch.setattr(markers_mod, "find_markers", spy)
+    intr = walk_scene.camera.intrinsics
+    tracker.reset()
+    for i, (depth, labels, _truth, t) in enumerate(walk_frames[:4]):
+        if i >= 2:
+            depth, labels = cut_body(depth, labels, 0.45, 0.4)  # hips up, no floor
+        tracker.process(DepthFrame(depth, intr, i, t))
+    assert seen == [True, True, False, False]
+
+
 def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
     """Share of the true lower-leg pixels whose larger lower-leg probability is the right side."""
     from edgemocap.frames import PART_INDEX

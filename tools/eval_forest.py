@@ -83,6 +83,7 @@ def main(argv=None):
     correct = total = 0
     conf = np.zeros((15, 15), np.int64)
     marker_err, anchor_err, missing, visible = [], [], np.zeros(15), np.zeros(15)
+    hidden, phantom = np.zeros(15), np.zeros(15)  # parts with no pixel in view; found anyway
     part_err = [[] for _ in BODY_PARTS]
     mirror = np.array([BODY_PARTS.index(mirrored_part(n)) for n in BODY_PARTS])
     swapped = np.zeros(15)
@@ -139,6 +140,8 @@ def main(argv=None):
             vis = counts >= 150
             visible += vis
             missing += vis & ~mk.present
+            hidden += counts == 0
+            phantom += (counts == 0) & mk.present
             ok = vis & mk.present
             err_i = np.linalg.norm(mk.positions - centres, axis=1)
             anchor_err.append(np.linalg.norm(mk.positions - anchors, axis=1)[ok])
@@ -163,7 +166,9 @@ def main(argv=None):
     print(f"per-pixel accuracy {100 * correct / max(total, 1):.1f}% over {total} pixels")
     print(f"marker error (to the part centre) median {100 * np.median(err):.1f} cm, 90th pct "
           f"{100 * np.percentile(err, 90):.1f} cm; missing where visible "
-          f"{100 * missing.sum() / max(visible.sum(), 1):.1f}%")
+          f"{100 * missing.sum() / max(visible.sum(), 1):.1f}%; reported where out of view "
+          f"(no labelled pixel) {100 * phantom.sum() / max(hidden.sum(), 1):.1f}% of "
+          f"{int(hidden.sum())}")
     print(f"marker to the solver's anchor point: median {100 * np.median(err_anchor):.1f} cm, "
           f"90th pct {100 * np.percentile(err_anchor, 90):.1f} cm")
     print(f"by view: {'view':20s} {'frames':>6s} {'pixel %':>7s} {'either side %':>13s} "
