@@ -1,9 +1,11 @@
 """The 15 body parts: which bones make each part, and each part's virtual-marker anchor.
 
-A part's marker is the 3D centre of that body region, a point fixed in one bone's frame: the
+A part's marker is the 3D centre of that body region, a point fixed in one bone's frame (or, for
+the lower legs, a blend of a point on the shin and one on the foot, `ANCHOR_BLENDS`): the
 forward kinematics of these anchors, f(q; s, v) in the method, is what the solver fits to the
-mean-shift markers. `anchor_fraction` places the anchor along the bone (0 = start, 1 = end), so
-it scales with the performer's bone lengths; calibration may add per-part offsets v.
+mean-shift markers. The fraction in `PART_ANCHORS` places the anchor along the bone (0 = start,
+1 = end), so it scales with the performer's bone lengths; calibration may add per-part offsets
+v, which move the anchor by v at the rest pose.
 """
 
 from __future__ import annotations
@@ -34,6 +36,25 @@ PART_ANCHORS: dict[str, tuple[str, float]] = {
 }
 assert tuple(PART_ANCHORS) == BODY_PARTS
 
+# part -> (second bone, its weight w, fraction along it): the anchor is (1 - w) x the point
+# above + w x this one. The lower-leg label covers the foot, and the mode of its wide kernel
+# (`markers.BANDWIDTH_M`) is the shin and foot's visible centroid, which moves with the foot's
+# pitch; a point fixed on the shin cannot follow it (true labels, tuning motions: knees 8.3-8.8
+# deg against 4.3-4.7 with perfect markers; fitted to true-label markers, the residual median
+# 3.4 -> 2.8 cm, 90th percentile 12.9 -> 11.7 cm). Chosen on the tuning motions (14 x 120
+# frames, marker table re-measured for each; angle deg / MPJPE mm), the foot point at the toe
+# joint (fraction 1; 0.5 at w 0.7: 6.75 / 41.05): on a treadmill w 0 / 0.2 / 0.3 / 0.4 / 0.5 /
+# 0.6 / 0.7 / 0.8: 6.94 / 6.93 / 6.83 / 6.79 / 6.81 / 6.69 / 6.60 / 6.67 deg, 41.46 / 41.70 /
+# 41.09 / 40.87 / 40.63 / 40.12 / 39.79 / 40.77 mm; but turning at 90 deg/s (w 0 / 0.3 / 0.5 /
+# 0.7: 64.7 / 63.2 / 66.5 / 77.4 mm) the larger weights fail: from behind the foot is hidden
+# and the visible centroid is the shin's. At 0.3 (table measured twice) every scene is better:
+# treadmill 6.94 -> 6.84 deg, 41.46 -> 41.19 mm; turning 8.85 -> 8.71 deg, 64.7 -> 64.2 mm;
+# crossing the room 8.68 -> 8.56 deg, 69.0 -> 67.2 mm (knees 10.5 / 11.7 -> 9.8 / 11.1 deg).
+ANCHOR_BLENDS: dict[str, tuple[str, float, float]] = {
+    "l_lower_leg": ("lfoot", 0.3, 1.0),
+    "r_lower_leg": ("rfoot", 0.3, 1.0),
+}
+
 # part -> the CMU bones whose surface carries that part's label (the body model uses this).
 PART_BONES: dict[str, tuple[str, ...]] = {
     "head": ("upperneck", "head"),
@@ -60,21 +81,32 @@ def mirrored_part(part: str) -> str:
     return side + part[2:] if side else part
 
 
-def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None) -> PointSet:
+def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None,
+                  blended: bool = True) -> PointSet:
     """The 15 marker anchors as a PointSet for `PointKinematics`.
 
-    marker_offsets: optional (15, 3) metres added in the anchor bone's rest frame (calibration v).
+    marker_offsets: optional (15, 3) metres added in the anchor bone's rest frame (calibration v);
+    on a blended anchor it is carried by the first point, scaled so the anchor moves by v at rest.
+    blended=False: every anchor on its one bone (`ANCHOR_BLENDS` ignored).
     """
     bones = np.empty(len(BODY_PARTS), dtype=np.int32)
     offsets = np.empty((len(BODY_PARTS), 3))
+    blend = np.zeros((len(BODY_PARTS), 5))
     for i, part in enumerate(BODY_PARTS):
         bone, fraction = PART_ANCHORS[part]
         b = skeleton.index(bone)
         bones[i] = b
         offsets[i] = fraction * skeleton.lengths[b] * skeleton.directions[b]
+        if blended and part in ANCHOR_BLENDS:
+            second, weight, second_fraction = ANCHOR_BLENDS[part]
+            b2 = skeleton.index(second)
+            blend[i] = (b2, weight, *(second_fraction * skeleton.lengths[b2]
+                                      * skeleton.directions[b2]))
     if marker_offsets is not None:
-        offsets = offsets + np.asarray(marker_offsets, dtype=np.float64).reshape(-1, 3)
-    return PointSet(bones, offsets)
+        # an offset moves the (blended) anchor by itself at rest
+        offsets = offsets + (np.asarray(marker_offsets, dtype=np.float64).reshape(-1, 3)
+                             / (1.0 - blend[:, 1:2]))
+    return PointSet(bones, offsets, blend)
 
 
 def default_marker_offsets(tpose: bool = False) -> np.ndarray:

@@ -253,9 +253,8 @@ class PoseEstimator:
         hands = np.array([next(skeleton.index(side + b) for b in _HAND_BONES
                                if side + b in skeleton.names) for side in "lr"], dtype=np.int32)
         hand_ends = skeleton.lengths[hands, None] * skeleton.directions[hands]
-        self._prediction_kinematics = PointKinematics(skeleton, PointSet(
-            np.concatenate([anchors.bone, soles.bone, hands]),
-            np.concatenate([anchors.offset, soles.offset, hand_ends])))
+        self._prediction_kinematics = PointKinematics(skeleton, PointSet.join(
+            anchors, soles, PointSet(hands, hand_ends)))
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
 

@@ -210,7 +210,9 @@ def build_pose_database(mocap_dir, standard: Skeleton, fps: float = DEFAULT_FPS,
     motion_id = np.concatenate(motion_ids)
     frame = np.concatenate(frames)
     canonical, heading, _ = canonicalise(poses)
-    kin = PointKinematics(standard, anchor_points(standard))
+    # near-duplicates by the single-bone anchors (as before the lower legs' blended anchors:
+    # the same database, byte for byte)
+    kin = PointKinematics(standard, anchor_points(standard, blended=False))
     markers = kin.positions(canonical)
     markers -= markers.mean(axis=1, keepdims=True)  # root-relative shape, height-invariant
     keep = remove_near_duplicates(markers.reshape(len(markers), -1), duplicate_radius)

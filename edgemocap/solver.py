@@ -224,8 +224,9 @@ def _kinematics_scratch(n_bones, n_pts, n_dof):
 
 @jit
 def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bone,
-              point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w, prior_mean,
-              use_smooth, lam_s, pred, scale2, lower, upper, max_iter, tol, tol_abs, mu0, info):
+              point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
+              prior_mean, use_smooth, lam_s, pred, scale2, lower, upper, max_iter, tol, tol_abs,
+              mu0, info):
     """LM in place on q (36,). info <- [linearisations, energy, converged]."""
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
@@ -240,8 +241,8 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
     fixed = np.zeros(n, dtype=np.bool_)
     for a in range(n):
         q[a] = min(max(q[a], lower[a]), upper[a])
-    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
-                points, jac, True, rot, start, end, axis_world)
+    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
+                ancestors, points, jac, True, rot, start, end, axis_world)
     energy = _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                            prior_w, prior_mean, use_smooth, lam_s, pred, scale2)
     mu = mu0
@@ -251,7 +252,7 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
     while n_lin < max_iter:
         if need_jac:
             _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset,
-                        ancestors, points, jac, True, rot, start, end, axis_world)
+                        point_blend, ancestors, points, jac, True, rot, start, end, axis_world)
         n_lin += 1
         _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior,
                           lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
@@ -286,7 +287,7 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
                 trial[a] = min(max(q[a] + step[a], lower[a]), upper[a])
                 step_max = max(step_max, abs(trial[a] - q[a]))
             _points_one(trial, parents, offsets, axes, dof_index, point_bone, point_offset,
-                        ancestors, points, jac, False, rot, start, end, axis_world)
+                        point_blend, ancestors, points, jac, False, rot, start, end, axis_world)
             e_new = _energy_terms(trial, points, observed, present, two_sigma2, lam_m,
                                   use_prior, lam_p, prior_w, prior_mean, use_smooth, lam_s,
                                   pred, scale2)
@@ -316,14 +317,14 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
 
 @jit
 def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, point_bone,
-                     point_offset, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
-                     prior_mean, use_smooth, lam_s, pred, scale2, g):
+                     point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p,
+                     prior_w, prior_mean, use_smooth, lam_s, pred, scale2, g):
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
                                                                    point_bone.shape[0], n)
     h = np.empty((n, n))
-    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
-                points, jac, True, rot, start, end, axis_world)
+    _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
+                ancestors, points, jac, True, rot, start, end, axis_world)
     _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                       prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
     return _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
@@ -348,8 +349,7 @@ class PoseSolver:
         pts = anchor_points(skeleton, marker_offsets)
         self._axis_weight = np.ones((pts.bone.shape[0], 3))
         if extra_points is not None:
-            pts = PointSet(np.concatenate([pts.bone, extra_points.bone]).astype(np.int32),
-                           np.concatenate([pts.offset, extra_points.offset]))
+            pts = PointSet.join(pts, extra_points)
             extra_w = np.ones((extra_points.bone.shape[0], 3)) if extra_axes is None else \
                 np.broadcast_to(np.asarray(extra_axes, dtype=np.float64),
                                 (extra_points.bone.shape[0], 3))
@@ -357,7 +357,7 @@ class PoseSolver:
         self._kin = (model.parents, model.offsets, model.axis_rotations, model.dof_index,
                      np.ascontiguousarray(pts.bone, dtype=np.int32),
                      np.ascontiguousarray(pts.offset, dtype=np.float64),
-                     ancestor_table(model.parents))
+                     pts.blend_table(), ancestor_table(model.parents))
         lower, upper = pose_limits(skeleton)
         if not self.params.use_limits:
             lower, upper = np.full(N_DOF, -np.inf), np.full(N_DOF, np.inf)
@@ -415,7 +415,7 @@ class PoseSolver:
     @property
     def points(self) -> PointSet:
         """The fitted points: the 15 marker anchors, then the extra points."""
-        return PointSet(self._kin[4], self._kin[5])
+        return PointSet(self._kin[4], self._kin[5], self._kin[6])
 
     @property
     def axis_weight(self) -> np.ndarray:

@@ -6,7 +6,7 @@ from numpy.testing import assert_allclose
 from reference_kinematics import reference_fk
 
 from edgemocap.markerset import anchor_points
-from edgemocap.skeleton.kinematics import PointKinematics, PointSet, forward_kinematics
+from edgemocap.skeleton.kinematics import KinematicModel, PointKinematics, PointSet, forward_kinematics
 from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.standard import standard_skeleton
 
@@ -72,6 +72,45 @@ def test_marker_jacobian_against_central_differences(seed):
         assert err < 1e-5, err
         # each dof moves at least one marker unless it belongs to a bone no marker depends on
         assert np.count_nonzero(np.abs(jac).sum(axis=(0, 1)) > 0) >= 30
+
+
+def test_blended_points_are_the_blend_of_their_two_points():
+    """A PointSet row with blend weight w is (1 - w) x its own point + w x the point on the
+    second bone, positions and Jacobian alike (the lower legs' anchors, `ANCHOR_BLENDS`)."""
+    skel = standard_skeleton()
+    rng = np.random.default_rng(7)
+    n = 6
+    first = PointSet(rng.integers(1, skel.n_bones, n).astype(np.int32), rng.normal(0, 0.1, (n, 3)))
+    second = PointSet(rng.integers(1, skel.n_bones, n).astype(np.int32), rng.normal(0, 0.1, (n, 3)))
+    w = rng.uniform(0.1, 0.9, n)
+    blended = PointSet(first.bone, first.offset,
+                       np.column_stack([second.bone, w, second.offset]))
+    q = random_poses(rng, 1)[0]
+    p1, j1 = PointKinematics(skel, first).positions_and_jacobian(q)
+    p2, j2 = PointKinematics(skel, second).positions_and_jacobian(q)
+    pb, jb = PointKinematics(skel, blended).positions_and_jacobian(q)
+    assert_allclose(pb, (1 - w)[:, None] * p1 + w[:, None] * p2, atol=1e-12)
+    assert_allclose(jb, (1 - w)[:, None, None] * j1 + w[:, None, None] * j2, atol=1e-12)
+    joined = PointSet.join(first, blended)
+    assert_allclose(PointKinematics(skel, joined).positions(q), np.concatenate([p1, pb]),
+                    atol=1e-12)
+
+
+def test_lower_leg_anchors_blend_shin_and_foot():
+    """The shipped lower-leg anchors move with the foot; the others do not."""
+    from edgemocap.frames import PART_INDEX
+
+    skel = standard_skeleton()
+    kin = PointKinematics(skel, anchor_points(skel))
+    q = np.zeros(N_DOF)
+    foot = skel.index("lfoot")
+    dofs = KinematicModel.of(skel).dof_index[foot]
+    q_foot = q.copy()
+    q_foot[dofs[dofs >= 0][0]] = 0.5  # turn the left foot about its first axis
+    moved = np.linalg.norm(kin.positions(q_foot) - kin.positions(q), axis=1) > 1e-6
+    assert moved[PART_INDEX["l_lower_leg"]] and moved.sum() == 1
+    plain = PointKinematics(skel, anchor_points(skel, blended=False))
+    assert not np.any(np.linalg.norm(plain.positions(q_foot) - plain.positions(q), axis=1) > 1e-6)
 
 
 def test_batched_points_match_single():

@@ -113,46 +113,68 @@ def _forward_kinematics(poses, parents, offsets, axes, dof_index, rot, start, en
 
 
 @jit
-def _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, ancestors,
-                points, jac, want_jac, rot, start, end, axis_world):
-    """Marker points of one pose (M,3) and, if want_jac, their Jacobian (M,3,36)."""
+def _add_point_jacobian(m, b, weight, px, py, pz, start, axis_world, dof_index, ancestors, jac):
+    """jac[m] += weight * d(point on bone b at (px, py, pz))/dq over the rotation dofs."""
+    for a in range(ancestors.shape[1]):
+        if not ancestors[b, a]:
+            continue
+        d0 = px - start[a, 0]
+        d1 = py - start[a, 1]
+        d2 = pz - start[a, 2]
+        for ax in range(3):
+            i = dof_index[a, ax]
+            if i < 0:
+                continue
+            w0 = axis_world[a, ax, 0]
+            w1 = axis_world[a, ax, 1]
+            w2 = axis_world[a, ax, 2]
+            jac[m, 0, i] += weight * (w1 * d2 - w2 * d1)
+            jac[m, 1, i] += weight * (w2 * d0 - w0 * d2)
+            jac[m, 2, i] += weight * (w0 * d1 - w1 * d0)
+
+
+@jit
+def _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
+                ancestors, points, jac, want_jac, rot, start, end, axis_world):
+    """Marker points of one pose (M,3) and, if want_jac, their Jacobian (M,3,36).
+    point_blend (M, 5): [second bone, its weight w, offset on it (3)]; with w > 0 the point is
+    (1 - w) x (the point on point_bone) + w x (the point on the second bone)."""
     _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world)
     n_points = point_bone.shape[0]
-    n_bones = parents.shape[0]
+    p2 = np.empty(3)
     for m in range(n_points):
         b = point_bone[m]
+        w = point_blend[m, 1]
+        b2 = int(point_blend[m, 0])
         for k in range(3):
             points[m, k] = start[b, k] + (
                 rot[b, k, 0] * point_offset[m, 0] + rot[b, k, 1] * point_offset[m, 1]
                 + rot[b, k, 2] * point_offset[m, 2]
             )
-        if not want_jac:
-            continue
-        for k in range(3):
-            for j in range(jac.shape[2]):
-                jac[m, k, j] = 0.0
-            jac[m, k, k] = 1.0  # root translation
-        for a in range(n_bones):
-            if not ancestors[b, a]:
-                continue
-            d0 = points[m, 0] - start[a, 0]
-            d1 = points[m, 1] - start[a, 1]
-            d2 = points[m, 2] - start[a, 2]
-            for ax in range(3):
-                i = dof_index[a, ax]
-                if i < 0:
-                    continue
-                w0 = axis_world[a, ax, 0]
-                w1 = axis_world[a, ax, 1]
-                w2 = axis_world[a, ax, 2]
-                jac[m, 0, i] += w1 * d2 - w2 * d1
-                jac[m, 1, i] += w2 * d0 - w0 * d2
-                jac[m, 2, i] += w0 * d1 - w1 * d0
+        if w > 0.0:
+            for k in range(3):
+                p2[k] = start[b2, k] + (
+                    rot[b2, k, 0] * point_blend[m, 2] + rot[b2, k, 1] * point_blend[m, 3]
+                    + rot[b2, k, 2] * point_blend[m, 4]
+                )
+        if want_jac:
+            for k in range(3):
+                for j in range(jac.shape[2]):
+                    jac[m, k, j] = 0.0
+                jac[m, k, k] = 1.0  # root translation
+            _add_point_jacobian(m, b, 1.0 - w, points[m, 0], points[m, 1], points[m, 2], start,
+                                axis_world, dof_index, ancestors, jac)
+            if w > 0.0:
+                _add_point_jacobian(m, b2, w, p2[0], p2[1], p2[2], start, axis_world,
+                                    dof_index, ancestors, jac)
+        if w > 0.0:
+            for k in range(3):
+                points[m, k] = (1.0 - w) * points[m, k] + w * p2[k]
 
 
 @pjit
 def _marker_points(poses, parents, offsets, axes, dof_index, point_bone, point_offset,
-                   ancestors, points, jac, want_jac):
+                   point_blend, ancestors, points, jac, want_jac):
     n_bones = parents.shape[0]
     for n in prange(poses.shape[0]):
         rot = np.empty((n_bones, 3, 3))
@@ -160,7 +182,8 @@ def _marker_points(poses, parents, offsets, axes, dof_index, point_bone, point_o
         end = np.empty((n_bones, 3))
         axis_world = np.empty((n_bones, 3, 3))
         _points_one(poses[n], parents, offsets, axes, dof_index, point_bone, point_offset,
-                    ancestors, points[n], jac[n], want_jac, rot, start, end, axis_world)
+                    point_blend, ancestors, points[n], jac[n], want_jac, rot, start, end,
+                    axis_world)
 
 
 def _as_poses(poses) -> tuple[np.ndarray, bool]:
@@ -201,10 +224,26 @@ def ancestor_table(parents: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PointSet:
-    """Points fixed in bone frames: point m = start of bone[m] + W_bone offset[m] (rest frame)."""
+    """Points fixed in bone frames: point m = start of bone[m] + W_bone offset[m] (rest frame);
+    or, where blend[m, 1] = w > 0, a blend of two such points: (1 - w) x that point + w x the
+    point at offset blend[m, 2:5] on bone blend[m, 0] (a marker that moves with two bones)."""
 
     bone: np.ndarray  # (M,) int32
     offset: np.ndarray  # (M, 3) float64 metres, in the bone's rest (world-aligned) frame
+    blend: np.ndarray | None = None  # (M, 5) float64 [bone, weight, offset x, y, z] or None
+
+    def blend_table(self) -> np.ndarray:
+        """(M, 5) float64 blend rows, zero weight where the point is plain."""
+        if self.blend is None:
+            return np.zeros((np.asarray(self.bone).shape[0], 5))
+        return np.ascontiguousarray(self.blend, dtype=np.float64).reshape(-1, 5)
+
+    @staticmethod
+    def join(*sets: PointSet) -> PointSet:
+        """The points of several sets, in order."""
+        return PointSet(np.concatenate([p.bone for p in sets]).astype(np.int32),
+                        np.concatenate([p.offset for p in sets]).astype(np.float64),
+                        np.concatenate([p.blend_table() for p in sets]))
 
 
 class PointKinematics:
@@ -213,7 +252,8 @@ class PointKinematics:
     def __init__(self, skeleton: Skeleton, points: PointSet):
         self.model = KinematicModel.of(skeleton)
         self.points = PointSet(np.ascontiguousarray(points.bone, dtype=np.int32),
-                               np.ascontiguousarray(points.offset, dtype=np.float64))
+                               np.ascontiguousarray(points.offset, dtype=np.float64),
+                               points.blend_table())
         self.ancestors = ancestor_table(self.model.parents)
         self._empty_jac = np.empty((1, 1, 3, N_DOF))
 
@@ -242,7 +282,8 @@ class PointKinematics:
     def _run(self, poses, out, jac, want_jac):
         m = self.model
         _marker_points(poses, m.parents, m.offsets, m.axis_rotations, m.dof_index,
-                       self.points.bone, self.points.offset, self.ancestors, out, jac, want_jac)
+                       self.points.bone, self.points.offset, self.points.blend, self.ancestors,
+                       out, jac, want_jac)
 
 
 def rest_bone_ends(skeleton: Skeleton) -> np.ndarray:
@@ -262,4 +303,4 @@ def warmup() -> None:
     anc = ancestor_table(parents)
     pts = np.empty((2, 1, 3)); jac = np.empty((2, 1, 3, N_DOF))  # noqa: E702
     _marker_points(poses, parents, offsets, axes, dofs, np.array([1], dtype=np.int32),
-                   np.zeros((1, 3)), anc, pts, jac, True)
+                   np.zeros((1, 3)), np.array([[0.0, 0.5, 0.0, 0.0, 0.1]]), anc, pts, jac, True)
