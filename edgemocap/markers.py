@@ -59,8 +59,9 @@ PUSH_BACK_M = np.array([0.09, 0.05, 0.05, 0.05, 0.045, 0.045, 0.035, 0.035, 0.10
                         0.07, 0.07, 0.05, 0.05])
 # The weakest mode (density, m^2) kept per part when the frame shows no floor: the performer is
 # close and the legs leave the view, and the forest labels the cut-off thighs' lower edge as
-# lower legs (held-out renders cut at mid-thigh, `tools/eval_forest.py --cut-legs`: markers
-# reported for 38% of the parts with no pixel in view, tuning motions). A whole lower leg in
+# lower legs (renders cut at mid-thigh, `tools/eval_forest.py --cut-legs`: markers reported
+# for 38% of the parts with no pixel in view on the tuning motions, 20% on the held-out ones;
+# with this rule 17% and 3.8%). A whole lower leg in
 # view gives 0.01-0.02 (median 0.016). Applied only then: on every frame it also drops raised
 # and turned lower legs (0.006 on every frame, tuning motions: kicks on a treadmill 87.6 ->
 # 91.8 and 62.2 -> 67.9 mm, turning at 90 deg/s 64.7 -> 78.0 mm). Chosen on the tuning motions
