@@ -81,6 +81,16 @@ def mirrored_part(part: str) -> str:
     return side + part[2:] if side else part
 
 
+def anchor_terms(part: str, blended: bool = True) -> tuple[tuple[str, float, float], ...]:
+    """The anchor of `part` as (bone, fraction along it, weight) terms whose weighted sum it is:
+    one term, or two for a blended anchor (`ANCHOR_BLENDS`; blended=False: the first alone)."""
+    bone, fraction = PART_ANCHORS[part]
+    if not (blended and part in ANCHOR_BLENDS):
+        return ((bone, fraction, 1.0),)
+    second, weight, second_fraction = ANCHOR_BLENDS[part]
+    return ((bone, fraction, 1.0 - weight), (second, second_fraction, weight))
+
+
 def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None,
                   blended: bool = True) -> PointSet:
     """The 15 marker anchors as a PointSet for `PointKinematics`.
@@ -93,15 +103,14 @@ def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None,
     offsets = np.empty((len(BODY_PARTS), 3))
     blend = np.zeros((len(BODY_PARTS), 5))
     for i, part in enumerate(BODY_PARTS):
-        bone, fraction = PART_ANCHORS[part]
-        b = skeleton.index(bone)
-        bones[i] = b
-        offsets[i] = fraction * skeleton.lengths[b] * skeleton.directions[b]
-        if blended and part in ANCHOR_BLENDS:
-            second, weight, second_fraction = ANCHOR_BLENDS[part]
-            b2 = skeleton.index(second)
-            blend[i] = (b2, weight, *(second_fraction * skeleton.lengths[b2]
-                                      * skeleton.directions[b2]))
+        terms = anchor_terms(part, blended)
+        for k, (bone, fraction, weight) in enumerate(terms):
+            b = skeleton.index(bone)
+            point = fraction * skeleton.lengths[b] * skeleton.directions[b]
+            if k == 0:
+                bones[i], offsets[i] = b, point
+            else:
+                blend[i] = (b, weight, *point)
     if marker_offsets is not None:
         # an offset moves the (blended) anchor by itself at rest
         offsets = offsets + (np.asarray(marker_offsets, dtype=np.float64).reshape(-1, 3)

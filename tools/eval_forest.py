@@ -127,9 +127,11 @@ def main(argv=None):
                 one_hot = np.zeros_like(p.probs)
                 one_hot[np.flatnonzero(on_body), lab[on_body] - 1] = 1.0
                 mk = find_markers(p.rows, p.cols, one_hot, depth, scene.camera.intrinsics,
-                                  p.stride, previous_true)
+                                  p.stride, previous_true,
+                                  floor_in_view=obs.segmentation.floor_plane is not None)
                 previous_true = mk
-            correct += int(np.sum(pred[on_body] == lab[on_body]))
+            right = int(np.sum(pred[on_body] == lab[on_body]))
+            correct += right
             total += int(on_body.sum())
             np.add.at(conf, (lab[on_body] - 1, pred[on_body] - 1), 1)
             anchors = transform_points(scene.camera.camera_from_world,
@@ -151,7 +153,7 @@ def main(argv=None):
             marker_err.append(err_i[ok])
             view = by_view[view_of(scene, scene.poses[i])]
             view["frames"] += 1
-            view["correct"] += int(np.sum(pred[on_body] == lab[on_body]))
+            view["correct"] += right
             view["either_side"] += int(np.sum(side_free[pred[on_body] - 1]
                                               == side_free[lab[on_body] - 1]))
             view["total"] += int(on_body.sum())

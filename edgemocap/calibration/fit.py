@@ -27,7 +27,7 @@ from edgemocap.calibration.skeleton_prior import (
 )
 from edgemocap.errors import BadFileError
 from edgemocap.frames import BODY_PARTS, N_PARTS
-from edgemocap.markerset import ANCHOR_BLENDS, PART_ANCHORS
+from edgemocap.markerset import anchor_terms
 from edgemocap.skeleton.skeleton import Skeleton, axis_rotation
 
 ACTOR_FORMAT = "edgemocap-actor"
@@ -118,15 +118,9 @@ def _rest_design(skeleton: Skeleton):
     def chain_to(bone: int, fraction: float) -> np.ndarray:
         return _chain_to(skeleton, bone, fraction)
 
-    def anchor(part: str) -> np.ndarray:
-        bone, fraction = PART_ANCHORS[part]
-        point = chain_to(skeleton.index(bone), fraction)
-        if part not in ANCHOR_BLENDS:
-            return point
-        second, weight, second_fraction = ANCHOR_BLENDS[part]  # as `markerset.anchor_points`
-        return (1.0 - weight) * point + weight * chain_to(skeleton.index(second), second_fraction)
-
-    anchors = np.stack([anchor(p) for p in BODY_PARTS])
+    anchors = np.stack([sum(weight * chain_to(skeleton.index(bone), fraction)
+                            for bone, fraction, weight in anchor_terms(part))
+                        for part in BODY_PARTS])
     head = chain_to(skeleton.index("head"), 1.0)
     toes = 0.5 * (chain_to(skeleton.index("ltoes"), 1.0) + chain_to(skeleton.index("rtoes"), 1.0))
     ankles = 0.5 * (chain_to(skeleton.index("ltibia"), 1.0) + chain_to(skeleton.index("rtibia"), 1.0))
