@@ -134,6 +134,14 @@ def test_track_command_user_errors(tmp_path):
                          timeout=300)
     assert run.returncode == 1
     assert "Traceback" not in run.stderr and "nothing" in run.stderr
+    assert "recording folder not found" in run.stderr
+    assert "retry" not in run.stderr and "warm-up" not in run.stderr  # before the models load
+    (tmp_path / "empty").mkdir()
+    run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source",
+                          f"replay:{tmp_path / 'empty'}"], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 1 and "not an edgemocap recording" in run.stderr
+    assert "retry" not in run.stderr
 
 
 def test_frames_without_a_floor_use_the_streams_last_one(tracker, walk_scene, walk_frames,

@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         VmcSinkConfig,
     )
     from edgemocap.daemon import run_in_foreground
+    from edgemocap.sources.base import open_source, parse_source_spec
 
     sinks = SinksConfig(
         jsonl=JsonlSinkConfig(Path(args.jsonl)) if args.jsonl else None,
@@ -74,6 +75,11 @@ def run(args: argparse.Namespace) -> int:
     for path in (args.jsonl, args.bvh):
         if path and not Path(path).resolve().parent.is_dir():
             raise ConfigError(f"{path}: its folder does not exist")
+    if parse_source_spec(args.source)[0] == "replay":
+        # a recording is there or it is not: say so now, not after loading the models and
+        # the retries a camera gets
+        with open_source(args.source):
+            pass
     config = DaemonConfig(
         source=SourceConfig(args.source, args.profile, realtime=args.realtime, loop=args.loop),
         tracker=TrackerConfig(Path(args.actor) if args.actor else None,
