@@ -142,6 +142,11 @@ def test_track_command_user_errors(tmp_path):
                          timeout=300)
     assert run.returncode == 1 and "not an edgemocap recording" in run.stderr
     assert "retry" not in run.stderr
+    run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source",
+                          f"replay:{tmp_path / 'empty'}", "--profile", "oak.toml"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and "takes no device profile" in run.stderr
+    assert "retry" not in run.stderr
 
 
 def test_frames_without_a_floor_use_the_streams_last_one(tracker, walk_scene, walk_frames,

@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     if parse_source_spec(args.source)[0] == "replay":
         # a recording is there or it is not: say so now, not after loading the models and
         # the retries a camera gets
-        with open_source(args.source):
+        with open_source(args.source, profile=args.profile):
             pass
     config = DaemonConfig(
         source=SourceConfig(args.source, args.profile, realtime=args.realtime, loop=args.loop),
