@@ -140,3 +140,7 @@ def test_validate_config_cli_exit_codes(tmp_path, capsys):
     missing_profile = write(tmp_path, '[source]\nspec = "depthai"\nprofile = "nope"\n', "p.toml")
     assert main(["validate-config", str(missing_profile)]) == 1
     assert "profile 'nope' not found" in capsys.readouterr().err
+    no_recording = write(tmp_path, '[source]\nspec = "replay:not-yet"\n', "r.toml")
+    assert main(["validate-config", str(no_recording)]) == 0  # valid: the daemon retries
+    out = capsys.readouterr().out
+    assert "ok: daemon config" in out and "recording folder not found" in out

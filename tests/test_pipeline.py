@@ -128,6 +128,24 @@ def test_track_command_writes_matching_jsonl_and_bvh(tmp_path, walk_scene, walk_
     assert checked > 50
 
 
+def test_demo_saves_a_recording_that_replays(tmp_path, capsys):
+    """`edgemocap demo --recording DIR`: a first recording for users without a camera."""
+    from edgemocap.cli import main
+    from edgemocap.recording import RecordingReader
+
+    out, rec = tmp_path / "out", tmp_path / "rec"
+    assert main(["demo", "--frames", "8", "-o", str(out), "--recording", str(rec)]) == 0
+    assert "tracked 8/8 frames" in capsys.readouterr().out
+    reader = RecordingReader(rec)
+    assert len(reader) == 8 and reader.fps == 30.0
+    depth = reader.read(3).depth
+    assert depth.shape == (reader.intrinsics.height, reader.intrinsics.width)
+    assert 2.0 < np.median(depth[depth > 0]) < 8.0  # metres: the performer, 2.6 m or more away
+    poses = [json.loads(line) for line in (out / "demo.jsonl").read_text().splitlines()]
+    assert len(poses) == 8 and all(p["ok"] for p in poses)
+    assert main(["demo", "--frames", "8", "-o", str(out), "--recording", str(rec)]) == 1
+    assert "not an empty folder" in capsys.readouterr().err  # never written over
+
 def test_track_command_user_errors(tmp_path):
     run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source",
                           f"replay:{tmp_path / 'nothing'}"], capture_output=True, text=True,

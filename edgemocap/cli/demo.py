@@ -15,6 +15,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
     parser.add_argument("--standard-skeleton", action="store_true",
                         help="track with the standard skeleton instead of the performer's own")
+    parser.add_argument("--recording", metavar="DIR", default=None,
+                        help="also save the rendered depth as a recording folder, to replay "
+                             "without a camera (`track --source replay:DIR`, the daemon)")
 
 
 def run(args) -> int:
@@ -25,9 +28,11 @@ def run(args) -> int:
 
     from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.bvh import BvhLayout
+    from edgemocap.errors import BadFileError
     from edgemocap.evaluation import frame_camera, on_treadmill, wrap_deg
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
+    from edgemocap.recording import RecordingWriter
     from edgemocap.sinks.bvh_file import BvhFileSink
     from edgemocap.sinks.jsonl import JsonlSink
     from edgemocap.skeleton.joints import JOINT_NAMES
@@ -37,6 +42,10 @@ def run(args) -> int:
     data = resources.files("edgemocap") / "data"
     amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
     out = Path(args.output)
+    recording = Path(args.recording) if args.recording else None
+    if recording is not None and recording.exists() and (
+            not recording.is_dir() or any(recording.iterdir())):
+        raise BadFileError(f"{recording}: exists and is not an empty folder")
     out.mkdir(parents=True, exist_ok=True)
     print("edgemocap demo: CMU subject 02, motion 01 (walk, on a treadmill), rendered as a "
           f"Kinect-like depth camera with {args.noise} noise")
@@ -54,6 +63,12 @@ def run(args) -> int:
     print(f"kernels ready in {time.perf_counter() - t1:.1f} s (compiled on the first run, then "
           f"cached by numba); tracking {len(scene)} frames")
     frames = list(render_scene(scene, args.noise, seed=1))
+    if recording is not None:
+        with RecordingWriter(recording, scene.camera.intrinsics, fps=30.0,
+                             device="synthetic:edgemocap-demo:demo_walk.amc") as writer:
+            for depth, labels, truth, t in frames:
+                writer.write(depth, labels, truth, t)
+        print(f"saved the {writer.count} rendered frames as a recording in {recording}")
     layout = BvhLayout.from_skeleton(tracker.skeleton, "cm")
     angle_err, joint_err, totals, ok = [], [], [], 0
     with BvhFileSink(out / "demo.bvh", layout, fps=30.0) as bvh, \

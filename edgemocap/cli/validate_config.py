@@ -12,6 +12,8 @@ from edgemocap.config import (
     load_config_file,
     resolve_profile,
 )
+from edgemocap.errors import EdgemocapError
+from edgemocap.sources.base import open_source
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +34,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.config}: ok: daemon config, source {source.spec}"
               f"{' profile ' + source.profile if source.profile else ''}, "
               f"sinks: {', '.join(sinks) or 'none'}")
+        if scheme == "replay":  # valid, but say now what the daemon would retry on
+            try:
+                with open_source(source.spec):
+                    pass
+            except EdgemocapError as exc:
+                print(f"note: the recording cannot be opened yet ({exc}); the daemon will "
+                      "keep retrying until it can")
     else:
         print(f"{args.config}: ok: {type(loaded).__name__} {loaded.name!r}")
     return 0
