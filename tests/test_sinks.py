@@ -256,8 +256,9 @@ def test_vmc_receiver_not_listening_raises_from_write(skeleton):
         for i in range(6):
             try:
                 sink.write(result(i))
-            except ConnectionRefusedError:
+            except ConnectionRefusedError as exc:
                 errors += 1
+                assert f"no VMC receiver listening at 127.0.0.1:{port}" in str(exc)
             time.sleep(0.01)
     assert errors >= 1
     assert sink.frames + errors == 6

@@ -200,7 +200,12 @@ class VmcSink(PoseSink):
             poses = unity_bone_poses(np.asarray(fk.bone_start), np.asarray(fk.bone_rotation),
                                      self._bones)
         data = vmc_bundle(result.t, poses, poses is not None)
-        self._socket.send(data)
+        try:
+            self._socket.send(data)
+        except ConnectionRefusedError as exc:  # an earlier datagram's ICMP "port unreachable"
+            raise ConnectionRefusedError(
+                exc.errno, f"no VMC receiver listening at {self.host}:{self.port} (yet); "
+                "sending goes on") from None
         self.bytes_sent += len(data)
         self.frames += 1
 
