@@ -83,6 +83,19 @@ def uint16_png_image(values: np.ndarray) -> Image.Image:
     return Image.frombuffer("I;16", (width, height), values.tobytes(), "raw", "I;16", 0, 1)
 
 
+def check_output_folder(path, overwrite: bool | None = False) -> Path:
+    """`path` as a Path if a recording may be written there (absent, or an empty folder, or any
+    folder with overwrite=True), else BadFileError. overwrite=None: the command has no
+    --overwrite (the message then does not offer it)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise BadFileError(f"{path}: exists and is not a folder")
+    if path.exists() and any(path.iterdir()) and not overwrite:
+        hint = "" if overwrite is None else " (use --overwrite)"
+        raise BadFileError(f"{path}: folder exists and is not empty{hint}")
+    return path
+
+
 class RecordingWriter:
     """Writes a recording folder frame by frame (see the module docstring for crash safety).
 

@@ -144,7 +144,8 @@ def test_demo_saves_a_recording_that_replays(tmp_path, capsys):
     poses = [json.loads(line) for line in (out / "demo.jsonl").read_text().splitlines()]
     assert len(poses) == 8 and all(p["ok"] for p in poses)
     assert main(["demo", "--frames", "8", "-o", str(out), "--recording", str(rec)]) == 1
-    assert "not an empty folder" in capsys.readouterr().err  # never written over
+    err = capsys.readouterr().err  # never written over, and no --overwrite offered
+    assert "folder exists and is not empty" in err and "--overwrite" not in err
 
 def test_track_command_user_errors(tmp_path):
     run = subprocess.run([sys.executable, "-m", "edgemocap", "track", "--source",

@@ -422,3 +422,7 @@ def test_record_cli_from_a_replay(tmp_path, capsys):
     assert main(["record", "--source", f"replay:{rec}", "-o", str(out)]) == 1
     assert "not empty" in capsys.readouterr().err
     assert Path(out, "camera.json").is_file()
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    assert main(["record", "--source", f"replay:{rec}", "-o", str(a_file)]) == 1
+    assert "exists and is not a folder" in capsys.readouterr().err  # was a traceback

@@ -28,11 +28,10 @@ def run(args) -> int:
 
     from edgemocap.body.scene import prepare_motion, render_scene
     from edgemocap.bvh import BvhLayout
-    from edgemocap.errors import BadFileError
     from edgemocap.evaluation import frame_camera, on_treadmill, wrap_deg
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
-    from edgemocap.recording import RecordingWriter
+    from edgemocap.recording import RecordingWriter, check_output_folder
     from edgemocap.sinks.bvh_file import BvhFileSink
     from edgemocap.sinks.jsonl import JsonlSink
     from edgemocap.skeleton.joints import JOINT_NAMES
@@ -42,10 +41,7 @@ def run(args) -> int:
     data = resources.files("edgemocap") / "data"
     amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
     out = Path(args.output)
-    recording = Path(args.recording) if args.recording else None
-    if recording is not None and recording.exists() and (
-            not recording.is_dir() or any(recording.iterdir())):
-        raise BadFileError(f"{recording}: exists and is not an empty folder")
+    recording = check_output_folder(args.recording, None) if args.recording else None
     out.mkdir(parents=True, exist_ok=True)
     print("edgemocap demo: CMU subject 02, motion 01 (walk, on a treadmill), rendered as a "
           f"Kinect-like depth camera with {args.noise} noise")

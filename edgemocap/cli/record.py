@@ -7,9 +7,8 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
-from edgemocap.errors import BadFileError, ConfigError
+from edgemocap.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,16 +27,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edgemocap.recording import RecordingWriter
+    from edgemocap.recording import RecordingWriter, check_output_folder
     from edgemocap.sources import open_source
 
     if args.frames is not None and args.frames < 1:
         raise ConfigError("--frames must be at least 1")
     if args.seconds is not None and not args.seconds > 0:
         raise ConfigError("--seconds must be positive")
-    out = Path(args.output)
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
-        raise BadFileError(f"{out}: folder exists and is not empty (use --overwrite)")
+    out = check_output_folder(args.output, args.overwrite)
     options = {"realtime": not args.fast}
     if args.profile:
         options["profile"] = args.profile

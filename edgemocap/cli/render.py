@@ -90,13 +90,9 @@ def run(args: argparse.Namespace) -> int:
     _check(args)
     from edgemocap.body.model import BodyShape
     from edgemocap.body.scene import prepare_motion, render_scene
-    from edgemocap.recording import RecordingWriter
+    from edgemocap.recording import RecordingWriter, check_output_folder
 
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise BadFileError(f"{out}: exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
-        raise BadFileError(f"{out}: folder exists and is not empty (use --overwrite)")
+    out = check_output_folder(args.output, args.overwrite)
     scene = prepare_motion(args.motion, args.asf, distance=args.distance, height=args.height,
                            yaw_deg=args.yaw, pitch_deg=args.pitch, fps=args.fps,
                            tpose_frames=args.tpose_frames, shape=BodyShape(girth=args.girth),
