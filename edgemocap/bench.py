@@ -462,8 +462,9 @@ class ReferenceForest:
 
 
 def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Markers | None,
-                      params=None) -> Markers:
-    """Markers by sklearn MeanShift per part (see the module doc for the differences)."""
+                      params=None, votes=None) -> Markers:
+    """Markers by sklearn MeanShift per part (see the module doc for the differences); with
+    votes, part k's points are each moved by its vote (or pushed back where it has none)."""
     from sklearn.cluster import MeanShift
 
     from edgemocap.markers import MarkerParams
@@ -472,14 +473,21 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
     z = depth[rows, cols].astype(np.float64)
     valid = z > 0
     rows, cols, z, probs = rows[valid], cols[valid], z[valid], np.asarray(probs)[valid]
-    pts = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], axis=1)
+    surface = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], axis=1)
+    ray = surface / np.linalg.norm(surface, axis=1, keepdims=True)
     area = z * z * float(stride * stride) / (intr.fx * intr.fy)
     bandwidth = np.asarray(p.bandwidth_m, np.float64)
-    push = np.asarray(p.push_back_m, np.float64) if p.push_back else np.zeros(N_PARTS)
+    push_back = np.asarray(p.push_back_m, np.float64) if p.push_back else np.zeros(N_PARTS)
     pos = np.full((N_PARTS, 3), np.nan)
     present = np.zeros(N_PARTS, bool)
     conf = np.zeros(N_PARTS)
     for k in range(N_PARTS):
+        push = push_back.copy()
+        pts = surface
+        if votes is not None and p.votes[k]:
+            vote = np.asarray(votes, np.float64)[valid, k]
+            pts = surface + np.where(np.isnan(vote), push_back[k] * ray, vote)
+            push[k] = 0.0
         sel = probs[:, k] >= p.prob_threshold
         w = probs[sel, k] * area[sel]
         if sel.sum() < p.min_points or w.sum() < p.min_support_m2:
@@ -554,6 +562,18 @@ def numpy_knn(db_markers, db_body, observed, present, prev1=None, prev2=None, k:
     order = np.lexsort((part, d[part]))
     idx = part[order]
     return idx, d[idx]
+
+
+def _same_ranking(ours: np.ndarray, ref_idx: np.ndarray, ref_d: np.ndarray,
+                  rel_tol: float = 1e-6) -> bool:
+    """Whether our top-K is the reference's: the same poses, in an order the reference's float64
+    distances agree with up to rel_tol (two poses 1e-7 apart may come in either order from the
+    kernel's different summation order)."""
+    if not np.array_equal(np.sort(ours), np.sort(ref_idx)):
+        return False
+    d = dict(zip(ref_idx.tolist(), ref_d.tolist()))
+    ours_d = np.array([d[i] for i in ours.tolist()])
+    return bool(np.all(np.diff(ours_d) >= -rel_tol * np.abs(ours_d[1:])))
 
 
 def reference_prior(neighbours, k_grid, b_max: int, translation_scale_m: float):
@@ -767,7 +787,8 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
             stride = args[5] if len(args) > 5 else kwargs.get("stride", 1)
             prev = args[6] if len(args) > 6 else kwargs.get("previous")
             ours_m, ref_m = pair("markers", f, (find_markers, args, kwargs),
-                                 (reference_markers, (*args[:5], stride, prev), {}))
+                                 (reference_markers, (*args[:5], stride, prev),
+                                  {"votes": kwargs.get("votes")}))
             both = ours_m.present & ref_m.present
             if both.any():
                 agree["marker_dist_m"].append(float(np.mean(np.linalg.norm(
@@ -779,9 +800,9 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
             k = int(a["k"])
             ref_args = (db_markers, db_body, a["observed"], a["present"], a["prev1"], a["prev2"],
                         k, a["alpha"], a["beta"], a["sigma"])
-            ours_k, (ref_idx, _ref_d) = pair("knn", f, (knn_search, args, kwargs),
-                                             (numpy_knn, ref_args, {"heading": a["heading"]}))
-            agree["knn_topk_equal"].append(float(np.array_equal(ours_k.indices, ref_idx)))
+            ours_k, (ref_idx, ref_d) = pair("knn", f, (knn_search, args, kwargs),
+                                            (numpy_knn, ref_args, {"heading": a["heading"]}))
+            agree["knn_topk_equal"].append(float(_same_ranking(ours_k.indices, ref_idx, ref_d)))
             agree["knn_overlap"].append(len(np.intersect1d(ours_k.indices, ref_idx)) / k)
         for args, kwargs, _res in calls["prior"][f]:
             b = prior_sig.bind(*args, **kwargs)

@@ -23,6 +23,13 @@ The mode of highest density sum_i w_ik K(x_i - m) is the marker; that density (m
 confidence. A mode lies on the visible surface; with `push_back` it is moved away from the
 camera along its ray by PUSH_BACK_M[k] (about the limb radius) so it sits near the bone.
 
+Votes (a forest with leaf offsets, `edgemocap.forest.votes`): for the parts `votes` selects,
+each pixel's point is first moved by its vote for part k, x_i + o_ik, where the pixel's trees
+say the part's centre lies (a pixel without a vote for k is pushed back along its ray by
+PUSH_BACK_M[k] instead); mean-shift then runs on the moved points and the mode is the marker,
+not pushed back again. The pushed-back surface mode is off the part's centre by however much of
+the part is hidden; the votes of the visible pixels point past that.
+
 The kernel is serial: a parallel loop over the 15 parts (dominated by the torso) gained little
 when idle but cost a scheduler time slice (~8 ms) whenever another process held the second core.
 Defaults chosen by measurement (tools/eval_forest.py, held-out motions, shipped forest; demo walk
@@ -40,7 +47,7 @@ import numpy as np
 
 from edgemocap._numba import jit
 from edgemocap.errors import ConfigError
-from edgemocap.frames import BODY_PARTS, N_PARTS, CameraIntrinsics, Markers
+from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, CameraIntrinsics, Markers
 
 # per part, BODY_PARTS order: head, neck, l/r shoulder, l/r upper arm, l/r lower arm, torso,
 # l/r waist, l/r upper leg, l/r lower leg.
@@ -70,6 +77,18 @@ PUSH_BACK_M = np.array([0.09, 0.05, 0.05, 0.05, 0.045, 0.045, 0.035, 0.035, 0.10
 # 0.003 too: 64.3 mm. At 0.01 the markers reported out of view fall from 37.7% to 17.0%, and
 # the missing where visible rise from 2.3% to 2.6% (slivers of shin 36-56 cm off, median).
 NO_FLOOR_MIN_CONFIDENCE_M2 = np.array([0.0] * 13 + [0.01, 0.01])
+# per part: whether its marker comes from the pixels' votes (forests with leaf offsets). Not the
+# torso: its centre lies deep behind a wide surface, and its votes are the noisiest; the
+# surface mode pushed back keeps it steadier. Chosen on the tuning motions (heldout.TUNING_MOTIONS
+# + TUNING_MOTIONS_2, 14 x 120 frames, marker table re-measured for each; deg / MPJPE mm / mAP %
+# on a treadmill, turning at 90 deg/s, travelling, starting from behind turning at 45 deg/s):
+# no votes 6.84 / 41.2 / 93.2, 8.71 / 64.2 / 85.8, 8.56 / 67.2 / 79.6, 9.53 / 84.9 / 81.4;
+# every part 6.64 / 40.0 / 93.8, 8.49 / 61.7 / 87.1, 8.37 / 68.2 / 80.2, 9.06 / 81.5 / 83.4;
+# all but the torso 6.60 / 39.3 / 93.9, 8.69 / 64.7 / 86.0, 8.38 / 64.3 / 81.0, 8.74 / 74.8 /
+# 84.9; all but the torso and lower arms 6.62 / 39.1 / 93.7, 8.39 / 62.0 / 86.7, 8.25 / 66.2 /
+# 80.4, 8.98 / 77.3 / 83.4 (turning swings by a few mm with single motions that lose the turn).
+USE_VOTES = np.array([k != PART_INDEX["torso"] for k in range(N_PARTS)], np.bool_)
+_NO_VOTES = np.zeros((0, N_PARTS, 3), np.float32)
 _CUTOFF_SIGMAS = 3.0
 
 
@@ -85,6 +104,8 @@ class MarkerParams:
     bandwidth_m: tuple = tuple(BANDWIDTH_M)
     push_back: bool = True
     push_back_m: tuple = tuple(PUSH_BACK_M)
+    # per part, BODY_PARTS order: use the pixels' votes where the forest has leaf offsets
+    votes: tuple = tuple(USE_VOTES)
     # the previous marker's mode wins unless another mode is this many times denser
     previous_stickiness: float = 1.5  # chosen on tuning motions, not the held-out ones
     # per part, BODY_PARTS order: weaker modes are reported missing when no floor is in view
@@ -102,6 +123,8 @@ class MarkerParams:
         for name in ("min_points", "n_seeds", "max_iterations"):
             if int(getattr(self, name)) < (0 if name == "n_seeds" else 1):
                 raise ConfigError(f"markers.{name} must be >= 1")
+        if len(tuple(self.votes)) != N_PARTS:
+            raise ConfigError(f"markers.votes needs {N_PARTS} true/false values (BODY_PARTS order)")
         for name in ("bandwidth_m", "push_back_m", "no_floor_min_confidence_m2"):
             a = np.asarray(getattr(self, name), dtype=np.float64)
             if a.shape != (N_PARTS,) or not np.all(np.isfinite(a)):
@@ -153,10 +176,12 @@ def _density_step(xs, ws, m, inv2h2, cut2, new_m):
 
 @jit
 def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, prev, has_prev, push,
-              min_support, min_points, stick, out_pos):
+              min_support, min_points, stick, votes, use_votes, out_pos):
     """Marker of part k; returns (present, confidence) and writes out_pos[k]. The mode reached
     from the previous marker wins unless another is `stick` times denser (temporal stickiness:
-    a forest that labels both legs "left" for a frame should not make the marker jump)."""
+    a forest that labels both legs "left" for a frame should not make the marker jump).
+    use_votes: each point is moved by its vote for part k (votes[i, k]; pushed back along its
+    ray where it has none) before mean-shift, and the mode is the marker as it is."""
     n = points.shape[0]
     m_k = 0
     for i in range(n):
@@ -170,11 +195,21 @@ def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, pre
         p = probs[i, k]
         if p >= thr:
             xs[j] = points[i]
+            if use_votes:
+                if np.isnan(votes[i, k, 0]):
+                    norm = np.sqrt(points[i, 0] ** 2 + points[i, 1] ** 2 + points[i, 2] ** 2)
+                    for a in range(3):
+                        xs[j, a] += push * points[i, a] / norm
+                else:
+                    for a in range(3):
+                        xs[j, a] += votes[i, k, a]
             ws[j] = p * area[i]
             support += ws[j]
             j += 1
     if m_k < min_points or support < min_support:
         return False, 0.0
+    if use_votes:
+        push = 0.0  # the points are where the part's centre is: the mode needs no push-back
     seeds = np.empty((n_seeds + 2, 3))
     n_s = 0
     if has_prev:
@@ -259,11 +294,12 @@ def _one_part(points, probs, area, k, thr, h, n_seeds, max_iter, tol, merge, pre
 
 @jit
 def _markers(points, probs, area, thr, bandwidth, n_seeds, max_iter, tol, merge, prev_pos, prev_ok,
-             push, min_support, min_points, stick, out_pos, out_present, out_conf):
+             push, min_support, min_points, stick, votes, use_votes, out_pos, out_present,
+             out_conf):
     for k in range(bandwidth.shape[0]):
         ok, conf = _one_part(points, probs, area, k, thr, bandwidth[k], n_seeds, max_iter, tol,
                              merge, prev_pos[k], prev_ok[k], push[k], min_support, min_points,
-                             stick, out_pos)
+                             stick, votes, use_votes[k], out_pos)
         out_present[k] = ok
         out_conf[k] = conf
         if not ok:
@@ -275,10 +311,12 @@ def _markers(points, probs, area, thr, bandwidth, n_seeds, max_iter, tol, merge,
 def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
                         previous: Markers | None = None,
                         params: MarkerParams = MarkerParams(),
-                        floor_in_view: bool = True) -> Markers:
+                        floor_in_view: bool = True, votes: np.ndarray | None = None) -> Markers:
     """Markers from 3D points (n, 3) metres (camera frame), their part probabilities (n, 15)
     and the surface area each point stands for (n,) m^2 (see module doc). floor_in_view=False
-    (the frame shows no floor) reports modes weaker than `no_floor_min_confidence_m2` missing."""
+    (the frame shows no floor) reports modes weaker than `no_floor_min_confidence_m2` missing.
+    votes: (n, 15, 3) each point's offset to each part's centre, NaN for none
+    (`PartProbabilities.votes`), used for the parts `params.votes` selects."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     probs = np.ascontiguousarray(probs, dtype=np.float32)
     area = np.ascontiguousarray(area, dtype=np.float64)
@@ -286,6 +324,13 @@ def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
     if points.shape != (n, 3) or probs.shape != (n, N_PARTS) or area.shape != (n,):
         raise ValueError(f"points (n, 3), probs (n, {N_PARTS}), area (n,) expected; got "
                          f"{points.shape}, {probs.shape}, {area.shape}")
+    if votes is None:
+        votes, use_votes = _NO_VOTES, np.zeros(N_PARTS, np.bool_)
+    else:
+        votes = np.ascontiguousarray(votes, dtype=np.float32)
+        if votes.shape != (n, N_PARTS, 3):
+            raise ValueError(f"votes (n, {N_PARTS}, 3) expected; got {votes.shape}")
+        use_votes = np.asarray(params.votes, np.bool_)
     if n and not (np.all(np.isfinite(points)) and np.all(points[:, 2] > 0)):
         raise ValueError("points must be finite and in front of the camera (z > 0)")
     p = params
@@ -304,8 +349,8 @@ def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
     _markers(points, probs, area, np.float32(p.prob_threshold), np.asarray(p.bandwidth_m, np.float64),
              int(p.n_seeds), int(p.max_iterations), float(p.tolerance_m), float(p.merge_fraction),
              prev_pos, prev_ok, push,
-             float(p.min_support_m2), int(p.min_points), float(p.previous_stickiness), pos,
-             present, conf)
+             float(p.min_support_m2), int(p.min_points), float(p.previous_stickiness), votes,
+             use_votes, pos, present, conf)
     if not floor_in_view:
         weak = present & (conf < np.asarray(p.no_floor_min_confidence_m2))
         present[weak] = False
@@ -316,10 +361,12 @@ def markers_from_points(points: np.ndarray, probs: np.ndarray, area: np.ndarray,
 
 def find_markers(rows: np.ndarray, cols: np.ndarray, probs: np.ndarray, depth: np.ndarray,
                  intrinsics: CameraIntrinsics, stride: int = 1, previous: Markers | None = None,
-                 params: MarkerParams = MarkerParams(), floor_in_view: bool = True) -> Markers:
+                 params: MarkerParams = MarkerParams(), floor_in_view: bool = True,
+                 votes: np.ndarray | None = None) -> Markers:
     """Markers from the forest's output (e.g. `PartProbabilities` fields): pixels (rows, cols)
-    with depth > 0 in `depth` (H, W) float32 metres, probabilities (n, 15); each pixel stands for
-    stride x stride image pixels. floor_in_view: see `markers_from_points`."""
+    with depth > 0 in `depth` (H, W) float32 metres, probabilities (n, 15), optionally votes
+    (n, 15, 3); each pixel stands for stride x stride image pixels. floor_in_view, votes: see
+    `markers_from_points`."""
     rows = np.ascontiguousarray(rows, dtype=np.int32)
     cols = np.ascontiguousarray(cols, dtype=np.int32)
     depth = np.ascontiguousarray(depth, dtype=np.float32)
@@ -337,9 +384,12 @@ def find_markers(rows: np.ndarray, cols: np.ndarray, probs: np.ndarray, depth: n
     _backproject(rows, cols, depth, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
                  int(stride), points, area)
     valid = points[:, 2] > 0
+    if votes is not None and np.shape(votes)[0] != rows.size:
+        raise ValueError("votes and probs must describe the same pixels")
     if not valid.all():
         points, area, probs = points[valid], area[valid], np.asarray(probs)[valid]
-    return markers_from_points(points, probs, area, previous, params, floor_in_view)
+        votes = None if votes is None else np.asarray(votes)[valid]
+    return markers_from_points(points, probs, area, previous, params, floor_in_view, votes)
 
 
 def markers_as_dict(markers: Markers) -> dict:
@@ -357,3 +407,6 @@ def warmup() -> None:
     probs[:, 0] = 1.0
     m = find_markers(rr, cc, probs, depth, intr, params=MarkerParams(min_support_m2=0.0))
     find_markers(rr, cc, probs, depth, intr, previous=m, params=MarkerParams(min_support_m2=0.0))
+    votes = np.zeros((rr.size, N_PARTS, 3), np.float32)  # the vote path compiles the same kernel
+    find_markers(rr, cc, probs, depth, intr, previous=m, params=MarkerParams(min_support_m2=0.0),
+                 votes=votes)

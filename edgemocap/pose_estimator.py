@@ -82,10 +82,14 @@ class EstimatorParams:
     heading_continuity: bool = True
     mirror_check: bool = True  # while tracking, un-mirror a left/right-mirrored labelling
     # Chosen on the tuning motions (TUNING_MOTIONS + _2, 120 frames) started back to the camera
-    # (turning at 45 deg/s): the swapped/labelled distance ratio was 0.52-0.85 on 10 of 14
-    # starts (1.09-1.13 on kicks and a run: stance poses), 0.93-4.1 on starts facing the camera
-    # or side-on (travel, turning, treadmill); 1.0 flipped a side-on walk (81 -> 280 mm).
-    init_mirror_ratio: float = 0.9
+    # (turning at 45 deg/s). With surface markers the swapped/labelled distance ratio was
+    # 0.52-0.85 on 10 of 14 starts (1.09-1.13 on kicks and a run: stance poses), 0.93-4.1 on
+    # starts facing the camera or side-on (travel, turning, treadmill), and 1.0 flipped a
+    # side-on walk (81 -> 280 mm), so 0.9. With the forest's votes (`edgemocap.markers`) the
+    # first frames' ratios are 0.37-0.95 from behind, 1.71-10.7 facing the camera; 0.9 -> 1.0:
+    # back start 74.8 -> 73.7 mm, turning 64.7 -> 64.8, travel and treadmill the same to the
+    # last digit; the bundled walk from behind sits at 0.92 (244 mm at 0.9, tracked at 1.0).
+    init_mirror_ratio: float = 1.0
     floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True

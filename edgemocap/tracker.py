@@ -279,7 +279,7 @@ class Tracker:
         # without a floor in view the legs are often cut off: weak lower-leg modes are dropped
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
                                    parts.stride, previous,
-                                   floor_in_view=seg.floor_plane is not None)
+                                   floor_in_view=seg.floor_plane is not None, votes=parts.votes)
         timings["markers"] = (time.perf_counter() - t2) * 1e3
         markers_world = Markers(transform_points(seg.world_from_camera, markers_cam.positions),
                                 markers_cam.present, markers_cam.confidence)

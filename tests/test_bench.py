@@ -108,3 +108,14 @@ def test_reference_prior_matches_fit_local_model():
     assert (model.k, model.b) == (k, b)
     finite = np.isfinite(cv)
     np.testing.assert_allclose(model.cv_error[finite], cv[finite], rtol=1e-6)
+
+
+def test_knn_agreement_allows_only_near_ties_to_swap():
+    from edgemocap.bench import _same_ranking
+
+    idx = np.array([4, 9, 2, 7])
+    d = np.array([1.0, 2.0, 2.0000001, 3.0])
+    assert _same_ranking(idx, idx, d)
+    assert _same_ranking(np.array([4, 2, 9, 7]), idx, d)  # 1e-7 apart: either order
+    assert not _same_ranking(np.array([9, 4, 2, 7]), idx, d)  # 1.0 against 2.0: wrong order
+    assert not _same_ranking(np.array([4, 9, 2, 5]), idx, d)  # another pose

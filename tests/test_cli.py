@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from edgemocap.cli import SUBCOMMANDS, main
@@ -31,7 +32,8 @@ def test_train_forest_fits_each_tree_on_its_own_views(tmp_path, tpose, capsys):
 
     out = tmp_path / "forest.npz"
     args = ["train-forest", "--views", "6", "--trees", "2", "--pixels-per-view", "150",
-            "--depth", "6", "--features", "40", "-o", str(out)] + (["--tpose"] if tpose else [])
+            "--depth", "6", "--features", "40", "-o", str(out)] + (["--tpose"] if tpose else
+                                                                    ["--offset-views", "3"])
     assert main(args) == 0
     forest = load_forest(out)
     assert forest.n_trees == 2 and forest.depth() <= 6
@@ -39,4 +41,15 @@ def test_train_forest_fits_each_tree_on_its_own_views(tmp_path, tpose, capsys):
     assert meta["view_seeds"] == [0, 1000] and meta["views_per_tree"] and meta["n_images"] == 12
     assert meta["tpose_only"] is tpose
     assert "2 trees" in capsys.readouterr().out
+    # the body forest learns its leaf offsets after fitting, the T-pose forest by default not
+    assert forest.has_votes is not tpose
+    if not tpose:
+        assert meta["offset_views"] == 3 and 0 < meta["leaves_with_offset"] <= 1
+    # --offsets-only (re)learns them for the file as it is, trees unchanged
+    assert main(["train-forest", "--offsets-only", "--offset-views", "2", "-o", str(out)]) == 0
+    again = load_forest(out)
+    np.testing.assert_array_equal(again.nodes, forest.nodes)
+    assert again.has_votes and again.meta["offset_views"] == 2
+    assert "leaf offsets from 2 views" in capsys.readouterr().out
     assert main(["train-forest", "--views", "0", "-o", str(out)]) == 2
+    assert main(["train-forest", "--offsets-only", "--offset-views", "0", "-o", str(out)]) == 2

@@ -111,8 +111,8 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
 def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
     """The bundled walk turned 180 deg from the first frame on (`start_heading_deg`): the
     forest labels a back as a mirrored front and at the first frame there is no last pose to
-    correct it; the swapped markers' database match decides (measured, 30 frames: 33 mm MPJPE;
-    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 268 mm)."""
+    correct it; the swapped markers' database match decides (measured, 30 frames: 35 mm MPJPE;
+    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 244 mm)."""
     import functools
 
     import edgemocap.pose_estimator as pose_estimator

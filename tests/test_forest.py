@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from reference_forest import features as ref_features
@@ -415,3 +417,123 @@ def test_smoothing_raises_pixel_accuracy_on_held_out_scenes(scenes, fitted):
         raw.append(np.mean(out.probs.argmax(1) + 1 == truth))
         smoothed.append(np.mean(smooth_probabilities(out, ws).probs.argmax(1) + 1 == truth))
     assert np.mean(smoothed) > np.mean(raw) + 0.01, (raw, smoothed)
+
+
+def _sklearn_leaf_rows(forest, clf, x):
+    """(n, n_trees) exported leaf rows of each pixel, from scikit-learn's own `apply`."""
+    nodes = clf.apply(x)  # node id within each tree
+    right = forest.nodes_i[:, 1]
+    return np.stack([right[forest.roots[t] + nodes[:, t]] for t in range(forest.n_trees)], 1)
+
+
+def _stride_pixels(lab, d, stride=2):
+    rows, cols = np.nonzero(((lab > 0) & (d > 0))[::stride, ::stride])
+    return (rows * stride).astype(np.int32), (cols * stride).astype(np.int32)
+
+
+def _centroids(d, lab):
+    """Each part's centroid of its labelled 3D points: a stand-in for the body's part centres."""
+    rr, cc = np.nonzero((lab > 0) & (d > 0))
+    z = d[rr, cc].astype(np.float64)
+    pts = np.stack([(cc - INTR.cx) * z / INTR.fx, (rr - INTR.cy) * z / INTR.fy, z], 1)
+    out = np.full((15, 3), np.nan)
+    for k in range(15):
+        sel = lab[rr, cc] == k + 1
+        if sel.any():
+            out[k] = pts[sel].mean(axis=0) + [0.0, 0.0, 0.05]
+    return out
+
+
+def test_leaf_offsets_are_the_mean_offset_to_the_part_centre(scenes, fitted):
+    """learn_leaf_offsets against a plain computation with scikit-learn's leaf ids: per leaf,
+    the mean of (centre of the pixel's part - pixel point) over the pixels of the leaf's most
+    probable part, NaN for leaves with fewer than MIN_PIXELS of them."""
+    from edgemocap.forest.votes import MIN_PIXELS, STRIDE, learn_leaf_offsets
+
+    forest = export_sklearn_forest(fitted, TABLE)
+    views = [(d, lab, INTR, None, _centroids(d, lab)) for d, lab, _ in scenes[10:13]]
+    got, meta = learn_leaf_offsets(forest, iter(views))
+    top = np.argmax(forest.leaves[:, 1:], axis=1)
+    sums = np.zeros((forest.leaves.shape[0], 3))
+    counts = np.zeros(forest.leaves.shape[0])
+    for d, lab, _, _, centres in views:
+        rows, cols = _stride_pixels(lab, d, STRIDE)
+        x = feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE)
+        z = d[rows, cols].astype(np.float64)
+        pts = np.stack([(cols - INTR.cx) * z / INTR.fx, (rows - INTR.cy) * z / INTR.fy, z], 1)
+        part = lab[rows, cols].astype(int) - 1
+        for t_leaves in _sklearn_leaf_rows(forest, fitted, x).T:
+            own = top[t_leaves] == part
+            np.add.at(sums, t_leaves[own], centres[part[own]] - pts[own])
+            np.add.at(counts, t_leaves[own], 1)
+    want = np.where((counts >= MIN_PIXELS)[:, None], sums / np.maximum(counts, 1)[:, None], np.nan)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert 0.05 < meta["leaves_with_offset"] < 1 and meta["offset_views"] == 3
+    assert np.nanmax(np.abs(got)) < 1.0  # offsets within a part, not across the room
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_kernel_votes_are_the_mean_of_the_leaves_voting_for_a_part_or_its_twin(
+        scenes, fitted, parallel):
+    from edgemocap.forest.kernel import TWIN, smooth_probabilities
+
+    forest = export_sklearn_forest(fitted, TABLE)
+    rng = np.random.default_rng(5)
+    offsets = rng.uniform(-0.2, 0.2, (forest.leaves.shape[0], 3)).astype(np.float32)
+    offsets[rng.random(offsets.shape[0]) < 0.3] = np.nan  # leaves without an offset
+    voting = replace(forest, leaf_offsets=offsets)
+    d, lab, _ = scenes[13]
+    ws = ForestWorkspace(INTR.height, INTR.width, 2, parallel)
+    plain = classify_pixels(forest, d, lab > 0, ws).probs.copy()
+    assert classify_pixels(forest, d, lab > 0, ws).votes is None
+    parts = classify_pixels(voting, d, lab > 0, ws)
+    np.testing.assert_array_equal(parts.probs, plain)  # votes leave the probabilities alone
+    x = feature_matrix(probe_image(d, lab > 0), parts.rows, parts.cols, TABLE)
+    leaf_rows = _sklearn_leaf_rows(forest, fitted, x)
+    top = np.argmax(forest.leaves[:, 1:], axis=1)
+    want = np.full((parts.n, 15, 3), np.nan)
+    for i in range(parts.n):
+        for k in range(15):
+            mine = [offsets[lf] for lf in leaf_rows[i]
+                    if np.isfinite(offsets[lf, 0]) and top[lf] in (k, TWIN[k])]
+            if mine:
+                want[i, k] = np.mean(mine, axis=0)
+    np.testing.assert_allclose(parts.votes, want, atol=1e-6)
+    assert np.isfinite(want).any() and np.isnan(want).any()
+    # smoothing averages the probabilities, the votes stay each pixel's own
+    smoothed = smooth_probabilities(parts, ws)
+    assert smoothed.votes is parts.votes
+
+
+def test_leaf_offsets_round_trip_and_bad_offsets(tmp_path, fitted):
+    forest = export_sklearn_forest(fitted, TABLE)
+    offsets = np.random.default_rng(2).uniform(-0.3, 0.3, (forest.leaves.shape[0], 3))
+    offsets[::7] = np.nan
+    voting = replace(forest, leaf_offsets=offsets.astype(np.float32))
+    save_forest(voting, tmp_path / "v.npz")
+    back = load_forest(tmp_path / "v.npz")
+    assert back.has_votes and back.leaf_offsets.dtype == np.float32
+    np.testing.assert_allclose(back.leaf_offsets, offsets, atol=1.25e-3)  # 2.5 mm steps in the file
+    assert np.array_equal(np.isnan(back.leaf_offsets), np.isnan(offsets))
+    save_forest(forest, tmp_path / "none.forest")  # written to exactly the name given
+    assert not load_forest(tmp_path / "none.forest").has_votes
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["none.forest", "v.npz"]
+    # offsets beyond the file's range are clipped to it, not wrapped round
+    far = replace(forest, leaf_offsets=np.full((forest.leaves.shape[0], 3), 0.5, np.float32))
+    save_forest(far, tmp_path / "far.npz")
+    np.testing.assert_allclose(load_forest(tmp_path / "far.npz").leaf_offsets, 0.3175, atol=1e-6)
+    data = dict(np.load(tmp_path / "v.npz", allow_pickle=False))
+    np.savez(tmp_path / "short.npz", **{**data, "leaf_offsets": data["leaf_offsets"][1:]})
+    with pytest.raises(BadFileError, match="one row per leaf"):
+        load_forest(tmp_path / "short.npz")
+    np.savez(tmp_path / "float.npz", **{**data, "leaf_offsets": offsets})
+    with pytest.raises(BadFileError, match="int8"):
+        load_forest(tmp_path / "float.npz")
+    np.savez(tmp_path / "step.npz", **{**data, "leaf_offset_step": np.array(0.5)})
+    with pytest.raises(BadFileError, match="leaf_offset_step"):
+        load_forest(tmp_path / "step.npz")
+    # a version-2 file (before leaf offsets) still loads, without votes
+    v2 = {k: v for k, v in data.items() if k != "leaf_offsets"}
+    v2["version"] = np.array(2, np.int32)
+    np.savez(tmp_path / "v2.npz", **v2)
+    assert not load_forest(tmp_path / "v2.npz").has_votes

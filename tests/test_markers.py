@@ -142,3 +142,42 @@ def test_params_and_inputs_are_checked(scene):
         find_markers(np.array([1000]), np.array([0]), np.zeros((1, 15), np.float32), depth, INTR)
     with pytest.raises(ValueError, match="points"):
         markers_from_points(np.zeros((2, 3)), np.zeros((3, 15), np.float32), np.zeros(2))
+
+
+def test_votes_move_each_point_before_mean_shift(scene):
+    """With votes, part k's mean-shift runs over each point plus its vote for k (pushed back
+    along its ray where it has none) and the mode is not pushed back again: the reference on
+    those moved points without push-back, part by part. Parts `params.votes` leaves out keep
+    the surface mode and its push-back."""
+    _, depth, labels = scene
+    rows, cols = np.nonzero(labels > 0)
+    probs = _soft_probs(labels, rows, cols, 3)
+    rng = np.random.default_rng(4)
+    votes = rng.uniform(-0.1, 0.1, (rows.size, 15, 3)).astype(np.float32)
+    votes[rng.random((rows.size, 15)) < 0.3] = np.nan
+    use = np.ones(15, bool)
+    use[PART_INDEX["torso"]] = False
+    params = MarkerParams(n_seeds=1, votes=tuple(use))
+    pts, area = _cloud(depth, rows, cols)
+    ray = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    plain = find_markers(rows, cols, probs, depth, INTR, params=params)
+    got = find_markers(rows, cols, probs, depth, INTR, params=params, votes=votes)
+    prev = Markers(got.positions + 0.02, got.present, got.confidence)
+    got2 = find_markers(rows, cols, probs, depth, INTR, previous=prev, params=params, votes=votes)
+    flat = MarkerParams(n_seeds=1, push_back=False)
+    for k in range(15):
+        if not use[k]:
+            np.testing.assert_array_equal(got.positions[k], plain.positions[k])
+            continue
+        moved = pts + np.where(np.isnan(votes[:, k]), PUSH_BACK_M[k] * ray, votes[:, k])
+        pos, present, conf = ref_markers(moved, probs, area, flat)
+        assert got.present[k] == present[k]
+        np.testing.assert_allclose(got.positions[k], pos[k], atol=1e-6)
+        np.testing.assert_allclose(got.confidence[k], conf[k], rtol=1e-6)
+        pos2, _, _ = ref_markers(moved, probs, area, flat, previous=prev)
+        np.testing.assert_allclose(got2.positions[k], pos2[k], atol=1e-6)
+    assert np.nanmax(np.abs(got.positions - plain.positions)) > 0.01  # the votes did move them
+    with pytest.raises(ValueError, match="votes"):
+        find_markers(rows, cols, probs, depth, INTR, votes=votes[:-1])
+    with pytest.raises(ConfigError, match="votes"):
+        MarkerParams(votes=(True,) * 14)

@@ -239,6 +239,48 @@ def test_markers_are_told_when_no_floor_is_in_view(tracker, walk_scene, walk_fra
     assert seen == [True, True, False, False]
 
 
+def test_markers_come_from_the_bundled_forests_votes(tracker, walk_scene, walk_frames):
+    """The bundled forest has leaf offsets and the tracker hands its pixels' votes to mean-shift
+    (the markers are those of `find_markers` with the votes). On the bundled walk the votes
+    bring the lower-leg markers nearer the parts' centres on the rendered body than the surface
+    modes pushed back (measured, 12 frames: median 8.0 against 11.0 cm); the upper legs and head,
+    whose push-back fits this body's girth, they leave 1 cm further off
+    (`edgemocap.forest.votes`)."""
+    from edgemocap.body.scene import scene_body
+    from edgemocap.frames import PART_INDEX
+    from edgemocap.markers import find_markers
+    from edgemocap.skeleton.joints import transform_points
+
+    assert tracker.forest.has_votes
+    body = scene_body(walk_scene)
+    intr = walk_scene.camera.intrinsics
+    legs = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
+    voted, surface = [], []
+    tracker.reset()
+    previous = None
+    for i, (depth, _labels, _truth, t) in enumerate(walk_frames[:12]):
+        obs = tracker.observe(DepthFrame(depth, intr, i, t))
+        parts = obs.parts
+        assert parts.votes is not None and parts.votes.shape == (parts.n, 15, 3)
+        as_tracked = find_markers(parts.rows, parts.cols, parts.probs, depth, intr, parts.stride,
+                                  previous, votes=parts.votes)
+        np.testing.assert_array_equal(obs.markers_camera.positions, as_tracked.positions)
+        previous = obs.markers_camera
+        plain = find_markers(parts.rows, parts.cols, parts.probs, depth, intr, parts.stride)
+        votes = find_markers(parts.rows, parts.cols, parts.probs, depth, intr, parts.stride,
+                             votes=parts.votes)
+        centres = transform_points(walk_scene.camera.camera_from_world,
+                                   body.primitives(walk_scene.poses[i]).part_centres())
+        both = (plain.present & votes.present)[legs]
+        voted.append(np.linalg.norm(votes.positions - centres, axis=1)[legs][both])
+        surface.append(np.linalg.norm(plain.positions - centres, axis=1)[legs][both])
+    voted, surface = np.concatenate(voted), np.concatenate(surface)
+    assert voted.size >= 20
+    # the median: both ways share the frames where a leg's pixels went to the other leg (40 cm)
+    print(f"lower legs: voted {100 * np.median(voted):.1f} cm, surface {100 * np.median(surface):.1f} cm")
+    assert np.median(voted) < 0.9 * np.median(surface)
+
+
 def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
     """Share of the true lower-leg pixels whose larger lower-leg probability is the right side."""
     from edgemocap.frames import PART_INDEX

@@ -8,6 +8,9 @@ about 9 minutes a tree on 2 cores. `--views 800 --trees 1` gives a quick one for
 `--tpose` trains the calibration forest (data/forest_tpose.npz) on held T-poses only: defaults
 2 trees of 2,000 views, 600 pixels each, bone proportions +-10% (the knee and elbow label
 boundaries must follow a performer's own proportions), about 6 minutes.
+After fitting, the leaves' offsets to their part's centre are learned on `--offset-views`
+further renders (`edgemocap.forest.votes`); `--offsets-only` does only that, for an existing
+forest file.
 """
 
 from __future__ import annotations
@@ -46,6 +49,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--proportion-jitter", type=float, default=None,
                         help="+- fraction each bone length varies around the standard skeleton "
                              "(default 0.05; 0.10 with --tpose)")
+    parser.add_argument("--offset-views", type=int, default=None,
+                        help="renders to learn the leaves' offsets to their part's centre on, "
+                             "after fitting (edgemocap.forest.votes; default 8000, about 6 "
+                             "minutes; 0 with --tpose: calibration uses surface markers)")
+    parser.add_argument("--offsets-only", action="store_true",
+                        help="only learn the leaf offsets of the existing forest at --output "
+                             "(or the bundled one) and write it back")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--database", default=None, help="pose database (default: bundled)")
 
@@ -59,6 +69,12 @@ def run(args) -> int:
     from edgemocap.posedb import load_pose_database
     from edgemocap.skeleton.standard import standard_skeleton
 
+    if args.offset_views is None:
+        args.offset_views = 0 if args.tpose else 8000
+    if args.offset_views < 0 or (args.offsets_only and args.offset_views < 1):
+        print("edgemocap train-forest: --offset-views must be >= 0 (>= 1 with --offsets-only)",
+              file=sys.stderr)
+        return 2
     if args.views is None:
         args.views = 2000 if args.tpose else 6000
     if args.trees is None:
@@ -75,6 +91,16 @@ def run(args) -> int:
     out = Path(args.output) if args.output else (default_forest_path().with_name("forest_tpose.npz")
                                                  if args.tpose else default_forest_path())
     db = load_pose_database(args.database)
+    if args.offsets_only:
+        from edgemocap.forest.model import load_forest
+
+        forest = load_forest(out)
+        forest = _with_offsets(forest, db, args, ranges, time.perf_counter())
+        save_forest(forest, out)
+        print(f"wrote {out}: leaf offsets from {forest.meta['offset_views']} views "
+              f"({100 * forest.meta['leaves_with_offset']:.0f}% of leaves), "
+              f"{forest.meta['offset_s']:.0f} s, {out.stat().st_size / 1e6:.1f} MB")
+        return 0
     table = make_feature_table(args.features, args.max_offset, seed=args.seed,
                                height=args.height_feature == "on")
     t0 = time.perf_counter()
@@ -121,6 +147,8 @@ def run(args) -> int:
                  "held_out_motions": list(HELD_OUT_MOTIONS),
                  "total_s": round(time.perf_counter() - t0, 1)})
     forest = merge_forests(parts, meta)
+    if args.offset_views:
+        forest = _with_offsets(forest, db, args, ranges, t0)
     save_forest(forest, out)
     m = forest.meta
     print(f"wrote {out}: {forest.n_trees} trees, {forest.n_nodes} nodes, "
@@ -128,6 +156,35 @@ def run(args) -> int:
           f"features {m['features_s']:.0f} s + fit {m['fit_s']:.0f} s, "
           f"{out.stat().st_size / 1e6:.1f} MB")
     return 0
+
+
+def _with_offsets(forest, db, args, ranges, t0):
+    """The forest with leaf offsets learned on `args.offset_views` renders of their own seed."""
+    from dataclasses import replace
+
+    from edgemocap.forest.views import training_views
+    from edgemocap.forest.votes import learn_leaf_offsets
+    from edgemocap.heldout import HELD_OUT_MOTIONS
+    from edgemocap.skeleton.standard import standard_skeleton
+
+    def progress(done):
+        if done % 100 == 0 or done == args.offset_views:
+            filled = int(30 * done / args.offset_views)
+            sys.stderr.write(f"\rleaf offsets [{'#' * filled}{'.' * (30 - filled)}] "
+                             f"{done}/{args.offset_views} views, {time.perf_counter() - t0:.0f} s")
+            if done == args.offset_views:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    views = training_views(db, standard_skeleton(), args.offset_views,
+                           seed=args.seed + OFFSET_SEED, ranges=ranges,
+                           exclude_motions=HELD_OUT_MOTIONS, part_centres=True)
+    offsets, meta = learn_leaf_offsets(forest, views, progress)
+    return replace(forest, leaf_offsets=offsets,
+                   meta={**forest.meta, **meta, "offset_seed": args.seed + OFFSET_SEED})
+
+
+OFFSET_SEED = 100_000  # the offsets' renders: a seed no tree was fitted on (trees: seed + 1000 k)
 
 
 def default_forest_path() -> Path:

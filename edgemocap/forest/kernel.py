@@ -17,6 +17,13 @@ against the previous kernel (32-byte nodes, all trees per pixel), shared 2-core 
 unchanged), walking 2-16 pixels in lockstep (1.3-2.8x slower in numba), truncation instead of
 floor in the probe (slower). Cost is ~proportional to pixels x trees x depth: 3 trees of depth
 16 take 0.68x, depth 14 0.54x, 2 trees of depth 20 0.62x (forests trained on 500 views).
+
+Votes: with a forest that has leaf offsets (`Forest.has_votes`), the walk also gives each
+pixel, for each part, the mean of the offsets of the leaves that vote for that part or for its
+left/right twin (`PartProbabilities.votes`, NaN where none does): where the pixel says that
+part's centre lies. The twin's offset counts too because it describes the same limb: a leg pixel
+points to the centre of its own leg whichever side the trees call it, and the tracker may give
+it the other side's label (`edgemocap.limb_sides`).
 """
 
 from __future__ import annotations
@@ -28,9 +35,18 @@ import numpy as np
 from edgemocap._numba import jit, pjit, prange
 from edgemocap.forest.features import _feature, _pixel_heights, _probe_region, lowest_point_floor
 from edgemocap.forest.model import Forest
-from edgemocap.frames import N_PARTS
+from edgemocap.frames import BODY_PARTS, N_PARTS
 
 CHUNK = 256  # pixels per work item: big enough to reuse a tree's top, small enough for L1
+
+
+def _twins() -> np.ndarray:
+    from edgemocap.markerset import mirrored_part
+
+    return np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS], np.int32)
+
+
+TWIN = _twins()  # per part, its left/right mirror (itself for head, neck, torso)
 
 
 class ForestWorkspace:
@@ -60,6 +76,10 @@ class ForestWorkspace:
         # smooth_probabilities: pixel index per grid cell (-1 = none) and its output
         self.grid = np.full((height // stride + 2, width // stride + 2), -1, np.int32)
         self.smoothed = np.empty((cap, N_PARTS), np.float32)
+        # votes (forests with leaf offsets): per pixel and part, the mean offset and its count;
+        # pages are only committed when a forest with offsets writes them
+        self.votes = np.empty((cap, N_PARTS, 3), np.float32)
+        self.vote_count = np.empty((cap, N_PARTS), np.float32)
 
 
 @dataclass(frozen=True)
@@ -69,12 +89,15 @@ class PartProbabilities:
     rows, cols: (n,) int32 pixel coordinates; probs: (n, 15) float32, P(part | pixel), columns in
     BODY_PARTS order (rows may sum to < 1 when leaves keep background mass).
     stride: the pixel grid spacing used (each pixel stands for stride^2 image pixels).
+    votes: (n, 15, 3) float32 metres, camera frame, or None (a forest without leaf offsets): the
+    pixel's offset to each part's centre, NaN where no tree votes for it (see module doc).
     """
 
     rows: np.ndarray
     cols: np.ndarray
     probs: np.ndarray
     stride: int
+    votes: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -119,13 +142,20 @@ def _leaf_of(img, r, c, z, height, nodes, info, offsets, height_row, node, bits,
 
 @jit
 def _classify_chunk(img, i0, i1, rows, cols, heights, nodes, info, offsets, height_row, bits,
-                    roots, leaves, scale, background, clip, out):
+                    roots, leaves, scale, background, clip, leaf_part, leaf_offsets, twin,
+                    with_votes, out, votes, vote_count):
     """Pixels i0:i1, one tree at a time: the chunk's pixels share that tree's hot nodes in cache
     (measured ~14% faster than all trees per pixel), and out[i0:i1] stays in L1."""
     n_parts = out.shape[1]
     for i in range(i0, i1):
         for k in range(n_parts):
             out[i, k] = 0.0
+    if with_votes:
+        for i in range(i0, i1):
+            for k in range(n_parts):
+                vote_count[i, k] = 0.0
+                for a in range(3):
+                    votes[i, k, a] = 0.0
     for t in range(roots.shape[0]):
         for i in range(i0, i1):
             r = rows[i]
@@ -134,25 +164,46 @@ def _classify_chunk(img, i0, i1, rows, cols, heights, nodes, info, offsets, heig
                             roots[t], bits, background, clip)
             for k in range(n_parts):
                 out[i, k] += np.float32(leaves[leaf, k + 1])
+            if with_votes:
+                p = leaf_part[leaf]
+                if p >= 0:
+                    for a in range(3):
+                        votes[i, p, a] += leaf_offsets[leaf, a]
+                    vote_count[i, p] += 1.0
+                    q = twin[p]
+                    if q != p:
+                        for a in range(3):
+                            votes[i, q, a] += leaf_offsets[leaf, a]
+                        vote_count[i, q] += 1.0
     for i in range(i0, i1):
         for k in range(n_parts):
             out[i, k] *= scale
+    if with_votes:
+        for i in range(i0, i1):
+            for k in range(n_parts):
+                m = vote_count[i, k]
+                for a in range(3):
+                    votes[i, k, a] = votes[i, k, a] / m if m > 0 else np.nan
 
 
 @pjit
 def _classify(img, rows, cols, heights, n, nodes, info, offsets, height_row, bits, roots, leaves,
-              scale, background, clip, out):
+              scale, background, clip, leaf_part, leaf_offsets, twin, with_votes, out, votes,
+              vote_count):
     for q in prange((n + CHUNK - 1) // CHUNK):
         _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, heights, nodes, info,
-                        offsets, height_row, bits, roots, leaves, scale, background, clip, out)
+                        offsets, height_row, bits, roots, leaves, scale, background, clip,
+                        leaf_part, leaf_offsets, twin, with_votes, out, votes, vote_count)
 
 
 @jit
 def _classify_serial(img, rows, cols, heights, n, nodes, info, offsets, height_row, bits, roots,
-                     leaves, scale, background, clip, out):
+                     leaves, scale, background, clip, leaf_part, leaf_offsets, twin, with_votes,
+                     out, votes, vote_count):
     for q in range((n + CHUNK - 1) // CHUNK):
         _classify_chunk(img, q * CHUNK, min(n, (q + 1) * CHUNK), rows, cols, heights, nodes, info,
-                        offsets, height_row, bits, roots, leaves, scale, background, clip, out)
+                        offsets, height_row, bits, roots, leaves, scale, background, clip,
+                        leaf_part, leaf_offsets, twin, with_votes, out, votes, vote_count)
 
 
 @pjit
@@ -223,8 +274,10 @@ def classify_pixels(forest: Forest, depth: np.ndarray, mask: np.ndarray,
     kernel = _classify if ws.parallel else _classify_serial
     kernel(ws.probe, ws.rows, ws.cols, ws.heights, n, cf.nodes, cf.info, cf.offsets, cf.height_row,
            cf.feature_bits, cf.roots, cf.leaves, scale, background, np.float32(forest.feature_clip),
-           ws.probs)
-    return PartProbabilities(ws.rows[:n], ws.cols[:n], ws.probs[:n], ws.stride)
+           cf.leaf_part, cf.leaf_offsets, TWIN, forest.has_votes, ws.probs, ws.votes,
+           ws.vote_count)
+    return PartProbabilities(ws.rows[:n], ws.cols[:n], ws.probs[:n], ws.stride,
+                             ws.votes[:n] if forest.has_votes else None)
 
 
 def predict_from_features(forest: Forest, x: np.ndarray, feature_index: np.ndarray) -> np.ndarray:
@@ -320,4 +373,4 @@ def smooth_probabilities(parts: PartProbabilities, workspace: ForestWorkspace,
     c0 = (int(parts.cols.min()) // s) * s
     _smooth_grid(ws.probe, parts.rows, parts.cols, n, parts.probs, s, r0, c0, ws.grid,
                  np.float32(max_dz), ws.smoothed)
-    return PartProbabilities(parts.rows, parts.cols, ws.smoothed[:n], s)
+    return PartProbabilities(parts.rows, parts.cols, ws.smoothed[:n], s, parts.votes)

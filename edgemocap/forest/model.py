@@ -13,13 +13,20 @@ Leaves (n_leaves, 16): distribution over background (column 0) and the 15 parts 
 label k = BODY_PARTS[k - 1]), stored quantised (uint8/uint16, value / leaf_scale is the
 probability) or float32 (leaf_scale 1). The forest's probability = mean over trees.
 
+Leaf offsets (optional, `leaf_offsets` (n_leaves, 3) float32 metres, camera frame, NaN where
+unknown): the mean offset from a training pixel's 3D point to the centre of its part, over the
+training pixels of the leaf's most probable part that reached the leaf (`edgemocap.forest.votes`).
+Each pixel then votes for where its part's centre lies, not only that it belongs to the part.
+
 A node whose u and v are both zero is a height node: its feature is the pixel's height above
 the floor (`edgemocap.forest.features`); `Forest.uses_height` says whether a forest has any.
 
-File (.npz, no pickle): format "edgemocap-forest", version 2 (version 1, the same without the
-height feature, is still read), part_names, the node fields as
+File (.npz, no pickle): format "edgemocap-forest", version 3 (version 2, the same without leaf
+offsets, and version 1, also without the height feature, are still read), part_names, the node fields as
 separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the candidate
-feature table (feature_u, feature_v, feature_height) and a JSON `meta` string (training settings).
+feature table (feature_u, feature_v, feature_height) a JSON `meta` string (training settings),
+leaf_offsets ((n_leaves, 3) int8 in steps of leaf_offset_step metres, -128 for none; (0, 3) when
+the forest has none) and leaf_offset_step.
 
 What the pixel kernel walks is `Forest.compact` (`CompactForest`, built once per loaded forest,
 ~0.1 s; the file format is unchanged): 8-byte nodes in depth-first preorder, so a node's left
@@ -45,10 +52,11 @@ import numpy as np
 from edgemocap.errors import BadFileError
 from edgemocap.forest.features import BACKGROUND_DEPTH_M, FEATURE_CLIP_M, FeatureTable
 from edgemocap.frames import BODY_PARTS
+from edgemocap.npzio import save_npz
 
 FORMAT = "edgemocap-forest"
-VERSION = 2
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 LEAF = -1
 N_COLUMNS = len(BODY_PARTS) + 1  # background + parts
 _LEAF_DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
@@ -68,6 +76,7 @@ class Forest:
     feature_table: FeatureTable | None = None
     meta: dict = field(default_factory=dict)
     feature_index: np.ndarray | None = None  # (n_nodes,) int32 row of feature_table per node
+    leaf_offsets: np.ndarray | None = None  # (n_leaves, 3) float32 metres, NaN = unknown
 
     @property
     def nodes_i(self) -> np.ndarray:
@@ -107,6 +116,10 @@ class Forest:
         internal = self.left != LEAF
         return bool(np.any(internal & ~self.nodes[:, 2:6].any(axis=1)))
 
+    @property
+    def has_votes(self) -> bool:
+        return self.leaf_offsets is not None
+
     @cached_property
     def compact(self) -> CompactForest:
         """The 8-byte-node layout the pixel kernel walks (built on first use, then kept)."""
@@ -136,6 +149,8 @@ class CompactForest:
     feature_bits: low bits of info holding the offset row. roots: (n_trees,) int32, preorder
     indices. leaves: the Forest's leaves (same rows, dtype and leaf_scale).
     height_row: the offsets row of the height feature (all zero), -1 when no node uses it.
+    leaf_part: (n_leaves,) int32, the part (0..14) a leaf's offset points to the centre of, -1
+    for a leaf without one; leaf_offsets: (n_leaves, 3) float32 (zeros where leaf_part is -1).
     """
 
     nodes: np.ndarray
@@ -144,6 +159,8 @@ class CompactForest:
     roots: np.ndarray
     leaves: np.ndarray
     height_row: int = -1
+    leaf_part: np.ndarray | None = None
+    leaf_offsets: np.ndarray | None = None
 
     @property
     def info(self) -> np.ndarray:
@@ -207,8 +224,21 @@ def compact_forest(forest: Forest) -> CompactForest:
     nodes.view(np.int32)[:, 1] = info.astype(np.int32)
     zero_rows = np.flatnonzero(~offsets.any(axis=1))
     height_row = int(zero_rows[0]) if forest.uses_height and zero_rows.size else -1
+    leaf_part, leaf_offsets = leaf_votes(forest)
     return CompactForest(nodes, offsets, bits, new_index[forest.roots].astype(np.int32),
-                         np.ascontiguousarray(forest.leaves), height_row)
+                         np.ascontiguousarray(forest.leaves), height_row, leaf_part, leaf_offsets)
+
+
+def leaf_votes(forest: Forest) -> tuple[np.ndarray, np.ndarray]:
+    """(leaf_part (n_leaves,) int32, leaf_offsets (n_leaves, 3) float32) as `CompactForest`
+    holds them: the part a leaf votes for is its most probable one, -1 without an offset."""
+    n_leaves = forest.leaves.shape[0]
+    if forest.leaf_offsets is None:
+        return np.full(n_leaves, -1, np.int32), np.zeros((n_leaves, 3), np.float32)
+    known = np.all(np.isfinite(forest.leaf_offsets), axis=1)
+    part = np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
+    return (np.where(known, part, -1).astype(np.int32),
+            np.ascontiguousarray(np.where(known[:, None], forest.leaf_offsets, 0.0), np.float32))
 
 
 def _pack(left, right, u, v, threshold) -> np.ndarray:
@@ -335,16 +365,16 @@ def merge_forests(forests: list[Forest], meta: dict | None = None) -> Forest:
                   np.concatenate([f.leaves for f in forests]), first.leaf_scale,
                   first.background_depth, first.feature_clip, first.part_names,
                   first.feature_table, dict(meta if meta is not None else first.meta),
-                  np.concatenate(feats).astype(np.int32) if len(feats) == len(forests) else None)
+                  np.concatenate(feats).astype(np.int32) if len(feats) == len(forests) else None,
+                  np.concatenate([f.leaf_offsets for f in forests])
+                  if all(f.has_votes for f in forests) else None)
 
 
 def save_forest(forest: Forest, path: str | os.PathLike) -> None:
-    """Write a forest .npz (see module doc). Overwrites `path`."""
+    """Write a forest .npz (see module doc) to exactly `path` (np.savez would add ".npz" to any
+    other name), atomically and byte-for-byte reproducibly (`edgemocap.npzio`)."""
     table = forest.feature_table
-    np.savez_compressed(
-        path,
-        format=np.array(FORMAT),
-        version=np.array(VERSION, np.int32),
+    save_npz(path, FORMAT, VERSION, dict(
         part_names=np.array(forest.part_names),
         left=forest.left.copy(),
         right=forest.right.copy(),
@@ -362,7 +392,21 @@ def save_forest(forest: Forest, path: str | os.PathLike) -> None:
         meta=np.array(json.dumps(forest.meta)),
         feature_index=(forest.feature_index if forest.feature_index is not None
                        else np.zeros(0, np.int32)),
-    )
+        leaf_offsets=_quantise_offsets(forest.leaf_offsets) if forest.has_votes
+        else np.zeros((0, 3), np.int8),
+        leaf_offset_step=np.array(OFFSET_STEP_M, np.float64),
+    ))
+
+
+# Leaf offsets in the file: int8 steps of 2.5 mm (+-0.3175 m; the shipped forest's largest is
+# 0.35 m, its 99.9th percentile 0.26 m), -128 for none: 3.5 MB where float16 took 7 MB.
+OFFSET_STEP_M = 0.0025
+_NO_OFFSET = -128
+
+
+def _quantise_offsets(offsets: np.ndarray) -> np.ndarray:
+    steps = np.clip(np.rint(np.nan_to_num(offsets, nan=0.0) / OFFSET_STEP_M), -127, 127)
+    return np.where(np.isnan(offsets), _NO_OFFSET, steps).astype(np.int8)
 
 
 _REQUIRED = {
@@ -436,6 +480,17 @@ def load_forest(path: str | os.PathLike) -> Forest:
     fidx = fidx.astype(np.int32) if fidx is not None and fidx.shape == (n,) else None
     if int(data["version"]) == 1 and np.any(~is_leaf & ~np.concatenate([u, v], axis=1).any(axis=1)):
         raise bad("a version-1 forest has a node without offsets (corrupt)")
+    offsets = data.get("leaf_offsets")
+    if offsets is not None and offsets.shape[0] == 0:
+        offsets = None
+    if offsets is not None:
+        if offsets.shape != (leaves.shape[0], 3) or offsets.dtype != np.int8:
+            raise bad(f"leaf_offsets must be ({leaves.shape[0]}, 3) int8, one row per leaf")
+        step = float(data.get("leaf_offset_step", np.nan))
+        if not 0 < step <= 0.01:
+            raise bad("leaf_offset_step must be a step of at most 1 cm")
+        none = np.any(offsets == _NO_OFFSET, axis=1)
+        offsets = np.where(none[:, None], np.nan, offsets * step).astype(np.float32)
     return Forest(_pack(left, right, u, v, thr), roots.astype(np.int32), leaves, scale,
                   float(data["background_depth"]), float(data["feature_clip"]), BODY_PARTS,
-                  table, meta, fidx)
+                  table, meta, fidx, offsets)

@@ -26,6 +26,7 @@ from edgemocap.calibration.skeleton_prior import (
 )
 from edgemocap.frames import CameraIntrinsics
 from edgemocap.posedb import PoseDatabase, apply_heading
+from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.skeleton import Skeleton
 
@@ -60,10 +61,12 @@ def tpose(rng: np.random.Generator) -> np.ndarray:
 
 def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0,
                    ranges: ViewRanges = ViewRanges(), exclude_motions: tuple[str, ...] = (),
-                   intrinsics: CameraIntrinsics | None = None
-                   ) -> Iterator[tuple[np.ndarray, np.ndarray, CameraIntrinsics, np.ndarray]]:
+                   intrinsics: CameraIntrinsics | None = None, part_centres: bool = False
+                   ) -> Iterator[tuple]:
     """Yield (depth float32 metres, labels uint8, intrinsics, floor plane) for `n_views` random
-    views; the floor plane (4,) is in the camera frame as `Segmentation.floor_plane`."""
+    views; the floor plane (4,) is in the camera frame as `Segmentation.floor_plane`.
+    part_centres: yield a fifth item too, each part's centre on the rendered body (15, 3),
+    camera frame (`Primitives.part_centres`: what the forest's leaf offsets point to)."""
     rng = np.random.default_rng(seed)
     intrinsics = intrinsics or CameraIntrinsics.kinect_default()
     allowed = np.flatnonzero(~np.isin(np.asarray(db.motions)[db.motion_id],
@@ -106,7 +109,11 @@ def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0
         depth, labels = renderer.render(prims)
         depth = sensor.apply(depth, rng)
         labels = np.where(depth > 0, labels, 0).astype(np.uint8)
-        yield depth, labels, intrinsics, floor_plane_of(camera)
+        if part_centres:
+            centres = transform_points(camera.camera_from_world, prims.part_centres())
+            yield depth, labels, intrinsics, floor_plane_of(camera), centres
+        else:
+            yield depth, labels, intrinsics, floor_plane_of(camera)
 
 
 def floor_plane_of(camera: Camera) -> np.ndarray:

@@ -1,0 +1,101 @@
+"""Leaf offsets: where a forest's pixels say their part's centre lies (Girshick et al. 2011).
+
+A classification forest says which part a pixel belongs to; mean-shift over the part's pixels
+then finds the mode of its *visible surface*, which sits off the part's centre by however much
+of the part the camera sees (a lower leg seen from the side, a forearm half behind the body).
+Pushing the mode back along its ray by a fixed radius (Shotton et al.) corrects the depth, not
+that sideways shift. Here each leaf also keeps the mean offset, camera frame, from the 3D points
+of the training pixels that reached it to the centre of their part (the volume centroid of the
+part on the rendered body, `Primitives.part_centres`), over the pixels of the leaf's most
+probable part; a leaf with fewer than `MIN_PIXELS` of them keeps none. At run time each pixel
+votes for its part's centre (`PartProbabilities.votes`) and mean-shift runs over the votes
+(`edgemocap.markers`).
+
+The offsets are learned after the trees are fitted, on renders of their own (the trees' leaves
+are small: fitted pixels would give an optimistic offset), by walking the trees: no refit.
+Measured (prototype with the shipped forest, 8,000 views, `tools/eval_forest.py`, 40 frames,
+markers to the part centres, median / 90th percentile): tuning motions 4.6 / 16.1 cm ->
+4.2 / 14.6 cm; held-out 4.1 / 15.9 -> 3.7 / 14.2 cm. What is left is mostly left/right errors
+seen side-on and from behind, which offsets cannot correct.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.forest.features import BACKGROUND_DEPTH_M, probe_image
+from edgemocap.forest.kernel import _leaf_of
+from edgemocap.forest.model import Forest
+
+MIN_PIXELS = 3  # fewer training pixels of its part than this: the leaf keeps no offset
+STRIDE = 2  # pixel grid of the renders used (the tracker's)
+
+
+@jit
+def _accumulate(img, rows, cols, points, labels, centres, nodes, info, offsets, bits, roots,
+                background, clip, leaf_top, sums, counts):
+    """For each pixel and tree: if the leaf's most probable part is the pixel's own, add the
+    pixel's offset to its part centre to the leaf's sum."""
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        c = cols[i]
+        k = labels[i]
+        for t in range(roots.shape[0]):
+            leaf = _leaf_of(img, r, c, img[r, c], 0.0, nodes, info, offsets, -1, roots[t], bits,
+                            background, clip)
+            if leaf_top[leaf] != k:
+                continue
+            for a in range(3):
+                sums[leaf, a] += centres[k, a] - points[i, a]
+            counts[leaf] += 1.0
+
+
+def learn_leaf_offsets(forest: Forest, views: Iterable,
+                       progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, dict]:
+    """(leaf_offsets (n_leaves, 3) float32, NaN where unknown; meta) from labelled renders.
+
+    views: (depth (H, W) float32 metres, labels (H, W) uint8 0..15, intrinsics, floor plane,
+    part centres (15, 3) camera frame) as `training_views(..., part_centres=True)` yields them.
+    The forest must not use the height feature (the shipped ones do not).
+    """
+    if forest.uses_height:
+        raise ValueError("leaf offsets are learned for forests without the height feature")
+    cf = forest.compact
+    n_leaves = forest.leaves.shape[0]
+    leaf_top = np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
+    sums = np.zeros((n_leaves, 3))
+    counts = np.zeros(n_leaves)
+    n_views = n_pixels = 0
+    t0 = time.perf_counter()
+    for depth, labels, intrinsics, _floor, centres in views:
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+        mask = (labels > 0) & (depth > 0)
+        rows, cols = np.nonzero(mask[::STRIDE, ::STRIDE])
+        rows, cols = (rows * STRIDE).astype(np.int32), (cols * STRIDE).astype(np.int32)
+        part = labels[rows, cols].astype(np.int32) - 1
+        known = np.all(np.isfinite(centres), axis=1)[part]  # a part the body model lacks
+        rows, cols, part = rows[known], cols[known], part[known]
+        z = depth[rows, cols].astype(np.float64)
+        points = np.stack([(cols - intrinsics.cx) * z / intrinsics.fx,
+                           (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1)
+        probe = probe_image(depth, mask, background=BACKGROUND_DEPTH_M)
+        _accumulate(probe, rows, cols, points, part, np.ascontiguousarray(centres, np.float64),
+                    cf.nodes, cf.info, cf.offsets, cf.feature_bits, cf.roots,
+                    np.float32(forest.background_depth), np.float32(forest.feature_clip),
+                    leaf_top, sums, counts)
+        n_views += 1
+        n_pixels += rows.size
+        if progress is not None:
+            progress(n_views)
+    learned = counts >= MIN_PIXELS
+    leaf_offsets = np.full((n_leaves, 3), np.nan, np.float32)
+    leaf_offsets[learned] = (sums[learned] / counts[learned, None]).astype(np.float32)
+    meta = {"offset_views": n_views, "offset_pixels": int(n_pixels),
+            "offset_min_pixels": MIN_PIXELS,
+            "leaves_with_offset": round(float(learned.mean()), 4),
+            "offset_s": round(time.perf_counter() - t0, 1)}
+    return leaf_offsets, meta
