@@ -13,10 +13,13 @@ votes for its part's centre (`PartProbabilities.votes`) and mean-shift runs over
 
 The offsets are learned after the trees are fitted, on renders of their own (the trees' leaves
 are small: fitted pixels would give an optimistic offset), by walking the trees: no refit.
-Measured (prototype with the shipped forest, 8,000 views, `tools/eval_forest.py`, 40 frames,
+Measured with the shipped forest (offsets from 8,000 views; `tools/eval_forest.py --frames 40`,
 markers to the part centres, median / 90th percentile): tuning motions 4.6 / 16.1 cm ->
-4.2 / 14.6 cm; held-out 4.1 / 15.9 -> 3.7 / 14.2 cm. What is left is mostly left/right errors
-seen side-on and from behind, which offsets cannot correct.
+4.2 / 14.5 cm; held-out 4.1 / 15.9 -> 3.8 / 14.1 cm (as tracked, `--tracked --frames 120`:
+3.9 / 13.3 -> 3.5 / 10.9 cm). What is left is mostly left/right errors seen side-on and from
+behind, which offsets cannot correct. Tracking: `edgemocap.markers.USE_VOTES`. Cost, interleaved frame by frame
+in one process on the bundled walk against the same forest without offsets: forest stage
+x1.05-1.07, markers x1.04-1.07, whole frame x0.98 (within the box's noise); file +2.7 MB.
 """
 
 from __future__ import annotations
