@@ -447,15 +447,15 @@ def _centroids(d, lab):
 def test_leaf_offsets_are_the_mean_offset_to_the_part_centre(scenes, fitted):
     """learn_leaf_offsets against a plain computation with scikit-learn's leaf ids: per leaf,
     the mean of (centre of the pixel's part - pixel point) over the pixels of the leaf's most
-    probable part, NaN for leaves with fewer than MIN_PIXELS of them."""
-    from edgemocap.forest.votes import MIN_PIXELS, STRIDE, learn_leaf_offsets
+    probable part, NaN for leaves with fewer than MIN_PIXELS of them or whose offsets spread
+    more than MAX_SPREAD_M (RMS about their mean)."""
+    from edgemocap.forest.votes import MAX_SPREAD_M, MIN_PIXELS, STRIDE, learn_leaf_offsets
 
     forest = export_sklearn_forest(fitted, TABLE)
     views = [(d, lab, INTR, None, _centroids(d, lab)) for d, lab, _ in scenes[10:13]]
     got, meta = learn_leaf_offsets(forest, iter(views))
     top = np.argmax(forest.leaves[:, 1:], axis=1)
-    sums = np.zeros((forest.leaves.shape[0], 3))
-    counts = np.zeros(forest.leaves.shape[0])
+    offsets_of = [[] for _ in range(forest.leaves.shape[0])]
     for d, lab, _, _, centres in views:
         rows, cols = _stride_pixels(lab, d, STRIDE)
         x = feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE)
@@ -463,11 +463,19 @@ def test_leaf_offsets_are_the_mean_offset_to_the_part_centre(scenes, fitted):
         pts = np.stack([(cols - INTR.cx) * z / INTR.fx, (rows - INTR.cy) * z / INTR.fy, z], 1)
         part = lab[rows, cols].astype(int) - 1
         for t_leaves in _sklearn_leaf_rows(forest, fitted, x).T:
-            own = top[t_leaves] == part
-            np.add.at(sums, t_leaves[own], centres[part[own]] - pts[own])
-            np.add.at(counts, t_leaves[own], 1)
-    want = np.where((counts >= MIN_PIXELS)[:, None], sums / np.maximum(counts, 1)[:, None], np.nan)
+            for i in np.flatnonzero(top[t_leaves] == part):
+                offsets_of[t_leaves[i]].append(centres[part[i]] - pts[i])
+    want = np.full((forest.leaves.shape[0], 3), np.nan)
+    spread_out = 0
+    for leaf, offs in enumerate(offsets_of):
+        if len(offs) >= MIN_PIXELS:
+            offs = np.array(offs)
+            if np.sqrt(np.mean(np.sum((offs - offs.mean(axis=0)) ** 2, axis=1))) <= MAX_SPREAD_M:
+                want[leaf] = offs.mean(axis=0)
+            else:
+                spread_out += 1
     np.testing.assert_allclose(got, want, atol=1e-5)
+    assert spread_out > 0  # the spread rule is exercised
     assert 0.05 < meta["leaves_with_offset"] < 1 and meta["offset_views"] == 3
     assert np.nanmax(np.abs(got)) < 1.0  # offsets within a part, not across the room
 

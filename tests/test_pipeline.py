@@ -241,24 +241,23 @@ def test_markers_are_told_when_no_floor_is_in_view(tracker, walk_scene, walk_fra
 
 def test_markers_come_from_the_bundled_forests_votes(tracker, walk_scene, walk_frames):
     """The bundled forest has leaf offsets and the tracker hands its pixels' votes to mean-shift
-    (the markers are those of `find_markers` with the votes). On the bundled walk the votes
-    bring the lower-leg markers nearer the parts' centres on the rendered body than the surface
-    modes pushed back (measured, 12 frames: median 8.0 against 11.0 cm); the upper legs and head,
-    whose push-back fits this body's girth, they leave 1 cm further off
-    (`edgemocap.forest.votes`)."""
+    (its markers are those of `find_markers` with the votes). The votes come from bodies of every
+    build seen from every side; a fixed push-back fits one girth. On the bundled walk turning in
+    place at 90 deg/s with a heavy build (girth 1.3) the voted markers lie nearer the parts'
+    centres on the rendered body than the surface modes pushed back (measured, 24 frames:
+    median 2.6 against 3.7 cm, mean 4.6 against 5.5 cm; with the default build facing the
+    camera the push-back's median is the better one, 2.3 against 2.7 cm, the means 4.1 / 4.2)."""
+    from edgemocap.body.model import BodyShape
     from edgemocap.body.scene import scene_body
-    from edgemocap.frames import PART_INDEX
+    from edgemocap.evaluation import turning
     from edgemocap.markers import find_markers
     from edgemocap.skeleton.joints import transform_points
 
     assert tracker.forest.has_votes
-    body = scene_body(walk_scene)
     intr = walk_scene.camera.intrinsics
-    legs = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
-    voted, surface = [], []
     tracker.reset()
     previous = None
-    for i, (depth, _labels, _truth, t) in enumerate(walk_frames[:12]):
+    for i, (depth, _labels, _truth, t) in enumerate(walk_frames[:6]):
         obs = tracker.observe(DepthFrame(depth, intr, i, t))
         parts = obs.parts
         assert parts.votes is not None and parts.votes.shape == (parts.n, 15, 3)
@@ -266,19 +265,32 @@ def test_markers_come_from_the_bundled_forests_votes(tracker, walk_scene, walk_f
                                   previous, votes=parts.votes)
         np.testing.assert_array_equal(obs.markers_camera.positions, as_tracked.positions)
         previous = obs.markers_camera
+
+    heavy = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=N_FRAMES,
+                           shape=BodyShape(girth=1.3))
+    heavy = turning(heavy, 90.0)
+    heavy = replace(heavy, camera=frame_camera(heavy))
+    body = scene_body(heavy)
+    intr = heavy.camera.intrinsics
+    voted, surface = [], []
+    tracker.reset()
+    for i, (depth, _labels, _truth, t) in enumerate(render_scene(heavy, "kinect", seed=3)):
+        parts = tracker.observe(DepthFrame(depth, intr, i, t)).parts
         plain = find_markers(parts.rows, parts.cols, parts.probs, depth, intr, parts.stride)
         votes = find_markers(parts.rows, parts.cols, parts.probs, depth, intr, parts.stride,
                              votes=parts.votes)
-        centres = transform_points(walk_scene.camera.camera_from_world,
-                                   body.primitives(walk_scene.poses[i]).part_centres())
-        both = (plain.present & votes.present)[legs]
-        voted.append(np.linalg.norm(votes.positions - centres, axis=1)[legs][both])
-        surface.append(np.linalg.norm(plain.positions - centres, axis=1)[legs][both])
+        centres = transform_points(heavy.camera.camera_from_world,
+                                   body.primitives(heavy.poses[i]).part_centres())
+        both = plain.present & votes.present
+        voted.append(np.linalg.norm(votes.positions - centres, axis=1)[both])
+        surface.append(np.linalg.norm(plain.positions - centres, axis=1)[both])
     voted, surface = np.concatenate(voted), np.concatenate(surface)
-    assert voted.size >= 20
-    # the median: both ways share the frames where a leg's pixels went to the other leg (40 cm)
-    print(f"lower legs: voted {100 * np.median(voted):.1f} cm, surface {100 * np.median(surface):.1f} cm")
-    assert np.median(voted) < 0.9 * np.median(surface)
+    print(f"heavy build turning: voted median {100 * np.median(voted):.1f} mean "
+          f"{100 * np.mean(voted):.1f} cm, surface {100 * np.median(surface):.1f} / "
+          f"{100 * np.mean(surface):.1f} cm")
+    assert voted.size >= 300
+    assert np.median(voted) < 0.85 * np.median(surface)
+    assert np.mean(voted) < 0.92 * np.mean(surface)
 
 
 def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):

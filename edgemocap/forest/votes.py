@@ -13,13 +13,24 @@ votes for its part's centre (`PartProbabilities.votes`) and mean-shift runs over
 
 The offsets are learned after the trees are fitted, on renders of their own (the trees' leaves
 are small: fitted pixels would give an optimistic offset), by walking the trees: no refit.
+A leaf whose offsets spread more than MAX_SPREAD_M (RMS about their mean: the leaf holds pixels
+of different places on the part) keeps none either, and its pixels are pushed back.
+
 Measured with the shipped forest (offsets from 8,000 views; `tools/eval_forest.py --frames 40`,
 markers to the part centres, median / 90th percentile): tuning motions 4.6 / 16.1 cm ->
-4.2 / 14.5 cm; held-out 4.1 / 15.9 -> 3.8 / 14.1 cm (as tracked, `--tracked --frames 120`:
-3.9 / 13.3 -> 3.5 / 10.9 cm). What is left is mostly left/right errors seen side-on and from
-behind, which offsets cannot correct. Tracking: `edgemocap.markers.USE_VOTES`. Cost, interleaved frame by frame
-in one process on the bundled walk against the same forest without offsets: forest stage
-x1.05-1.07, markers x1.04-1.07, whole frame x0.98 (within the box's noise); file +2.7 MB.
+3.7 / 14.7 cm; held-out 4.1 / 15.9 -> 3.5 / 15.0 cm (as tracked, `--tracked --frames 120`:
+3.9 / 13.3 -> 3.4 / 12.6 cm). Without the spread rule (every leaf with MIN_PIXELS voting):
+tuning 4.2 / 14.5, held-out 3.8 / 14.1, tracked 3.5 / 10.9 cm, but tracking was worse; the rule
+was chosen on the tuning motions tracked (14 x 120 frames, MPJPE mm, on a treadmill / turning
+at 90 deg/s / crossing the room / back start): 39.3 / 64.8 / 64.3 / 73.7 without it, 37.8 /
+62.9 / 63.3 / 62.9 at 8 cm (spread 6 / 8 / 10 cm, a prototype's offsets, marker metric:
+tuning median 3.7 / 3.7 / 3.7, p90 15.1 / 14.6 / 14.7 cm). What is left is mostly left/right
+errors seen side-on and from behind, which offsets cannot correct. Tracking:
+`edgemocap.markers.USE_VOTES`.
+
+Cost, interleaved frame by frame in one process on the bundled walk against the same forest
+without offsets: forest stage x1.05-1.07, markers x1.04-1.07, whole frame x0.98 (within the
+box's noise; measured before the spread rule, which leaves fewer votes); file +1.9 MB.
 """
 
 from __future__ import annotations
@@ -35,12 +46,13 @@ from edgemocap.forest.kernel import _leaf_of
 from edgemocap.forest.model import Forest
 
 MIN_PIXELS = 3  # fewer training pixels of its part than this: the leaf keeps no offset
+MAX_SPREAD_M = 0.08  # offsets further apart than this (RMS about their mean): none either
 STRIDE = 2  # pixel grid of the renders used (the tracker's)
 
 
 @jit
 def _accumulate(img, rows, cols, points, labels, centres, nodes, info, offsets, bits, roots,
-                background, clip, leaf_top, sums, counts):
+                background, clip, leaf_top, sums, squares, counts):
     """For each pixel and tree: if the leaf's most probable part is the pixel's own, add the
     pixel's offset to its part centre to the leaf's sum."""
     for i in range(rows.shape[0]):
@@ -53,12 +65,15 @@ def _accumulate(img, rows, cols, points, labels, centres, nodes, info, offsets, 
             if leaf_top[leaf] != k:
                 continue
             for a in range(3):
-                sums[leaf, a] += centres[k, a] - points[i, a]
+                o = centres[k, a] - points[i, a]
+                sums[leaf, a] += o
+                squares[leaf, a] += o * o
             counts[leaf] += 1.0
 
 
 def learn_leaf_offsets(forest: Forest, views: Iterable,
-                       progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, dict]:
+                       progress: Callable[[int], None] | None = None,
+                       max_spread_m: float = MAX_SPREAD_M) -> tuple[np.ndarray, dict]:
     """(leaf_offsets (n_leaves, 3) float32, NaN where unknown; meta) from labelled renders.
 
     views: (depth (H, W) float32 metres, labels (H, W) uint8 0..15, intrinsics, floor plane,
@@ -71,6 +86,7 @@ def learn_leaf_offsets(forest: Forest, views: Iterable,
     n_leaves = forest.leaves.shape[0]
     leaf_top = np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
     sums = np.zeros((n_leaves, 3))
+    squares = np.zeros((n_leaves, 3))
     counts = np.zeros(n_leaves)
     n_views = n_pixels = 0
     t0 = time.perf_counter()
@@ -89,16 +105,20 @@ def learn_leaf_offsets(forest: Forest, views: Iterable,
         _accumulate(probe, rows, cols, points, part, np.ascontiguousarray(centres, np.float64),
                     cf.nodes, cf.info, cf.offsets, cf.feature_bits, cf.roots,
                     np.float32(forest.background_depth), np.float32(forest.feature_clip),
-                    leaf_top, sums, counts)
+                    leaf_top, sums, squares, counts)
         n_views += 1
         n_pixels += rows.size
         if progress is not None:
             progress(n_views)
-    learned = counts >= MIN_PIXELS
+    mean = sums / np.maximum(counts, 1.0)[:, None]
+    # RMS distance of the leaf's offsets from their mean
+    spread = np.sqrt(np.maximum(squares / np.maximum(counts, 1.0)[:, None] - mean**2, 0.0)
+                     .sum(axis=1))
+    learned = (counts >= MIN_PIXELS) & (spread <= max_spread_m)
     leaf_offsets = np.full((n_leaves, 3), np.nan, np.float32)
-    leaf_offsets[learned] = (sums[learned] / counts[learned, None]).astype(np.float32)
+    leaf_offsets[learned] = mean[learned].astype(np.float32)
     meta = {"offset_views": n_views, "offset_pixels": int(n_pixels),
-            "offset_min_pixels": MIN_PIXELS,
+            "offset_min_pixels": MIN_PIXELS, "offset_max_spread_m": max_spread_m,
             "leaves_with_offset": round(float(learned.mean()), 4),
             "offset_s": round(time.perf_counter() - t0, 1)}
     return leaf_offsets, meta
