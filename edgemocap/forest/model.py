@@ -22,9 +22,10 @@ A node whose u and v are both zero is a height node: its feature is the pixel's 
 the floor (`edgemocap.forest.features`); `Forest.uses_height` says whether a forest has any.
 
 File (.npz, no pickle): format "edgemocap-forest", version 3 (version 2, the same without leaf
-offsets, and version 1, also without the height feature, are still read), part_names, the node fields as
-separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the candidate
-feature table (feature_u, feature_v, feature_height) a JSON `meta` string (training settings),
+offsets, and version 1, also without the height feature, are still read), part_names, the node
+fields as separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the
+candidate feature table (feature_u, feature_v, feature_height), a JSON `meta` string (training
+settings),
 leaf_offsets ((n_leaves, 3) int8 in steps of leaf_offset_step metres, -128 for none; (0, 3) when
 the forest has none) and leaf_offset_step.
 
@@ -224,12 +225,12 @@ def compact_forest(forest: Forest) -> CompactForest:
     nodes.view(np.int32)[:, 1] = info.astype(np.int32)
     zero_rows = np.flatnonzero(~offsets.any(axis=1))
     height_row = int(zero_rows[0]) if forest.uses_height and zero_rows.size else -1
-    leaf_part, leaf_offsets = leaf_votes(forest)
+    leaf_part, leaf_offsets = _leaf_votes(forest)
     return CompactForest(nodes, offsets, bits, new_index[forest.roots].astype(np.int32),
                          np.ascontiguousarray(forest.leaves), height_row, leaf_part, leaf_offsets)
 
 
-def leaf_votes(forest: Forest) -> tuple[np.ndarray, np.ndarray]:
+def _leaf_votes(forest: Forest) -> tuple[np.ndarray, np.ndarray]:
     """(leaf_part (n_leaves,) int32, leaf_offsets (n_leaves, 3) float32) as `CompactForest`
     holds them: the part a leaf votes for is its most probable one, -1 without an offset."""
     n_leaves = forest.leaves.shape[0]

@@ -47,7 +47,7 @@ from edgemocap.forest.model import Forest
 
 MIN_PIXELS = 3  # fewer training pixels of its part than this: the leaf keeps no offset
 MAX_SPREAD_M = 0.08  # offsets further apart than this (RMS about their mean): none either
-STRIDE = 2  # pixel grid of the renders used (the tracker's)
+STRIDE = 2  # pixel grid of the renders used: denser than the tracker's, more pixels per leaf
 
 
 @jit
