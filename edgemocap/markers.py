@@ -87,7 +87,9 @@ NO_FLOOR_MIN_CONFIDENCE_M2 = np.array([0.0] * 13 + [0.01, 0.01])
 # all but the torso 6.60 / 39.3 / 93.9, 8.69 / 64.7 / 86.0, 8.38 / 64.3 / 81.0, 8.74 / 74.8 /
 # 84.9; all but the torso and lower arms 6.62 / 39.1 / 93.7, 8.39 / 62.0 / 86.7, 8.25 / 66.2 /
 # 80.4, 8.98 / 77.3 / 83.4 (turning swings by a few mm with single motions that lose the turn).
-# Measured before the spread rule of `edgemocap.forest.votes` (which came after), not since.
+# Measured before the spread rule of `edgemocap.forest.votes` (which came after); with it,
+# every part voting: treadmill 6.71 / 38.5 / 93.8, turning 8.55 / 64.6 / 85.8, against
+# 6.55 / 37.8 / 94.0 and 8.49 / 62.9 / 86.6 without the torso: the torso stays out.
 USE_VOTES = np.array([k != PART_INDEX["torso"] for k in range(N_PARTS)], np.bool_)
 _NO_VOTES = np.zeros((0, N_PARTS, 3), np.float32)
 _CUTOFF_SIGMAS = 3.0
