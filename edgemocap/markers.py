@@ -89,7 +89,8 @@ NO_FLOOR_MIN_CONFIDENCE_M2 = np.array([0.0] * 13 + [0.01, 0.01])
 # 80.4, 8.98 / 77.3 / 83.4 (turning swings by a few mm with single motions that lose the turn).
 # Measured before the spread rule of `edgemocap.forest.votes` (which came after); with it,
 # every part voting: treadmill 6.71 / 38.5 / 93.8, turning 8.55 / 64.6 / 85.8, against
-# 6.55 / 37.8 / 94.0 and 8.49 / 62.9 / 86.6 without the torso: the torso stays out.
+# 6.55 / 37.8 / 94.0 and 8.49 / 62.9 / 86.6 without the torso: the torso stays out. Lower
+# arms out too: treadmill 38.2, turning 59.7, but travel 68.5 (63.3) and back start 65.4 (62.9).
 USE_VOTES = np.array([k != PART_INDEX["torso"] for k in range(N_PARTS)], np.bool_)
 _NO_VOTES = np.zeros((0, N_PARTS, 3), np.float32)
 _CUTOFF_SIGMAS = 3.0
