@@ -23,7 +23,8 @@ markers to the part centres, median / 90th percentile): tuning motions 4.6 / 16.
 tuning 4.2 / 14.5, held-out 3.8 / 14.1, tracked 3.5 / 10.9 cm, but tracking was worse; the rule
 was chosen on the tuning motions tracked (14 x 120 frames, MPJPE mm, on a treadmill / turning
 at 90 deg/s / crossing the room / back start): 39.3 / 64.8 / 64.3 / 73.7 without it, 37.8 /
-62.9 / 63.3 / 62.9 at 8 cm (spread 6 / 8 / 10 cm, a prototype's offsets, marker metric:
+62.9 / 63.3 / 62.9 at 8 cm (51% of leaves vote), at 6 cm (34%) 39.2 / 61.4 on the first two
+(spread 6 / 8 / 10 cm, a prototype's offsets, marker metric:
 tuning median 3.7 / 3.7 / 3.7, p90 15.1 / 14.6 / 14.7 cm). What is left is mostly left/right
 errors seen side-on and from behind, which offsets cannot correct. Tracking:
 `edgemocap.markers.USE_VOTES`.
