@@ -473,6 +473,8 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
     z = depth[rows, cols].astype(np.float64)
     valid = z > 0
     rows, cols, z, probs = rows[valid], cols[valid], z[valid], np.asarray(probs)[valid]
+    if votes is not None:
+        votes = np.asarray(votes, np.float64)[valid]
     surface = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], axis=1)
     ray = surface / np.linalg.norm(surface, axis=1, keepdims=True)
     area = z * z * float(stride * stride) / (intr.fx * intr.fy)
@@ -485,7 +487,7 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
         push = push_back.copy()
         pts = surface
         if votes is not None and p.votes[k]:
-            vote = np.asarray(votes, np.float64)[valid, k]
+            vote = votes[:, k]
             pts = surface + np.where(np.isnan(vote), push_back[k] * ray, vote)
             push[k] = 0.0
         sel = probs[:, k] >= p.prob_threshold

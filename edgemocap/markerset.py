@@ -81,6 +81,10 @@ def mirrored_part(part: str) -> str:
     return side + part[2:] if side else part
 
 
+# per part (BODY_PARTS order), the index of its mirror (itself for head, neck and torso)
+MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
+
+
 def anchor_terms(part: str, blended: bool = True) -> tuple[tuple[str, float, float], ...]:
     """The anchor of `part` as (bone, fraction along it, weight) terms whose weighted sum it is:
     one term, or two for a blended anchor (`ANCHOR_BLENDS`; blended=False: the first alone)."""

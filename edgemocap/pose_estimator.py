@@ -38,7 +38,7 @@ from edgemocap import knn as knn_mod
 from edgemocap import prior as prior_mod
 from edgemocap.contacts import ContactParams, foot_contacts
 from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
-from edgemocap.markerset import anchor_points, mirrored_part, sole_points
+from edgemocap.markerset import MIRRORED, anchor_points, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
@@ -161,7 +161,6 @@ def _limb_rows() -> np.ndarray:
 
 _LIMB_ROWS = _limb_rows()
 # each part's index on the other side (central parts map to themselves)
-MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
 _LATERAL = MIRRORED != np.arange(len(BODY_PARTS))
 
 

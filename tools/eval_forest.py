@@ -29,7 +29,7 @@ from edgemocap.evaluation import frame_camera, room_around
 from edgemocap.frames import BODY_PARTS, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
 from edgemocap.markers import find_markers
-from edgemocap.markerset import anchor_points, mirrored_part
+from edgemocap.markerset import MIRRORED, anchor_points
 from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.tracker import Tracker, TrackerOptions
@@ -85,7 +85,7 @@ def main(argv=None):
     marker_err, anchor_err, missing, visible = [], [], np.zeros(15), np.zeros(15)
     hidden, phantom = np.zeros(15), np.zeros(15)  # parts with no pixel in view; found anyway
     part_err = [[] for _ in BODY_PARTS]
-    mirror = np.array([BODY_PARTS.index(mirrored_part(n)) for n in BODY_PARTS])
+    mirror = MIRRORED
     swapped = np.zeros(15)
     by_view = [{"frames": 0, "correct": 0, "either_side": 0, "total": 0, "err": []}
                for _ in VIEWS]

@@ -111,9 +111,7 @@ def run(args) -> int:
     def progress_for(label):
         def progress(stage, done, total):
             if stage == "features":
-                width = 30
-                filled = int(width * done / args.views)
-                sys.stderr.write(f"\r{label}rendering + features [{'#' * filled}{'.' * (width - filled)}] "
+                sys.stderr.write(f"\r{label}rendering + features {_bar(done, args.views)} "
                                  f"{done}/{args.views} views, {time.perf_counter() - t0:.0f} s")
             elif stage == "fit" and done == 0:
                 sys.stderr.write(f"\n{label}fitting (depth {args.depth}) ...")
@@ -169,8 +167,7 @@ def _with_offsets(forest, db, args, ranges, t0):
 
     def progress(done):
         if done % 100 == 0 or done == args.offset_views:
-            filled = int(30 * done / args.offset_views)
-            sys.stderr.write(f"\rleaf offsets [{'#' * filled}{'.' * (30 - filled)}] "
+            sys.stderr.write(f"\rleaf offsets {_bar(done, args.offset_views)} "
                              f"{done}/{args.offset_views} views, {time.perf_counter() - t0:.0f} s")
             if done == args.offset_views:
                 sys.stderr.write("\n")
@@ -182,6 +179,11 @@ def _with_offsets(forest, db, args, ranges, t0):
     offsets, meta = learn_leaf_offsets(forest, views, progress)
     return replace(forest, leaf_offsets=offsets,
                    meta={**forest.meta, **meta, "offset_seed": args.seed + OFFSET_SEED})
+
+
+def _bar(done: int, total: int, width: int = 30) -> str:
+    filled = int(width * done / total)
+    return f"[{'#' * filled}{'.' * (width - filled)}]"
 
 
 OFFSET_SEED = 100_000  # the offsets' renders: a seed no tree was fitted on (trees: seed + 1000 k)

@@ -35,18 +35,13 @@ import numpy as np
 from edgemocap._numba import jit, pjit, prange
 from edgemocap.forest.features import _feature, _pixel_heights, _probe_region, lowest_point_floor
 from edgemocap.forest.model import Forest
-from edgemocap.frames import BODY_PARTS, N_PARTS
+from edgemocap.frames import N_PARTS
+from edgemocap.markerset import MIRRORED
 
 CHUNK = 256  # pixels per work item: big enough to reuse a tree's top, small enough for L1
 
 
-def _twins() -> np.ndarray:
-    from edgemocap.markerset import mirrored_part
-
-    return np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS], np.int32)
-
-
-TWIN = _twins()  # per part, its left/right mirror (itself for head, neck, torso)
+TWIN = MIRRORED.astype(np.int32)  # per part, its left/right mirror (itself for head, neck, torso)
 
 
 class ForestWorkspace:

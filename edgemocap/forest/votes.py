@@ -45,6 +45,7 @@ from edgemocap._numba import jit
 from edgemocap.forest.features import BACKGROUND_DEPTH_M, probe_image
 from edgemocap.forest.kernel import _leaf_of
 from edgemocap.forest.model import Forest
+from edgemocap.markers import _backproject
 
 MIN_PIXELS = 3  # fewer training pixels of its part than this: the leaf keeps no offset
 MAX_SPREAD_M = 0.08  # offsets further apart than this (RMS about their mean): none either
@@ -99,9 +100,9 @@ def learn_leaf_offsets(forest: Forest, views: Iterable,
         part = labels[rows, cols].astype(np.int32) - 1
         known = np.all(np.isfinite(centres), axis=1)[part]  # a part the body model lacks
         rows, cols, part = rows[known], cols[known], part[known]
-        z = depth[rows, cols].astype(np.float64)
-        points = np.stack([(cols - intrinsics.cx) * z / intrinsics.fx,
-                           (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1)
+        points = np.empty((rows.size, 3))
+        _backproject(rows, cols, depth, intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                     intrinsics.cy, STRIDE, points, np.empty(rows.size))
         probe = probe_image(depth, mask, background=BACKGROUND_DEPTH_M)
         _accumulate(probe, rows, cols, points, part, np.ascontiguousarray(centres, np.float64),
                     cf.nodes, cf.info, cf.offsets, cf.feature_bits, cf.roots,
