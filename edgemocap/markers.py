@@ -59,6 +59,13 @@ from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, CameraIntrinsics, 
 # lower legs 0.07 -> 0.14 / 0.20 / 0.28 / 0.40 m: mean angle error 10.1 -> 9.6 / 9.2 / 8.8 /
 # 8.9 deg; lower arms 0.06 -> 0.12 m with it: 8.8 -> 8.7 deg, better on 6 of 7 motions;
 # upper legs 0.16 m did worse (9.0 deg).
+# Re-checked with the forest's votes (marker table re-measured; tuning, 14 x 120 frames, MPJPE
+# on a treadmill / turning / travelling / back start): lower legs 0.28 37.8 / 62.9 / 63.3 /
+# 62.9 mm, 0.18 39.0 / 76.5 / 79.2 / 63.9, 0.12 40.4 / 76.2 / 70.6 / 72.7. A narrow kernel
+# finds one leg, and on a single frame it is the wrong one in a fifth to a third of frames
+# (l_lower_leg swapped 9.6% -> 30% at 0.14 m with 2 point seeds): 29-34% of a lower leg's
+# mean-shift weight comes from the other leg's pixels (11-12% while tracking, after
+# `edgemocap.limb_sides`), and the wide kernel averages the two instead.
 BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.12, 0.12, 0.12, 0.08, 0.08, 0.08,
                         0.08, 0.28, 0.28])
 # approximate radius of each part (adult): how far the surface mode sits in front of the bone

@@ -13,6 +13,21 @@ waist, legs) on the same blob mean the forest labelled one limb both sides; the 
 previous pose predicts farther away is dropped (`drop_duplicate_sides`): a wrong marker
 costs the solver more than a missing one.
 
+Tried and not kept: a gate leaving out, while tracking, markers farther than 25 cm from where
+the last pose puts them (the forest's worst mistakes: a kick's raised shin labelled head and
+arms leaves the lower-leg marker on the standing leg; such a marker skews the KNN's rigid
+alignment, a least-squares fit over the markers). Tuning motions (14 x 120 frames, MPJPE mm
+on a treadmill / turning at 90 deg/s / crossing the room / starting from behind): without
+37.8 / 62.9 / 63.3 / 62.9; gate 0.25 m 37.0 / 57.2 / 59.6 / 60.1 (0.18 m 38.1 / 60.6 / 59.9 /
+56.5, 0.35 m 37.3 / 60.5 / 60.1 / 59.1; at most 4 far markers left out, else all kept: 37.0 /
+58.4 / 60.0 / 59.1). Held out it lost: 32.6 / 50.9 / 68.9 / 60.7 -> 32.8 / 46.8 / 103.1 / 60.1,
+two walks entering the view (02_01 108 -> 271 mm, 16_16 75 -> 194) kept a poor first pose
+that the markers correct within ~25 frames without the gate (0-3 markers far per frame,
+residual 2-5 cm: nothing tells the two cases apart). Variants: a marker far for more than 6
+frames in a row used again (tuning turning 71.7: the spinning kick 135_07 lost); no gate for
+15 frames after an initialisation (tuning 37.3 / 58.4 / 62.4 / 59.1, held-out travel 84.9);
+the gate on the KNN only (tuning 37.1 / 57.8 / 59.2 / 68.6, held-out travel 109.2).
+
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
 left/right markers lie nearer the last pose than the markers as labelled, all pairs are swapped

@@ -25,7 +25,12 @@ was chosen on the tuning motions tracked (14 x 120 frames, MPJPE mm, on a treadm
 at 90 deg/s / crossing the room / back start): 39.3 / 64.8 / 64.3 / 73.7 without it, 37.8 /
 62.9 / 63.3 / 62.9 at 8 cm (51% of leaves vote), at 6 cm (34%) 39.2 / 61.4 on the first two
 (spread 6 / 8 / 10 cm, a prototype's offsets, marker metric:
-tuning median 3.7 / 3.7 / 3.7, p90 15.1 / 14.6 / 14.7 cm). What is left is mostly left/right
+tuning median 3.7 / 3.7 / 3.7, p90 15.1 / 14.6 / 14.7 cm). A looser limit for the long parts
+only (by the leaf's top part; the same 8,000 views' sums, so the rest bit-identical) did not
+pay either: lower legs at 12 cm (53% of leaves vote) 39.3 / 71.7 / 63.5 / 66.3 mm, lower and
+upper legs at 12 cm (61%) 38.0 / 61.4 / 68.8 / 69.8, though the lower-leg markers came nearer
+their centres (tuning median 11.6 / 11.2 -> 9.5 / 10.3 cm, all parts p90 14.7 -> 14.2 cm).
+What is left is mostly left/right
 errors seen side-on and from behind, which offsets cannot correct. Tracking:
 `edgemocap.markers.USE_VOTES`.
 
