@@ -26,7 +26,11 @@ that the markers correct within ~25 frames without the gate (0-3 markers far per
 residual 2-5 cm: nothing tells the two cases apart). Variants: a marker far for more than 6
 frames in a row used again (tuning turning 71.7: the spinning kick 135_07 lost); no gate for
 15 frames after an initialisation (tuning 37.3 / 58.4 / 62.4 / 59.1, held-out travel 84.9);
-the gate on the KNN only (tuning 37.1 / 57.8 / 59.2 / 68.6, held-out travel 109.2).
+the gate on the KNN only (tuning 37.1 / 57.8 / 59.2 / 68.6, held-out travel 109.2); only
+markers whose confidence fell below 0.7 / 0.5 of the last frame's (a forest mistake should
+thin the part's support; tuning 38.3 / 62.0 / 67.1 / 60.9 and 38.3 / 61.6 / 63.9 / 62.3: the
+gains went too, so they come from gating confident markers, the same step that keeps a
+wrong pose wrong).
 
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
