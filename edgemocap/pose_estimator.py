@@ -33,9 +33,11 @@ gains went too, so they come from gating confident markers, the same step that k
 wrong pose wrong). Nor kept: a first pose only from 9 (or 11) markers or more, not 6 (a
 performer entering at the image edge was initialised from 7 markers 650 mm off, tuning walk
 02_02 crossing the room): tuning travel 63.3 -> 60.8 (60.6) mm, the other scenes unchanged;
-held-out travel 68.9 -> 79.1 mm (16_16 75 -> 146, the rest unchanged). Crossing the room,
-single motions swing the mean by 10-30 mm either way with any change at the first frames:
-judging such changes needs more motions or start points than these seven and fourteen.
+held-out travel 68.9 -> 79.1 mm (16_16 75 -> 146, the rest unchanged); 8 database matches
+tried as first poses, not 3 (`init_candidates`): tuning 37.8 / 62.9 / 63.1 / 63.7. Crossing
+the room, single motions swing the mean by 10-30 mm either way with any change at the first
+frames: judging such changes needs more motions or start points than these seven and
+fourteen.
 
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
