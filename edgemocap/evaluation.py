@@ -271,7 +271,21 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                      np.array(angle_err), np.array(joint_err), timings)
 
 
+def mean_rows(rows: list[dict]) -> list[dict]:
+    """One row per condition (in order of first appearance): the runs' means of tracked %,
+    angle error, MPJPE, mAP and ms/frame; frames summed; `runs` counts them."""
+    out = []
+    for condition in dict.fromkeys(r["condition"] for r in rows):
+        mine = [r for r in rows if r["condition"] == condition]
+        mean = {k: float(np.mean([r[k] for r in mine]))
+                for k in ("tracked_pct", "angle_err_deg", "mpjpe_mm", "map10_pct", "total_ms")}
+        out.append({"motion": f"mean of {len(mine)}", "condition": condition, "runs": len(mine),
+                    "frames": sum(r["frames"] for r in mine), **mean})
+    return out
+
+
 def markdown_table(rows: list[dict]) -> str:
+    """The runs, then each condition's mean over them (`mean_rows`)."""
     head = ("| motion | condition | frames | tracked % | angle err (deg) | worst joint (deg) "
             "| MPJPE (mm) | mAP@10cm % | ms/frame |")
     lines = [head, "|" + "---|" * 9]
@@ -280,6 +294,11 @@ def markdown_table(rows: list[dict]) -> str:
                      f"{r['tracked_pct']:.0f} | {r['angle_err_deg']:.2f} | "
                      f"{r['worst_joint']} {r['worst_joint_deg']:.1f} | {r['mpjpe_mm']:.0f} | "
                      f"{r['map10_pct']:.1f} | {r['total_ms']:.1f} |")
+    for m in mean_rows(rows):
+        lines.append(f"| **{m['motion']}** | {m['condition']} | {m['frames']} | "
+                     f"{m['tracked_pct']:.0f} | **{m['angle_err_deg']:.2f}** | | "
+                     f"**{m['mpjpe_mm']:.1f}** | **{m['map10_pct']:.1f}** | "
+                     f"{m['total_ms']:.1f} |")
     return "\n".join(lines)
 
 

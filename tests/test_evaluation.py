@@ -149,3 +149,44 @@ def test_plots_are_written_with_an_untracked_frame(tmp_path):
         paths = save_plots([result], tmp_path)
     assert [p.name for p in paths] == ["per_joint_angle_error.png", "angle_error_over_time.png"]
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_eval_command_runs_each_motion_with_several_noise_seeds_and_averages(tmp_path, capsys):
+    """`edgemocap eval --seeds N`: each motion tracked N times with sensor-noise seeds 0..N-1
+    (the renders differ), the table ending with each condition's mean over every run."""
+    import json
+
+    from edgemocap.cli import main
+    from edgemocap.evaluation import mean_rows
+
+    out = tmp_path / "eval"
+    assert main(["eval", "--mocap", str(DATA), "--motions", "demo_walk.amc", "--frames", "4",
+                 "--seeds", "2", "--experiment", "crossval", "-o", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["motion"] for r in rows] == ["demo_walk.amc (noise seed 0)",
+                                           "demo_walk.amc (noise seed 1)"]
+    assert rows[0]["mpjpe_mm"] != rows[1]["mpjpe_mm"]  # two noise draws, not one run twice
+    (mean,) = mean_rows(rows)
+    assert mean["runs"] == 2 and mean["frames"] == 8
+    assert mean["mpjpe_mm"] == pytest.approx((rows[0]["mpjpe_mm"] + rows[1]["mpjpe_mm"]) / 2)
+    table = (out / "results.md").read_text()
+    assert "| **mean of 2** | all three terms | 8 |" in table
+    assert f"**{mean['mpjpe_mm']:.1f}**" in table
+    assert main(["eval", "--mocap", str(DATA), "--motions", "demo_walk.amc", "--seeds", "0",
+                 "-o", str(out)]) == 2
+    assert "--seeds must be 1 or more" in capsys.readouterr().err
+
+
+def test_mean_rows_average_each_condition_over_its_runs():
+    from edgemocap.evaluation import mean_rows
+
+    def row(condition, mpjpe, frames=10):
+        return {"motion": "m", "condition": condition, "frames": frames, "tracked_pct": 100.0,
+                "angle_err_deg": mpjpe / 10, "mpjpe_mm": mpjpe, "map10_pct": 90.0,
+                "total_ms": 5.0}
+
+    means = mean_rows([row("a", 30), row("b", 50), row("a", 40, frames=20)])
+    assert [m["condition"] for m in means] == ["a", "b"]
+    assert means[0]["mpjpe_mm"] == 35 and means[0]["runs"] == 2 and means[0]["frames"] == 30
+    assert means[0]["angle_err_deg"] == pytest.approx(3.5)
+    assert means[1]["mpjpe_mm"] == 50 and means[1]["runs"] == 1

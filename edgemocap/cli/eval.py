@@ -5,12 +5,15 @@
 --feed labels / anchors: the same with a perfect forest / perfect markers (the error split).
 --travel keeps the motions' travel across the room; --turn DEG_PER_S turns the performers;
 --start-heading 180 starts them with their back to the camera.
-Prints a Markdown table, writes it and PNG plots to --output.
+--seeds N runs each motion with N sensor-noise seeds (the means then cover all runs).
+Prints a Markdown table (the runs, then each condition's mean), writes it and PNG plots to
+--output.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from edgemocap.errors import BadFileError
@@ -37,6 +40,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--turn", type=float, default=0.0, metavar="DEG_PER_S",
                         help="turn each performer in place at this rate (e.g. 90: a full turn "
                              "in 4 s), so the camera sees their side and back")
+    parser.add_argument("--seeds", type=int, default=1, metavar="N",
+                        help="run each motion with N sensor-noise seeds (0..N-1) and average "
+                             "over all runs: single runs of a performer crossing the room or "
+                             "turning swing by tens of mm with the noise alone")
     parser.add_argument("--start-heading", type=float, default=0.0, metavar="DEG",
                         help="turn each performer by this much at the first frame (180: their "
                              "back to the camera), the camera framed as without it")
@@ -46,6 +53,9 @@ def run(args) -> int:
     from edgemocap.evaluation import ABLATIONS, markdown_table, run_motion, save_plots
     from edgemocap.heldout import HELD_OUT_MOTIONS
 
+    if args.seeds < 1:
+        print("edgemocap eval: --seeds must be 1 or more", file=sys.stderr)
+        return 2
     mocap = Path(args.mocap)
     motions = args.motions or list(HELD_OUT_MOTIONS)
     out = Path(args.output)
@@ -63,16 +73,19 @@ def run(args) -> int:
         if not amc.is_file() or not asfs:
             raise BadFileError(f"{amc}: motion or its .asf not found (pass --mocap)")
         name = rel.removeprefix("cmu/")
-        result = run_motion(amc, asfs[0], condition, max_frames=args.frames, noise=args.noise,
-                            motion_name=name, treadmill=not args.travel,
-                            feed=args.feed, turn_deg_per_s=args.turn,
-                            start_heading_deg=args.start_heading)
-        results.append(result)
-        rows.append(result.summary())
-        r = rows[-1]
-        print(f"{name:<14} {r['condition']:<18} tracked {r['tracked_pct']:5.1f}%  angle "
-              f"{r['angle_err_deg']:5.2f} deg  MPJPE {r['mpjpe_mm']:5.0f} mm  "
-              f"mAP@10 {r['map10_pct']:5.1f}%  {r['total_ms']:.1f} ms", flush=True)
+        for seed in range(args.seeds):
+            result = run_motion(amc, asfs[0], condition, max_frames=args.frames,
+                                noise=args.noise, motion_name=name, seed=seed,
+                                treadmill=not args.travel, feed=args.feed,
+                                turn_deg_per_s=args.turn, start_heading_deg=args.start_heading)
+            if args.seeds > 1:
+                result.motion = f"{name} (noise seed {seed})"
+            results.append(result)
+            rows.append(result.summary())
+            r = rows[-1]
+            print(f"{r['motion']:<14} {r['condition']:<18} tracked {r['tracked_pct']:5.1f}%  "
+                  f"angle {r['angle_err_deg']:5.2f} deg  MPJPE {r['mpjpe_mm']:5.0f} mm  "
+                  f"mAP@10 {r['map10_pct']:5.1f}%  {r['total_ms']:.1f} ms", flush=True)
     table = markdown_table(rows)
     print()
     print(table)
