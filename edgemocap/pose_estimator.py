@@ -23,7 +23,11 @@ on a treadmill / turning at 90 deg/s / crossing the room / starting from behind)
 58.4 / 60.0 / 59.1). Held out it lost: 32.6 / 50.9 / 68.9 / 60.7 -> 32.8 / 46.8 / 103.1 / 60.1,
 two walks entering the view (02_01 108 -> 271 mm, 16_16 75 -> 194) kept a poor first pose
 that the markers correct within ~25 frames without the gate (0-3 markers far per frame,
-residual 2-5 cm: nothing tells the two cases apart). Variants: a marker far for more than 6
+residual 2-5 cm: nothing tells the two cases apart). Not noise: with three sensor-noise
+seeds per motion (`edgemocap eval --seeds 3`, the 4-far-markers rule; MPJPE over 42 / 21
+runs), tuning 38.2 / 65.2 / 64.8 / 63.8 -> 37.5 / 58.9 / 61.3 / 59.3, held out 33.0 / 52.2 /
+78.8 / 63.2 -> 32.6 / 49.6 / 95.8 / 62.1 (mAP crossing the room 81.0 -> 76.5%): better
+everywhere but held-out walks entering the view. Variants: a marker far for more than 6
 frames in a row used again (tuning turning 71.7: the spinning kick 135_07 lost); no gate for
 15 frames after an initialisation (tuning 37.3 / 58.4 / 62.4 / 59.1, held-out travel 84.9);
 the gate on the KNN only (tuning 37.1 / 57.8 / 59.2 / 68.6, held-out travel 109.2); only
