@@ -273,12 +273,16 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
 
 def mean_rows(rows: list[dict]) -> list[dict]:
     """One row per condition (in order of first appearance): the runs' means of tracked %,
-    angle error, MPJPE, mAP and ms/frame; frames summed; `runs` counts them."""
+    angle error, MPJPE, mAP and ms/frame (errors over the runs that tracked a frame: mAP
+    counts the others as misses); frames summed; `runs` counts them."""
     out = []
     for condition in dict.fromkeys(r["condition"] for r in rows):
         mine = [r for r in rows if r["condition"] == condition]
-        mean = {k: float(np.mean([r[k] for r in mine]))
-                for k in ("tracked_pct", "angle_err_deg", "mpjpe_mm", "map10_pct", "total_ms")}
+        mean = {}
+        for k in ("tracked_pct", "angle_err_deg", "mpjpe_mm", "map10_pct", "total_ms"):
+            values = np.array([r[k] for r in mine], dtype=float)
+            mean[k] = float(np.mean(values[np.isfinite(values)])) if np.isfinite(values).any() \
+                else float("nan")
         out.append({"motion": f"mean of {len(mine)}", "condition": condition, "runs": len(mine),
                     "frames": sum(r["frames"] for r in mine), **mean})
     return out

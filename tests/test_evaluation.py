@@ -190,3 +190,6 @@ def test_mean_rows_average_each_condition_over_its_runs():
     assert means[0]["mpjpe_mm"] == 35 and means[0]["runs"] == 2 and means[0]["frames"] == 30
     assert means[0]["angle_err_deg"] == pytest.approx(3.5)
     assert means[1]["mpjpe_mm"] == 50 and means[1]["runs"] == 1
+    untracked = {**row("a", float("nan")), "tracked_pct": 0.0, "map10_pct": 0.0}
+    means = mean_rows([row("a", 30), untracked])
+    assert means[0]["mpjpe_mm"] == 30 and means[0]["map10_pct"] == 45  # a miss in mAP only
