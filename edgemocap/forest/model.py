@@ -230,6 +230,12 @@ def compact_forest(forest: Forest) -> CompactForest:
                          np.ascontiguousarray(forest.leaves), height_row, leaf_part, leaf_offsets)
 
 
+def leaf_top_parts(forest: Forest) -> np.ndarray:
+    """(n_leaves,) int32: each leaf's most probable part (0..14), the part its offset points
+    to the centre of: what `edgemocap.forest.votes` learns offsets for and the kernel votes for."""
+    return np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
+
+
 def _leaf_votes(forest: Forest) -> tuple[np.ndarray, np.ndarray]:
     """(leaf_part (n_leaves,) int32, leaf_offsets (n_leaves, 3) float32) as `CompactForest`
     holds them: the part a leaf votes for is its most probable one, -1 without an offset."""
@@ -237,7 +243,7 @@ def _leaf_votes(forest: Forest) -> tuple[np.ndarray, np.ndarray]:
     if forest.leaf_offsets is None:
         return np.full(n_leaves, -1, np.int32), np.zeros((n_leaves, 3), np.float32)
     known = np.all(np.isfinite(forest.leaf_offsets), axis=1)
-    part = np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
+    part = leaf_top_parts(forest)
     return (np.where(known, part, -1).astype(np.int32),
             np.ascontiguousarray(np.where(known[:, None], forest.leaf_offsets, 0.0), np.float32))
 

@@ -49,7 +49,7 @@ import numpy as np
 from edgemocap._numba import jit
 from edgemocap.forest.features import BACKGROUND_DEPTH_M, probe_image
 from edgemocap.forest.kernel import _leaf_of
-from edgemocap.forest.model import Forest
+from edgemocap.forest.model import Forest, leaf_top_parts
 from edgemocap.markers import _backproject
 
 MIN_PIXELS = 3  # fewer training pixels of its part than this: the leaf keeps no offset
@@ -91,7 +91,7 @@ def learn_leaf_offsets(forest: Forest, views: Iterable,
         raise ValueError("leaf offsets are learned for forests without the height feature")
     cf = forest.compact
     n_leaves = forest.leaves.shape[0]
-    leaf_top = np.argmax(forest.leaves[:, 1:], axis=1).astype(np.int32)
+    leaf_top = leaf_top_parts(forest)
     sums = np.zeros((n_leaves, 3))
     squares = np.zeros((n_leaves, 3))
     counts = np.zeros(n_leaves)
