@@ -631,12 +631,11 @@ class ReferenceSolver:
         blocks_a = []  # constant linear blocks: r = A q - c
         if p.use_prior and prior is not None and p.lambda_prior > 0:
             if isinstance(prior, LocalPoseModel):
-                a = (np.eye(N_DOF) - prior.basis @ prior.basis.T) * self.scale[None, :]
-                mean = prior.mean
+                mean, w = prior.mean, prior.prior_matrix(p.prior_subspace_weight)
             else:
                 mean, w = prior
-                lam, vecs = np.linalg.eigh(np.asarray(w, np.float64))
-                a = (vecs * np.sqrt(np.maximum(lam, 0.0))).T
+            lam, vecs = np.linalg.eigh(np.asarray(w, np.float64))  # A^T A = W
+            a = (vecs * np.sqrt(np.maximum(lam, 0.0))).T
             a = math.sqrt(2.0 * p.lambda_prior) * a
             blocks_a.append((a, a @ np.asarray(mean, np.float64)))
         if p.use_smooth and prev1 is not None and prev2 is not None and p.lambda_smooth > 0:

@@ -6,6 +6,15 @@ with translation_scale_m = 0.5 m, 1 rad of joint rotation weighs as much as 0.5 
 travel, about the marker displacement a 1 rad rotation causes at a typical limb lever arm. The
 same scaling is used by the prior and smoothness terms of the solver (`prior_matrix`).
 
+The prior term. The paper's is the distance from the subspace, ||(I - P P^T)(z - mean)||^2:
+it holds nothing along the subspace, where a DoF the markers hardly see (humerus and head
+twist, the feet) is then set by its small couplings to the seen ones in the basis. The solver
+adds w sum_b (s2 / var_b) phi_b^2 (`LocalPoseModel.prior_matrix`, `SolverParams.
+prior_subspace_weight` w = 1): with var_b the neighbours' variance along basis direction b and
+s2 their mean variance along the others, the two terms are s2 times the Mahalanobis distance of
+a probabilistic PCA fit (Tipping and Bishop 1999), the Gaussian the local model stands for.
+Each direction is held as loosely as the neighbours spread along it.
+
 Root rotation. The neighbours must be expressed in one frame before they are averaged: the
 caller (`PoseEstimator`) puts them in a local frame whose heading is that of the best match, so
 their root yaw is small and the root's Euler angles (C Rz Ry Rx C^T, ry the yaw, the middle
@@ -191,6 +200,8 @@ class LocalPoseModel:
     scale: (36,) 1/translation_scale_m for the root translation, 1 for angles.
     k, b: the chosen neighbour count and dimension. cv_error: (len(k_grid), b_max) mean
     leave-one-out error (scaled units^2; inf where not evaluated). k_grid: the K values tried.
+    variances: (B,) the neighbours' variance along each basis direction; residual_variance:
+    their mean variance along the directions left out (scaled units^2).
     """
 
     mean: np.ndarray
@@ -200,10 +211,23 @@ class LocalPoseModel:
     b: int
     cv_error: np.ndarray
     k_grid: tuple[int, ...]
+    variances: np.ndarray | None = None
+    residual_variance: float = 0.0
 
-    def prior_matrix(self) -> np.ndarray:
-        """(36, 36) W with ||(P P^T - I) scale (q - mean)||^2 = (q - mean)^T W (q - mean)."""
+    def prior_matrix(self, subspace_weight: float = 0.0) -> np.ndarray:
+        """(36, 36) W with (q - mean)^T W (q - mean) = ||(P P^T - I) scale (q - mean)||^2, the
+        paper's term (distance from the subspace), plus, with subspace_weight w > 0,
+        w sum_b (s2 / var_b) phi_b^2: how far along the subspace the pose is from the
+        neighbours' mean, in units of their spread (phi_b = P_b^T scale (q - mean), s2 the
+        residual variance). With w = 1 the two together are the negative log-likelihood of a
+        probabilistic PCA model of the neighbours (Tipping and Bishop 1999) times s2: the
+        paper's term alone lets the pose slide freely along the subspace, which is where the
+        DoFs the markers hardly see (humerus and head twist, foot angles) go astray."""
         a = np.eye(N_DOF) - self.basis @ self.basis.T
+        if subspace_weight > 0 and self.variances is not None and self.b > 0:
+            floor = max(self.residual_variance, 1e-12)
+            gain = subspace_weight * floor / np.maximum(self.variances, floor)
+            a += (self.basis * gain) @ self.basis.T
         return self.scale[:, None] * a * self.scale[None, :]
 
 
@@ -375,9 +399,10 @@ def _loo_errors_gram(lam, w, gdiag, gamma, b_max, err):
 
 
 @jit
-def _fit_one_k(z, kk, b_max, do_cv, mean, basis, err):
+def _fit_one_k(z, kk, b_max, do_cv, mean, basis, spread, err):
     """Mean (D,), leading b_max principal directions basis (D, b_max) (scaled units, zero
-    columns beyond the rank) and, if do_cv, the leave-one-out errors err (b_max,) of the
+    columns beyond the rank), spread (b_max + 1,): the scatter's leading b_max eigenvalues
+    and its trace, and, if do_cv, the leave-one-out errors err (b_max,) of the
     nearest kk samples of z. Eigendecomposition of the kk x kk Gram matrix when kk <= D (K=10:
     10 x 10 instead of 36 x 36), of the D x D scatter otherwise; float64 (LAPACK syevd)."""
     dim = z.shape[1]
@@ -391,8 +416,14 @@ def _fit_one_k(z, kk, b_max, do_cv, mean, basis, err):
         for j in range(dim):
             d[r, j] = z[r, j] - mean[j]
     gamma = kk / (kk - 1.0)
+    trace = 0.0
+    for r in range(kk):
+        for j in range(dim):
+            trace += d[r, j] * d[r, j]
+    spread[b_max] = trace
     for i in range(b_max):
         err[i] = 0.0
+        spread[i] = 0.0
         for j in range(dim):
             basis[j, i] = 0.0
     if kk <= dim:
@@ -404,6 +435,7 @@ def _fit_one_k(z, kk, b_max, do_cv, mean, basis, err):
             if lam[i] <= 1e-300:
                 break
             inv = 1.0 / np.sqrt(lam[i])
+            spread[i] = lam[i]
             for j in range(dim):
                 acc = 0.0
                 for r in range(kk):
@@ -419,6 +451,7 @@ def _fit_one_k(z, kk, b_max, do_cv, mean, basis, err):
         lam = np.ascontiguousarray(lam_a[::-1])
         vecs = np.ascontiguousarray(v_a[:, ::-1])
         for i in range(b_max):
+            spread[i] = max(lam[i], 0.0)
             for j in range(dim):
                 basis[j, i] = vecs[j, i]
         if do_cv:
@@ -450,9 +483,10 @@ def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
     cv = np.full((len(grid), b_max), np.inf)
     means = np.empty((len(grid), N_DOF))
     bases = np.empty((len(grid), N_DOF, b_max))
+    spreads = np.empty((len(grid), b_max + 1))
     err = np.empty(b_max)
     for gi, kk in enumerate(grid):
-        _fit_one_k(z, kk, b_max, fixed is None, means[gi], bases[gi], err)
+        _fit_one_k(z, kk, b_max, fixed is None, means[gi], bases[gi], spreads[gi], err)
         usable = min(b_max, kk - 2)
         cv[gi, :usable] = err[:usable]
     if fixed is not None:
@@ -460,8 +494,14 @@ def fit_local_model(neighbours, k_grid=K_GRID, b_max: int = B_MAX,
     else:
         gi, bi = np.unravel_index(int(np.argmin(cv)), cv.shape)
         b = int(bi) + 1
+    k = int(grid[gi])
+    # per-sample variances: along each kept direction, and the mean over the directions left
+    # (the rank is at most K - 1)
+    lam = spreads[gi, :b] / (k - 1)
+    residual = max(spreads[gi, b_max] / (k - 1) - float(lam.sum()), 0.0)
+    residual /= max(1, min(N_DOF, k - 1) - b)
     return LocalPoseModel(means[gi] / scale, np.ascontiguousarray(bases[gi][:, :b]), scale,
-                          int(grid[gi]), b, cv, grid)
+                          k, b, cv, grid, lam, residual)
 
 
 def warmup() -> None:

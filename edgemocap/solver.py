@@ -59,6 +59,16 @@ from edgemocap.skeleton.skeleton import Skeleton
 # lambda_prior 10 / 30: 41.60 / 42.07, lambda_smooth 2: 41.69. Turning at 90 deg/s 72.7 ->
 # 64.7 mm, crossing the room 68.8 -> 67.7 mm. The KNN keeps the paper's 0.05 (`knn.SIGMA_M`).
 LAMBDA_PRIOR = 20.0
+# The prior along its subspace too (`LocalPoseModel.prior_matrix`, `edgemocap.prior` module
+# doc; 0 = the paper's term only, 1 = probabilistic PCA). Tuning motions, treadmill, one seed
+# (angle deg / MPJPE mm / mAP %): 0: 6.47 / 37.27 / 94.29; 0.5: 6.38 / 37.12 / 94.38; 1: 6.29 /
+# 36.86 / 94.45; 2: 6.21 / 37.16 / 94.34 (b_max 7 with 1: 6.52 / 37.39); true markers
+# (`--feed anchors`) 4.64 / 14.83 -> 4.41 / 14.55 at 1, 4.43 / 15.31 at 4, 4.61 / 16.38 at 15.
+# Three seeds, the four scenes (treadmill / turning 90 deg/s / crossing the room / back start,
+# 42 runs each), 0 -> 1: 6.51 / 37.55 / 94.21 -> 6.26 / 36.68 / 94.49; 8.22 / 58.87 / 87.84
+# -> 7.73 / 56.89 / 88.34; 8.21 / 61.36 / 81.57 -> 7.80 / 61.75 / 81.34; 8.19 / 59.21 / 87.60
+# -> 7.78 / 59.90 / 87.92: the angles 0.25-0.5 deg better everywhere, positions mixed.
+PRIOR_SUBSPACE_WEIGHT = 1.0
 LAMBDA_MARKERS = 1.25
 LAMBDA_SMOOTH = 1.0
 SIGMA_M = 0.025
@@ -68,12 +78,15 @@ SIGMA_M = 0.025
 class SolverParams:
     """lambda_*: the weights of E (paper: 0.2, 5, 1; here 20, 1.25, 1 with sigma 0.025 m for the
     paper's 0.05, see LAMBDA_PRIOR and SIGMA_M).
+    prior_subspace_weight: the prior's pull along the local subspace towards the neighbours'
+    mean, relative to probabilistic PCA (`LocalPoseModel.prior_matrix`; 0: the paper's term).
     use_prior / use_smooth switch terms off
     (ablation: markers only = IK; markers + prior; all three). max_iterations caps the
     linearisations per frame; LM stops when the energy decrease is below tolerance * E or below
     tolerance_abs (E units: 1e-3 is about 0.3 mm of error on every marker)."""
 
     lambda_prior: float = LAMBDA_PRIOR
+    prior_subspace_weight: float = PRIOR_SUBSPACE_WEIGHT
     lambda_markers: float = LAMBDA_MARKERS
     lambda_smooth: float = LAMBDA_SMOOTH
     sigma_m: float = SIGMA_M
@@ -87,7 +100,7 @@ class SolverParams:
     translation_scale_m: float = 0.5
 
     def __post_init__(self):
-        for name in ("lambda_prior", "lambda_markers", "lambda_smooth"):
+        for name in ("lambda_prior", "prior_subspace_weight", "lambda_markers", "lambda_smooth"):
             if getattr(self, name) < 0:
                 raise ValueError(f"SolverParams.{name} must be >= 0")
         if self.sigma_m <= 0 or self.translation_scale_m <= 0:
@@ -381,7 +394,7 @@ class PoseSolver:
         use_prior = p.use_prior and prior is not None and p.lambda_prior > 0
         if use_prior:
             if isinstance(prior, LocalPoseModel):
-                w, mean = prior.prior_matrix(), prior.mean
+                w, mean = prior.prior_matrix(p.prior_subspace_weight), prior.mean
             else:
                 mean, w = prior
             w = np.ascontiguousarray(w, dtype=np.float64)

@@ -60,6 +60,38 @@ def test_model_spans_low_rank_data():
     np.testing.assert_allclose(model.scale, pose_scale())
 
 
+@pytest.mark.parametrize("k", [20, 50])  # Gram path (K <= 36) and scatter path
+def test_subspace_weight_one_gives_the_probabilistic_pca_likelihood(k):
+    """With prior_subspace weight 1 the prior is s2 times the Mahalanobis distance of a
+    probabilistic PCA fit of the neighbours: variance var_b along each basis direction, s2
+    along the rest of their span (Tipping and Bishop), computed here directly from the
+    samples; weight 0 is the paper's distance from the subspace."""
+    q = _samples(7, n=60, rank=8)
+    model = fit_local_model(q, fixed=(k, 4))
+    z = q[:k] * model.scale
+    d = z - z.mean(axis=0)
+    lam, vecs = np.linalg.eigh(d.T @ d / (k - 1))
+    lam, vecs = lam[::-1], vecs[:, ::-1]
+    rank = min(N_DOF, k - 1)
+    np.testing.assert_allclose(model.variances, lam[:4], rtol=1e-9)
+    s2 = lam[4:rank].mean()
+    np.testing.assert_allclose(model.residual_variance, s2, rtol=1e-9)
+    # the covariance in the neighbours' span, s2 elsewhere too (the prior cannot tell)
+    cov = vecs[:, :4] @ np.diag(lam[:4]) @ vecs[:, :4].T + s2 * (np.eye(N_DOF) - vecs[:, :4]
+                                                                 @ vecs[:, :4].T)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        pose = model.mean + rng.normal(scale=0.2, size=N_DOF)
+        x = (pose - model.mean) * model.scale
+        ppca = s2 * x @ np.linalg.solve(cov, x)
+        e1 = (pose - model.mean) @ model.prior_matrix(1.0) @ (pose - model.mean)
+        np.testing.assert_allclose(e1, ppca, rtol=1e-8)
+        off = x - model.basis @ (model.basis.T @ x)
+        e0 = (pose - model.mean) @ model.prior_matrix(0.0) @ (pose - model.mean)
+        np.testing.assert_allclose(e0, off @ off, rtol=1e-10)
+        assert e1 > e0  # the pull along the subspace is there
+
+
 def test_too_few_neighbours_uses_all():
     model = fit_local_model(_samples(6, n=7))
     assert model.k == 7 and 1 <= model.b <= 5

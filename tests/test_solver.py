@@ -74,7 +74,9 @@ def test_recovers_database_pose_from_clean_markers(cmu, n):
     ik = solver.solve(start, markers[n], present, max_iterations=30)
     assert np.nanmax(ik.marker_error) < 1e-3
     full = solver.solve(start, markers[n], present, _prior_around(poses, n), max_iterations=30)
-    assert np.nanmax(full.marker_error) < 2e-3
+    # the prior pulls towards the neighbours' mean along its subspace too, so a marker may sit
+    # a little off (n = 10: 2.6 mm, 0.8 with the paper's term alone); the pose is as recovered
+    assert np.nanmax(full.marker_error) < 3e-3
     assert np.degrees(np.abs(full.pose[3:] - truth[3:])).mean() < 2.0
     assert np.abs(full.pose[:3] - truth[:3]).max() < 0.01
 
@@ -117,3 +119,36 @@ def test_limits_and_options(standard):
     assert np.nanmax(r.marker_error) < 1e-3  # prior and smoothness really switched off
     with pytest.raises(ValueError):
         SolverParams(lambda_prior=-1.0)
+
+
+def test_a_dof_the_markers_do_not_see_goes_to_the_neighbours_mean(standard):
+    """Head twist hardly moves a marker (the head's sits near the twist axis: 0.6 mm for 0.5
+    rad). Neighbours that differ mostly in head twist put it in the local subspace, where the
+    paper's term does not pull: the twist ends wherever its small couplings to the other DoFs
+    in the basis put it (9 deg off here, from any start). The subspace term
+    (prior_subspace_weight 1) pulls it to the neighbours' mean, here the true pose's."""
+    sk, solver, kin = standard
+    head_twist = 23
+    rng = np.random.default_rng(4)
+    truth = _pose(rng, 0.2)
+    inside = np.isfinite(solver.lower) & np.isfinite(solver.upper)
+    truth = np.where(inside, np.clip(truth, solver.lower + 0.05, solver.upper - 0.05), truth)
+    truth[head_twist] = 0.0
+    neighbours = truth + rng.normal(scale=0.01, size=(30, N_DOF))
+    neighbours[:, head_twist] = rng.normal(scale=0.3, size=30)
+    neighbours[:, head_twist] -= neighbours[:, head_twist].mean()
+    prior = fit_local_model(neighbours, fixed=(30, 3))
+    assert abs(prior.basis[head_twist, 0]) > 0.99  # the twist is the subspace's first direction
+    observed = kin.positions(truth)
+    errors = {}
+    for weight in (0.0, 1.0):
+        weighted = PoseSolver(sk, params=SolverParams(prior_subspace_weight=weight))
+        for offset in (-0.3, 0.3):
+            start = truth.copy()
+            start[head_twist] += offset
+            result = weighted.solve(start, observed, np.ones(15, dtype=bool), prior,
+                                    max_iterations=30)
+            assert np.nanmax(result.marker_error) < 1e-3
+            errors[weight, offset] = abs(result.pose[head_twist] - truth[head_twist])
+    assert max(errors[1.0, -0.3], errors[1.0, 0.3]) < 0.05
+    assert min(errors[0.0, -0.3], errors[0.0, 0.3]) > 2 * max(errors[1.0, -0.3], errors[1.0, 0.3])
