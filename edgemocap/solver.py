@@ -68,6 +68,10 @@ LAMBDA_PRIOR = 20.0
 # 42 runs each), 0 -> 1: 6.51 / 37.55 / 94.21 -> 6.26 / 36.68 / 94.49; 8.22 / 58.87 / 87.84
 # -> 7.73 / 56.89 / 88.34; 8.21 / 61.36 / 81.57 -> 7.80 / 61.75 / 81.34; 8.19 / 59.21 / 87.60
 # -> 7.78 / 59.90 / 87.92: the angles 0.25-0.5 deg better everywhere, positions mixed.
+# The other weights re-checked with it (tuning treadmill, one seed, against 6.29 / 36.86):
+# lambda_prior 12 / 30: 6.34 / 37.01, 6.26 / 37.29; lambda_smooth 0.5 / 2: 6.27 / 37.00, 6.27 /
+# 36.69 (three seeds at 2: treadmill 6.31 / 37.18 against 6.26 / 36.68); prior.K_GRID (20, 30,
+# 50) / (30, 50): 6.26 / 36.94, 6.37 / 37.05: all kept.
 PRIOR_SUBSPACE_WEIGHT = 1.0
 LAMBDA_MARKERS = 1.25
 LAMBDA_SMOOTH = 1.0
