@@ -50,6 +50,23 @@ the room, single motions swing the mean by 10-30 mm either way with any change a
 frames: judging such changes needs more motions or start points than these seven and
 fourteen.
 
+Tried and not kept, a travel-direction check (scratch prototype): crossing the room, a walk
+entering the view side-on can be tracked turned round for good (held-out 02_01, 3 of 3 seeds,
+and 16_16, 1 of 3, with the prior along its subspace: a pose fitting the markers within 2-3 cm,
+21-35 cm from the truth, heading 170 deg off). Such a pose walks backwards. The check: while
+tracking, when the root has moved faster than 0.6 m/s over the last second against the pose's
+heading (cosine below -0.5), re-initialise from the labelled and from the swapped markers and
+take the one facing the travel if its median residual is no worse than the normal solve's (or
+at most 1.5 times it: the same held-out figures). Held out it fired exactly on those four runs
+(02_01 274 / 264 / 261 -> 131 / 128 / 119 mm, 16_16 215 -> 114; crossing-the-room mean 93.2 ->
+68.3 mm, 7.67 -> 7.11 deg), on the tuning motions never (42 runs, unchanged); but 8.8% of the
+CMU frames that move faster than 0.6 m/s over a second move backwards (martial arts 135_*,
+dance 05_*), and on such motions crossing the room (480 frames, 8 motions) it turned 5 of 20
+checks round (1.5 times) and made three worse: 135_06 131 -> 153 mm, 05_08 231 -> 362, 135_09
+104 -> 113; with "no worse" 3 of 17, and 135_09 unchanged. A performer who steps back is turned
+round by it; a check needs a cue besides the residual (the forest's own front/back evidence,
+knees bending forwards) before it can ship.
+
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
 left/right markers lie nearer the last pose than the markers as labelled, all pairs are swapped
