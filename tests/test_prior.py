@@ -62,7 +62,7 @@ def test_model_spans_low_rank_data():
 
 @pytest.mark.parametrize("k", [20, 50])  # Gram path (K <= 36) and scatter path
 def test_subspace_weight_one_gives_the_probabilistic_pca_likelihood(k):
-    """With prior_subspace weight 1 the prior is s2 times the Mahalanobis distance of a
+    """With subspace_weight 1 the prior is s2 times the Mahalanobis distance of a
     probabilistic PCA fit of the neighbours: variance var_b along each basis direction, s2
     along the rest of their span (Tipping and Bishop), computed here directly from the
     samples; weight 0 is the paper's distance from the subspace."""
