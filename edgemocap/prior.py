@@ -412,15 +412,13 @@ def _fit_one_k(z, kk, b_max, do_cv, mean, basis, spread, err):
             acc += z[r, j]
         mean[j] = acc / kk
     d = np.empty((kk, dim))
-    for r in range(kk):
-        for j in range(dim):
-            d[r, j] = z[r, j] - mean[j]
-    gamma = kk / (kk - 1.0)
     trace = 0.0
     for r in range(kk):
         for j in range(dim):
+            d[r, j] = z[r, j] - mean[j]
             trace += d[r, j] * d[r, j]
     spread[b_max] = trace
+    gamma = kk / (kk - 1.0)
     for i in range(b_max):
         err[i] = 0.0
         spread[i] = 0.0

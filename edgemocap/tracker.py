@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # the stages are imported where used
 
 STAGES = ("segment", "forest", "markers", "knn", "prior", "solve")
 # a person mask reaching within this many pixels of the image's left or right edge is partly
-# out of view (`Tracker._frames_in_view`)
+# out of view (`Tracker.frames_in_view`)
 EDGE_MARGIN_PX = 3
 
 
@@ -189,6 +189,12 @@ class Tracker:
         forest_pkg.warmup()
         markers.warmup()
         self.estimator.warmup()
+
+    @property
+    def frames_in_view(self) -> int:
+        """Frames in a row, the last one included, with the person clear of the image's left
+        and right edges (by more than EDGE_MARGIN_PX)."""
+        return self._frames_in_view
 
     def stream_stride(self, intrinsics) -> int:
         """The forest's pixel grid on a camera: `options.stride`, or coarser on a camera whose

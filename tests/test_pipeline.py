@@ -383,7 +383,7 @@ def test_frames_with_the_person_at_the_image_edge_hold_back_the_far_marker_gate(
         for i, (depth, _labels, _truth, t) in enumerate(walk_frames[:6]):
             tracker.process(DepthFrame(depth, intr, i, t))
             bbox = tracker.last_observation.segmentation.bbox
-            counts.append(tracker._frames_in_view)
+            counts.append(tracker.frames_in_view)
             assert (counts[-1] > 0) == (bbox[1] > 3 and bbox[3] < intr.width - 3)
         assert counts[-1] >= 1
         depth = walk_frames[6][0]
@@ -392,6 +392,6 @@ def test_frames_with_the_person_at_the_image_edge_hold_back_the_far_marker_gate(
         cut[:, -int(np.median(cols)):] = 0.0
         tracker.process(DepthFrame(cut, intr, 6, walk_frames[6][3]))
         assert tracker.last_observation.segmentation.bbox[1] <= 3
-        assert tracker._frames_in_view == 0
+        assert tracker.frames_in_view == 0
     finally:
         tracker.reset()
