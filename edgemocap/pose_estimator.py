@@ -65,7 +65,9 @@ dance 05_*), and on such motions crossing the room (480 frames, 8 motions) it tu
 checks round (1.5 times) and made three worse: 135_06 131 -> 153 mm, 05_08 231 -> 362, 135_09
 104 -> 113; with "no worse" 3 of 17, and 135_09 unchanged. A performer who steps back is turned
 round by it; a check needs a cue besides the residual (the forest's own front/back evidence,
-knees bending forwards) before it can ship.
+knees bending forwards) before it can ship. That cue is now the depth image: the tracker
+renders each pose against it and restarts (`restart`) when it disagrees (`edgemocap.depth_check`;
+held out, crossing the room, 93.2 -> 56.4 mm).
 
 Mirrored labels: in a depth image front and back hardly differ, so the forest labels a performer
 turned away from the camera as if facing it, left as right; while tracking, when the swapped
@@ -359,6 +361,29 @@ class PoseEstimator:
     def tracking(self) -> bool:
         return bool(self._history)
 
+    def save_state(self) -> tuple:
+        """The per-stream history, for `load_state` (the tracker's depth check tries restarts
+        and keeps the tracked pose when none is better)."""
+        return (list(self._history), list(self._headings), self._predicted, self._neighbours,
+                self._last_pose.copy())
+
+    def load_state(self, state: tuple) -> None:
+        history, headings, predicted, neighbours, last_pose = state
+        self._history, self._headings = list(history), list(headings)
+        self._predicted, self._neighbours = predicted, neighbours
+        self._last_pose = last_pose.copy()
+
+    def restart(self, markers: Markers, swapped: bool = False) -> EstimateResult:
+        """Forget the history and initialise from `markers`, as labelled or with every
+        left/right pair swapped (`swapped`), without the mirror choice of `estimate`'s
+        initialisation: a candidate pose for the tracker's depth check."""
+        self.reset()
+        if swapped:
+            markers = Markers(np.asarray(markers.positions)[MIRRORED],
+                              np.asarray(markers.present)[MIRRORED],
+                              np.asarray(markers.confidence)[MIRRORED])
+        return self.estimate(markers, choose_mirror=False)
+
     def _prediction(self) -> np.ndarray:
         """(19, 3) world marker anchors, sole points (left, right) and hands (left, right) on
         the last tracked pose; posed on first use after each new pose (the tracker's limb
@@ -389,12 +414,13 @@ class PoseEstimator:
         return transform_root(poses, -yaw, shift, self.root_axis)
 
     def estimate(self, markers: Markers, floor_points: np.ndarray | None = None,
-                 frames_in_view: int = 0) -> EstimateResult:
+                 frames_in_view: int = 0, choose_mirror: bool = True) -> EstimateResult:
         """The world pose for one frame of world-frame markers. floor_points: the person's
         lowest world points (`contacts.low_points`), for the floor contacts while tracking.
         frames_in_view: for how many frames, this one included, the performer has been clear
         of the image's side edges (`Tracker`; the far-marker gate waits for
-        `marker_gate_in_view`)."""
+        `marker_gate_in_view`). choose_mirror: on initialisation, search the swapped markers
+        too (`init_mirror_ratio`); False takes them as given (`restart`)."""
         p = self.params
         positions = np.asarray(markers.positions, dtype=np.float64)
         present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
@@ -434,7 +460,7 @@ class PoseEstimator:
                                    self.k_search, seed=seed, heading=predicted_heading,
                                    alpha=p.alpha, beta=p.beta if smooth else 0.0,
                                    sigma=p.sigma_m)
-        if not tracking and p.init_mirror_ratio > 0:  # no last pose: ask the database
+        if not tracking and choose_mirror and p.init_mirror_ratio > 0:  # ask the database
             swapped = knn_mod.knn_search(self.db, None, positions[MIRRORED], present[MIRRORED],
                                          None, None, self.k_search, alpha=p.alpha, beta=0.0,
                                          sigma=p.sigma_m)

@@ -2,7 +2,8 @@
 
     segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_limb_sides]
     -> find_markers (mean-shift) -> camera-to-world
-    -> PoseEstimator (KNN + local PCA prior + LM) -> PoseResult (joints in the camera frame)
+    -> PoseEstimator (KNN + local PCA prior + LM) -> [depth check: the pose rendered against
+    the depth image, restarted when it disagrees] -> PoseResult (joints in the camera frame)
 
 Owns the per-stream state (previous segmentation, markers, pose history, buffers), so use one
 Tracker per camera stream, from one thread. Models are loaded once by `Tracker.load`.
@@ -19,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edgemocap.contacts import low_points
+from edgemocap.depth_check import DepthCheckParams
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import pose_record, transform_points
@@ -56,7 +58,8 @@ class TrackerOptions:
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
     depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give lower-leg
     pixels (and every left/right part's, when the performer is turned away from the camera)
-    to the side the previous pose puts them on (`edgemocap.limb_sides`)."""
+    to the side the previous pose puts them on (`edgemocap.limb_sides`). depth_check: check
+    each tracked pose against the depth image (`edgemocap.depth_check`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
@@ -65,6 +68,9 @@ class TrackerOptions:
     min_person_pixels: int = 1500
     smooth_labels: bool = True
     limb_sides: bool = True
+    # every tracked pose rendered and compared with the depth image; restarted when it
+    # disagrees and a restart agrees better (`edgemocap.depth_check`)
+    depth_check: DepthCheckParams = DepthCheckParams()
 
 
 @dataclass(frozen=True)
@@ -116,6 +122,8 @@ class Tracker:
                                        replace(params, solver=solver))
         self._workspace = None
         self._tpose_forest = None
+        self._depth_check = None  # built for the first frame's camera (`_check_against_depth`)
+        self.depth_restarts = 0  # poses the depth check replaced, since the tracker was built
         self.reset()
 
     @property
@@ -173,16 +181,20 @@ class Tracker:
         # frames in a row with the person clear of the image's left and right edges (the
         # estimator's far-marker gate waits for some: `EstimatorParams.marker_gate_in_view`)
         self._frames_in_view = 0
+        self._restart_cooldown = 0  # frames before the depth check may try restarts again
         self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, limb_sides, markers, segmentation
+        from edgemocap import contacts, depth_check, limb_sides, markers, segmentation
         from edgemocap import forest as forest_pkg
+        from edgemocap.body import render
         from edgemocap.skeleton import kinematics
 
         kinematics.warmup()
+        render.warmup()
+        depth_check.warmup()
         contacts.warmup()
         limb_sides.warmup()
         segmentation.warmup()
@@ -312,6 +324,42 @@ class Tracker:
                                 markers_cam.present, markers_cam.confidence)
         return Observation(depth, seg, parts, markers_cam, markers_world)
 
+    def _check_against_depth(self, frame: DepthFrame, obs: Observation, estimate):
+        """`estimate`, or a restart from this frame's markers that agrees better with the depth
+        image (`edgemocap.depth_check`); the estimator then tracks on from the restart."""
+        from edgemocap.depth_check import DepthCheck
+
+        params = self.options.depth_check
+        check = self._depth_check
+        if check is None or check.intrinsics != frame.intrinsics:
+            check = self._depth_check = DepthCheck(self.skeleton, frame.intrinsics, params)
+        seg = obs.segmentation
+
+        def disagreement(pose):
+            return check.score(pose, obs.depth, seg.mask, seg.world_from_camera)
+
+        if self._restart_cooldown > 0:
+            self._restart_cooldown -= 1
+            return estimate
+        tracked = disagreement(estimate.pose)
+        if tracked <= params.threshold_m:
+            return estimate
+        tracked_state = self.estimator.save_state()
+        best = None
+        for swapped in (False, True):
+            candidate = self.estimator.restart(obs.markers_world, swapped)
+            if candidate.ok:
+                score = disagreement(candidate.pose)
+                if best is None or score < best[0]:
+                    best = (score, candidate, self.estimator.save_state())
+        if best is not None and best[0] < params.gain * tracked:
+            self.estimator.load_state(best[2])
+            self.depth_restarts += 1
+            return best[1]
+        self.estimator.load_state(tracked_state)
+        self._restart_cooldown = params.cooldown_frames
+        return estimate
+
     def process(self, frame: DepthFrame) -> PoseResult:
         """Track one frame. Returns ok=False (never raises) for frames without a person."""
         t_start = time.perf_counter()
@@ -332,6 +380,11 @@ class Tracker:
         estimate = self.estimator.estimate(obs.markers_world, floor_points, self._frames_in_view)
         for key in ("knn", "prior", "solve"):
             timings[key] = float(estimate.timings_ms.get(key, 0.0))
+        if estimate.ok and self.options.depth_check.enabled:
+            t_check = time.perf_counter()
+            estimate = self._check_against_depth(frame, obs, estimate)
+            # the check (and any restart's KNN, prior and solves) is counted as solve time
+            timings["solve"] += (time.perf_counter() - t_check) * 1e3
         timings["total"] = (time.perf_counter() - t_start) * 1e3
         if not estimate.ok:
             return PoseResult(frame.index, frame.timestamp_s, False, markers=obs.markers_camera,

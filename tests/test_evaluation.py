@@ -29,6 +29,18 @@ def _shipped_and_patched(monkeypatch, target, name, value, **kwargs):
     return shipped, _walk(**kwargs)
 
 
+def _without_depth_check(monkeypatch):
+    """The depth check restarts a pose tracked turned round whatever turned it round
+    (`edgemocap.depth_check`), so a step's own gain is measured with the check off."""
+    import functools
+
+    from edgemocap import evaluation
+    from edgemocap.depth_check import DepthCheckParams
+
+    monkeypatch.setattr(evaluation, "TrackerOptions", functools.partial(
+        evaluation.TrackerOptions, depth_check=DepthCheckParams(enabled=False)))
+
+
 def _assert_shipped_tracks_better(what, shipped, patched, max_mm, max_ratio):
     """Every frame tracked as shipped, under max_mm MPJPE and under max_ratio x patched."""
     print(f"{what}: {shipped['mpjpe_mm']:.0f} mm as shipped, {patched['mpjpe_mm']:.0f} mm "
@@ -125,9 +137,11 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     frames): with the performer's back to the camera the forest's sides are a guess, and the
     limb sides from the last pose carry them (measured: 70 mm MPJPE, 84% within 10 cm; with the
     lower legs only, as when facing the camera, 161 mm and 59%; over the first 60 frames, half
-    a turn, 62 and 70 mm: the way back round is where the sides are lost)."""
+    a turn, 62 and 70 mm: the way back round is where the sides are lost). Without the depth
+    check, which restarts the lower-legs-only run as well (67 mm, and 67 with all limbs)."""
     import edgemocap.limb_sides as limb_sides
 
+    _without_depth_check(monkeypatch)
     all_limbs, lower_legs_only = _shipped_and_patched(
         monkeypatch, limb_sides, "turned_away", lambda heading, params=None: False,
         max_frames=86, turn_deg_per_s=90.0)
@@ -138,8 +152,9 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
 def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
     """The bundled walk turned 180 deg from the first frame on (`start_heading_deg`): the
     forest labels a back as a mirrored front and at the first frame there is no last pose to
-    correct it; the swapped markers' database match decides (measured, 30 frames: 35 mm MPJPE;
-    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 244 mm)."""
+    correct it; the swapped markers' database match decides (measured, 30 frames: 32 mm MPJPE;
+    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm). Without
+    the depth check, which rescues that run too (next test)."""
     import functools
 
     import edgemocap.pose_estimator as pose_estimator
@@ -152,12 +167,29 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
         turned = heading_of(scene.skeleton, q_away) - heading_of(scene.skeleton, q)
         assert abs(np.cos(turned) + 1) < 1e-6
 
+    _without_depth_check(monkeypatch)
     checked, unchecked = _shipped_and_patched(
         monkeypatch, pose_estimator, "EstimatorParams",
         functools.partial(pose_estimator.EstimatorParams, init_mirror_ratio=0.0),
         max_frames=30, start_heading_deg=180.0)
     _assert_shipped_tracks_better("back to the camera (patched: no first-frame check)",
                                   checked, unchecked, max_mm=60, max_ratio=0.4)
+
+
+def test_the_depth_check_finds_a_back_the_first_frame_missed(monkeypatch):
+    """The walk from behind again, without the first-frame mirror check: the pose tracked
+    facing the camera disagrees with the depth image and is restarted from the swapped
+    markers (measured, 30 frames: 32 mm, as with the first-frame check; 249 mm without
+    either)."""
+    import functools
+
+    import edgemocap.pose_estimator as pose_estimator
+
+    monkeypatch.setattr(pose_estimator, "EstimatorParams", functools.partial(
+        pose_estimator.EstimatorParams, init_mirror_ratio=0.0))
+    walk = _walk(max_frames=30, start_heading_deg=180.0)
+    assert walk["tracked_pct"] == 100
+    assert walk["mpjpe_mm"] < 60
 
 
 def test_plots_are_written_with_an_untracked_frame(tmp_path):

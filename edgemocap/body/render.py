@@ -366,6 +366,9 @@ class Renderer:
         self._cast_background()
 
     def _cast_background(self) -> None:
+        if not self.room.boxes and not len(self.room.planes()):  # an empty room: nothing to hit
+            self._bg_depth = np.full(self.depth.shape, np.inf, dtype=np.float32)
+            return
         axes, origin = room_from_camera(self.camera)
         boxes = np.asarray(self.room.boxes, dtype=np.float64).reshape(-1, 6)
         lo = np.minimum(boxes[:, :3], boxes[:, 3:])

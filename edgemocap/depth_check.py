@@ -1,0 +1,140 @@
+"""The tracked pose checked against the depth image, and a restart when another pose fits better.
+
+The markers say where 15 body parts are; they do not say whether the body faces the camera or
+away from it. A performer entering the view side-on can be initialised turned round, and the
+labels then agree with that pose (left and right swapped, the knees' bend hardly visible in 15
+part centres), so the marker residual stays low and tracking never recovers (held-out walk
+02_01 crossing the room: 274 mm for all 120 frames, its markers fitted within 2-3 cm). The
+depth image does see it: rendered with the body model, a turned-round or otherwise wrong pose
+covers other pixels at other depths than the performer.
+
+Each tracked frame the pose is rendered (`edgemocap.body.render`, the body model of
+`edgemocap.body.model` on the tracker's skeleton, every `downscale`-th pixel: a 160x120 image
+for a 640x480 camera) and compared with the person's pixels: per pixel of the union of the two
+silhouettes, |z_observed - z_model| clipped at `clip_m`, and `clip_m` where only one of them
+has the person; the mean is the pose's disagreement (metres). A well tracked pose scores
+3-5 cm (the body model is not the performer's shape, and its edges never match), a pose
+tracked turned round or lost 7-9 cm, the true pose 1.3-2.5 cm (tuning motions, rendered).
+Above `threshold_m` the tracker restarts the pose from the same markers twice, as labelled and
+with every left/right pair swapped (`PoseEstimator.restart`), and keeps the candidate that
+scores lowest if it scores below `gain` times the tracked pose's; else the tracked pose stays
+(and, with `cooldown_frames`, no restart is tried for that many frames).
+
+Chosen on the tuning motions (heldout.TUNING_MOTIONS + TUNING_MOTIONS_2, 14 x 120 frames, one
+noise seed, MPJPE mm; scratch prototype, reproduced by this code to the last digit). Turning
+in place at 90 deg/s, where it mattered most (56.29 without the check): threshold 0.04 / 0.05 /
+0.06 m at gain 0.8: 53.72 / 53.99 / 55.40, restarts tried on 54% / 25% / 12% of the frames and
+kept 19 / 10 / 4 times; gain 0.9 at 0.05: 54.41; a 10-frame cooldown after a restart not kept:
+55.41 (62 restarts tried, 3 kept). At 0.05 / 0.8, no cooldown, the other scenes: on a treadmill
+36.86 -> 36.64 (restarts tried on 9% of frames), crossing the room 61.51 -> 61.24, starting back
+to the camera 61.11 -> 61.11 (full-resolution renders: the low-resolution check gave the same).
+Its gains are rare, large restarts (a run of frames tracked turned round or lost); most
+checks change nothing. What it cannot fix: a restart starts from the same markers, so where the
+markers themselves are wrong (a fast run seen from behind, tuning 127_31: 8-9 cm for the
+tracked pose and both restarts) nothing better is on offer.
+
+Cost: a check renders about 1.1k of 19.2k low-resolution pixels and compares them, ~0.3 ms; a
+restart is two initialisations (KNN over the whole database, local model, three solves each),
+~5-10 ms on this 2-core box. Both are counted in the tracker's "solve" time (`edgemocap bench`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DepthCheckParams:
+    """enabled: check every tracked frame; downscale: render every n-th pixel of the camera;
+    clip_m: per-pixel depth difference cap (and the cost of a pixel only one silhouette has);
+    threshold_m: a disagreement above this tries a restart; gain: a restarted pose replaces
+    the tracked one when its disagreement is below gain times the tracked pose's;
+    cooldown_frames: after a restart that did not replace the pose, try none for this many."""
+
+    enabled: bool = True
+    downscale: int = 4
+    clip_m: float = 0.10
+    threshold_m: float = 0.05
+    gain: float = 0.8
+    cooldown_frames: int = 0
+
+    def __post_init__(self):
+        if not 1 <= self.downscale <= 16:
+            raise ConfigError("depth_check.downscale must be in 1..16")
+        if not (self.clip_m > 0 and self.threshold_m > 0):
+            raise ConfigError("depth_check.clip_m and threshold_m must be > 0")
+        if not 0 < self.gain <= 1:
+            raise ConfigError("depth_check.gain must be in (0, 1]")
+        if self.cooldown_frames < 0:
+            raise ConfigError("depth_check.cooldown_frames must be >= 0")
+
+
+@jit
+def _disagreement(depth, mask, model_depth, step, clip):
+    total = 0.0
+    n = 0
+    for r in range(model_depth.shape[0]):
+        for c in range(model_depth.shape[1]):
+            z_model = model_depth[r, c]
+            seen = mask[r * step, c * step]
+            if z_model > 0.0 and seen:
+                d = abs(depth[r * step, c * step] - z_model)
+                total += d if d < clip else clip
+                n += 1
+            elif z_model > 0.0 or seen:
+                total += clip
+                n += 1
+    return total / n if n > 0 else clip
+
+
+def disagreement(depth: np.ndarray, mask: np.ndarray, model_depth: np.ndarray, step: int,
+                 clip_m: float) -> float:
+    """Mean clipped depth difference (metres) between the person's pixels (depth (H, W)
+    float32 metres, mask (H, W) bool) and a rendered model depth (0 = no body) taken at every
+    `step`-th pixel: model_depth[r, c] is pixel (r * step, c * step)."""
+    if mask.shape != depth.shape:
+        raise ValueError(f"mask {mask.shape} and depth {depth.shape} differ")
+    h, w = model_depth.shape
+    if (h - 1) * step >= depth.shape[0] or (w - 1) * step >= depth.shape[1]:
+        raise ValueError(f"a {h}x{w} model image at step {step} reaches outside the "
+                         f"{depth.shape[0]}x{depth.shape[1]} frame")
+    return float(_disagreement(np.ascontiguousarray(depth, dtype=np.float32),
+                               np.ascontiguousarray(mask, dtype=np.bool_),
+                               np.ascontiguousarray(model_depth, dtype=np.float32),
+                               int(step), float(clip_m)))
+
+
+class DepthCheck:
+    """Scores poses of one skeleton against depth frames of one camera (`disagreement`)."""
+
+    def __init__(self, skeleton, intrinsics, params: DepthCheckParams = DepthCheckParams()):
+        from edgemocap.body.model import BodyModel
+        from edgemocap.body.render import Camera, Renderer, Room
+
+        self.params = params
+        self.intrinsics = intrinsics
+        k = params.downscale
+        # pixel (r, c) of the small camera is the ray of pixel (k r, k c) of the real one
+        self._small = replace(intrinsics, width=(intrinsics.width + k - 1) // k,
+                              height=(intrinsics.height + k - 1) // k, fx=intrinsics.fx / k,
+                              fy=intrinsics.fy / k, cx=intrinsics.cx / k, cy=intrinsics.cy / k)
+        self._body = BodyModel(skeleton)
+        self._camera = Camera
+        self._renderer = Renderer(Camera(self._small, np.eye(4)), Room.empty())
+
+    def score(self, pose: np.ndarray, depth: np.ndarray, mask: np.ndarray,
+              world_from_camera: np.ndarray) -> float:
+        """The disagreement (metres) of a world pose with the frame's person pixels."""
+        self._renderer.set_camera(self._camera(self._small, world_from_camera))
+        model_depth, _ = self._renderer.render(self._body.primitives(pose))
+        return disagreement(depth, mask, model_depth, self.params.downscale, self.params.clip_m)
+
+
+def warmup() -> None:
+    depth = np.ones((4, 4), np.float32)
+    _disagreement(depth, depth > 0, depth[:2, :2], 2, 0.1)

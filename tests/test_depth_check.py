@@ -1,0 +1,124 @@
+"""The depth check: a tracked pose rendered and compared with the depth image, and the
+tracker's restart when the pose is turned round. Uses only files inside the package."""
+
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edgemocap.body.model import BodyModel
+from edgemocap.body.render import Camera, Renderer, Room
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement
+from edgemocap.errors import ConfigError
+from edgemocap.evaluation import frame_camera
+from edgemocap.frames import DepthFrame
+from edgemocap.prior import transform_root
+from edgemocap.skeleton.joints import JOINT_NAMES
+from edgemocap.tracker import Tracker, TrackerOptions
+
+DATA = Path(str(resources.files("edgemocap") / "data"))
+WALK, SUBJECT = DATA / "demo_walk.amc", DATA / "demo_subject.asf"
+
+
+def naive_disagreement(depth, mask, model_depth, step, clip):
+    seen = mask[::step, ::step][:model_depth.shape[0], :model_depth.shape[1]]
+    z = depth[::step, ::step][:model_depth.shape[0], :model_depth.shape[1]]
+    body = model_depth > 0
+    cost = np.where(body & seen, np.minimum(np.abs(z - model_depth), clip),
+                    np.where(body | seen, clip, 0.0))
+    union = (body | seen).sum()
+    return cost.sum() / union if union else clip
+
+
+def test_disagreement_matches_a_numpy_reference():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 4.0, (48, 64)).astype(np.float32)
+    mask = rng.random((48, 64)) < 0.4
+    for step in (1, 3, 4):
+        h, w = (48 + step - 1) // step, (64 + step - 1) // step
+        model = np.where(rng.random((h, w)) < 0.5, rng.uniform(1.0, 4.0, (h, w)), 0.0)
+        model = model.astype(np.float32)
+        np.testing.assert_allclose(disagreement(depth, mask, model, step, 0.1),
+                                   naive_disagreement(depth, mask, model, step, 0.1), rtol=1e-5)
+    # nothing on either side: the cap, not a division by zero
+    assert disagreement(depth, np.zeros_like(mask), np.zeros((12, 16), np.float32), 4,
+                        0.1) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="reaches outside"):
+        disagreement(depth, mask, np.zeros((20, 16), np.float32), 4, 0.1)
+
+
+def test_params_are_checked():
+    with pytest.raises(ConfigError, match="gain"):
+        DepthCheckParams(gain=1.5)
+    with pytest.raises(ConfigError, match="downscale"):
+        DepthCheckParams(downscale=0)
+
+
+@pytest.fixture(scope="module")
+def walk_scene():
+    scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=30)
+    return replace(scene, camera=frame_camera(scene))
+
+
+def turned_round(pose):
+    """The pose turned 180 degrees about the vertical through its root."""
+    root = np.array([pose[0], 0.0, pose[2]])
+    return transform_root(pose, np.pi, root - np.array([-root[0], 0.0, -root[2]]))
+
+
+def test_a_turned_round_pose_disagrees_with_the_depth_image(walk_scene):
+    """The pose a frame was rendered from agrees with it (the same body model: under a cm, the
+    silhouettes' sampled edges), the same pose turned round does not."""
+    camera = walk_scene.camera
+    body = BodyModel(walk_scene.skeleton)
+    pose = walk_scene.poses[10]
+    depth, labels = Renderer(camera, Room.empty()).render(body.primitives(pose))
+    check = DepthCheck(walk_scene.skeleton, camera.intrinsics)
+    right = check.score(pose, depth, labels > 0, camera.world_from_camera)
+    wrong = check.score(turned_round(pose), depth, labels > 0, camera.world_from_camera)
+    assert right < 0.01
+    assert wrong > 0.04
+    # the camera moved (another world frame): the same pose in it no longer fits
+    moved = Camera(camera.intrinsics, camera.world_from_camera @ _shift(0.3))
+    assert check.score(pose, depth, labels > 0, moved.world_from_camera) > 0.03
+
+
+def _shift(dx):
+    t = np.eye(4)
+    t[0, 3] = dx
+    return t
+
+
+def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
+    """The estimator is put on a turned-round pose mid-stream (the failure of a walker who
+    entered the view side-on): without the depth check the next frames stay turned round;
+    with it the tracker restarts from the markers and follows the walk again."""
+    frames = list(render_scene(walk_scene, "kinect", seed=5))
+    intr = walk_scene.camera.intrinsics
+
+    def run(check: bool):
+        options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
+                                 depth_check=DepthCheckParams(enabled=check))
+        tracker = Tracker.load(options=options, skeleton=walk_scene.skeleton)
+        errors = []
+        for i, (depth, _labels, truth, t) in enumerate(frames):
+            if i == 12:  # two turned-round poses as the history: tracking goes on from them
+                state = tracker.estimator.save_state()
+                history = [turned_round(p) for p in state[0]]
+                headings = [float(np.angle(np.exp(1j * (h + np.pi)))) for h in state[1]]
+                tracker.estimator.load_state((history, headings, None, state[3], history[-1]))
+            result = tracker.process(DepthFrame(depth, intr, i, t))
+            if i >= 12:
+                errors.append(np.mean([np.linalg.norm(np.subtract(result.joints[n],
+                                                                  truth["joints"][n]))
+                                       for n in JOINT_NAMES]) if result.ok else np.nan)
+        return np.array(errors), tracker.depth_restarts
+
+    unchecked, restarts_off = run(False)
+    checked, restarts_on = run(True)
+    assert restarts_off == 0 and restarts_on >= 1
+    assert np.nanmedian(unchecked) > 0.15  # metres: turned round for good (tracked: 0.03)
+    assert np.nanmedian(checked) < 0.08
