@@ -24,18 +24,36 @@ Chosen on the tuning motions (heldout.TUNING_MOTIONS + TUNING_MOTIONS_2, 14 x 12
 noise seed, MPJPE mm; scratch prototype, reproduced by this code to the last digit). Turning
 in place at 90 deg/s, where it mattered most (56.29 without the check): threshold 0.04 / 0.05 /
 0.06 m at gain 0.8: 53.72 / 53.99 / 55.40, restarts tried on 54% / 25% / 12% of the frames and
-kept 19 / 10 / 4 times; gain 0.9 at 0.05: 54.41; a 10-frame cooldown after a restart not kept:
-55.41 (62 restarts tried, 3 kept). At 0.05 / 0.8, no cooldown, the other scenes: on a treadmill
-36.86 -> 36.64 (restarts tried on 9% of frames), crossing the room 61.51 -> 61.24, starting back
-to the camera 61.11 -> 61.11 (full-resolution renders: the low-resolution check gave the same).
-Its gains are rare, large restarts (a run of frames tracked turned round or lost); most
-checks change nothing. What it cannot fix: a restart starts from the same markers, so where the
-markers themselves are wrong (a fast run seen from behind, tuning 127_31: 8-9 cm for the
-tracked pose and both restarts) nothing better is on offer.
+kept 19 / 10 / 4 times; gain 0.9 at 0.05: 54.41; a cooldown after a restart not kept of
+2 / 5 / 10 frames: 54.84 / 55.15 / 55.41 (at 10: 62 restarts tried, 3 kept), so none by
+default. At 0.05 / 0.8, no cooldown, the other scenes: on a treadmill 36.86 -> 36.64 (restarts
+tried on 9% of frames), crossing the room 61.51 -> 61.24, starting back to the camera 61.11 ->
+61.11 (the prototype at full resolution: the same to 0.1 mm). Its gains are rare, large
+restarts (a run of frames tracked turned round or lost); most checks change nothing. What it
+cannot fix: a restart starts from the same markers, so where the markers themselves are wrong
+(a fast run seen from behind, tuning 127_31: 8-9 cm for the tracked pose and both restarts;
+a walk towards the camera with both lower-leg markers on the thighs, tuning 02_02 crossing the
+room: the feet 0.7 m off, MPJPE 135-221 mm, and restarts without the leg markers, 62-110 mm,
+score no better, since the 10 cm cap cannot tell a leg 20 cm off from one 70 cm off)
+nothing better is on offer.
 
-Cost: a check renders about 1.1k of 19.2k low-resolution pixels and compares them, ~0.3 ms; a
-restart is two initialisations (KNN over the whole database, local model, three solves each),
-~5-10 ms on this 2-core box. Both are counted in the tracker's "solve" time (`edgemocap bench`).
+Held out, three seeds per motion (`edgemocap eval --experiment crossval --frames 120 --seeds
+3`, 21 runs a scene, before -> after, deg / mm / %): crossing the room 7.67 / 93.2 / 77.3 ->
+6.80 / 56.4 / 87.3; on a treadmill 5.33 / 32.3 / 95.8 -> 5.32 / 32.2 / 95.8; turning 6.45 /
+48.8 / 91.0, unchanged; back start 7.09 / 60.9 / 87.7 -> 7.09 / 60.8 / 87.7. Tuning, three
+seeds (42 runs a scene): 6.26 / 36.68 / 94.49 -> 6.24 / 36.58 / 94.55, turning 7.73 / 56.89 /
+88.34 -> 7.61 / 55.23 / 88.86, crossing the room 7.80 / 61.75 / 81.34 -> 7.77 / 61.57 / 81.46,
+back start 7.78 / 59.90 / 87.92 -> 7.77 / 59.77 / 87.98.
+
+Cost: a check renders the body model on the small image and compares (render.py's empty-room
+path skips the room's ray cast): +0.1-0.2 ms median solve time in `edgemocap bench` (bundled
+walk, where no restart is tried; 2.05-2.24 against 1.92-2.13 ms in alternating runs on a slow
+stretch of the box). A restart is two initialisations (KNN over the whole database, local
+model, three solves each). Turning in place, restarts are tried on a quarter of the frames:
+tuning 03_01 at 90 deg/s, same slow stretch, mean frame 17.3 -> 24.3 ms (median 11.0 -> 13.0,
+95th percentile 12.9 -> 28.2), 49_19 17.2 -> 19.2 ms; a 30 fps camera keeps up, and
+`cooldown_frames` trades the accuracy above for less. Both are counted in the tracker's "solve"
+time.
 """
 
 from __future__ import annotations

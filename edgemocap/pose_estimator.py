@@ -87,6 +87,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -200,6 +201,19 @@ class EstimateResult:
     side_fixes: int = 0
     mirrored: bool = False
     far_markers: int = 0
+
+
+class EstimatorState(NamedTuple):
+    """A `PoseEstimator`'s per-stream history (`save_state` / `load_state`): the last two
+    world poses (oldest first; empty when not tracking) and their headings (radians), the
+    last pose's predicted anchors (or None: posed again on use), the last KNN neighbours (or
+    None), and the last good pose (NaN before any)."""
+
+    history: list
+    headings: list
+    predicted: np.ndarray | None
+    neighbours: np.ndarray | None
+    last_pose: np.ndarray
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
@@ -361,17 +375,16 @@ class PoseEstimator:
     def tracking(self) -> bool:
         return bool(self._history)
 
-    def save_state(self) -> tuple:
+    def save_state(self) -> EstimatorState:
         """The per-stream history, for `load_state` (the tracker's depth check tries restarts
         and keeps the tracked pose when none is better)."""
-        return (list(self._history), list(self._headings), self._predicted, self._neighbours,
-                self._last_pose.copy())
+        return EstimatorState(list(self._history), list(self._headings), self._predicted,
+                              self._neighbours, self._last_pose.copy())
 
-    def load_state(self, state: tuple) -> None:
-        history, headings, predicted, neighbours, last_pose = state
-        self._history, self._headings = list(history), list(headings)
-        self._predicted, self._neighbours = predicted, neighbours
-        self._last_pose = last_pose.copy()
+    def load_state(self, state: EstimatorState) -> None:
+        self._history, self._headings = list(state.history), list(state.headings)
+        self._predicted, self._neighbours = state.predicted, state.neighbours
+        self._last_pose = np.array(state.last_pose, dtype=np.float64)
 
     def restart(self, markers: Markers, swapped: bool = False) -> EstimateResult:
         """Forget the history and initialise from `markers`, as labelled or with every

@@ -324,15 +324,25 @@ class Tracker:
                                 markers_cam.present, markers_cam.confidence)
         return Observation(depth, seg, parts, markers_cam, markers_world)
 
+    def depth_check_for(self, intrinsics):
+        """The `DepthCheck` of this tracker's skeleton on a camera (kept for the stream). A
+        camera with a much longer focal length renders at the forest's coarser grid
+        (`stream_stride`), so the check costs about as much on every camera."""
+        from edgemocap.depth_check import DepthCheck
+
+        check = self._depth_check
+        if check is None or check.intrinsics != intrinsics:
+            params = self.options.depth_check
+            downscale = min(16, max(params.downscale, self.stream_stride(intrinsics)))
+            check = self._depth_check = DepthCheck(self.skeleton, intrinsics,
+                                                   replace(params, downscale=downscale))
+        return check
+
     def _check_against_depth(self, frame: DepthFrame, obs: Observation, estimate):
         """`estimate`, or a restart from this frame's markers that agrees better with the depth
         image (`edgemocap.depth_check`); the estimator then tracks on from the restart."""
-        from edgemocap.depth_check import DepthCheck
-
         params = self.options.depth_check
-        check = self._depth_check
-        if check is None or check.intrinsics != frame.intrinsics:
-            check = self._depth_check = DepthCheck(self.skeleton, frame.intrinsics, params)
+        check = self.depth_check_for(frame.intrinsics)
         seg = obs.segmentation
 
         def disagreement(pose):

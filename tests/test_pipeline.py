@@ -367,6 +367,13 @@ def test_a_high_resolution_camera_gets_a_coarser_forest_grid(tracker):
         lab = labels[parts.rows, parts.cols]
         print(f"pixels right at stride 7: {np.mean(parts.probs.argmax(1) + 1 == lab):.3f}")
         assert np.mean(parts.probs.argmax(1) + 1 == lab) > 0.7
+        # the depth check renders on the same coarser grid (a 183x115 image, not 320x200)
+        check = tracker.depth_check_for(full)
+        assert check.params.downscale == 7
+        seg = tracker.last_observation.segmentation
+        assert check.score(tracker.estimator.save_state().last_pose, depth, seg.mask,
+                           seg.world_from_camera) < 0.06
+        assert tracker.depth_check_for(CameraIntrinsics.preset("kinect")).params.downscale == 4
     finally:
         tracker.reset()
 
