@@ -15,45 +15,56 @@ silhouettes, |z_observed - z_model| clipped at `clip_m`, and `clip_m` where only
 has the person; the mean is the pose's disagreement (metres). A well tracked pose scores
 3-5 cm (the body model is not the performer's shape, and its edges never match), a pose
 tracked turned round or lost 7-9 cm, the true pose 1.3-2.5 cm (tuning motions, rendered).
-Above `threshold_m` the tracker restarts the pose from the same markers twice, as labelled and
-with every left/right pair swapped (`PoseEstimator.restart`), and keeps the candidate that
-scores lowest if it scores below `gain` times the tracked pose's; else the tracked pose stays
-(and, with `cooldown_frames`, no restart is tried for that many frames).
+Above `threshold_m` the tracker restarts the pose from the same markers three times: as
+labelled, with every left/right pair swapped (`PoseEstimator.restart`), and as labelled
+without the four leg markers (`LEG_PARTS`: the lower legs' pixels are the forest's most mixed,
+between the two legs and the thighs, and a walk towards the camera can have both lower-leg
+markers on the thighs, which folds the legs; without them the prior places the legs). It
+keeps the candidate that scores lowest if it scores below `gain` times the tracked pose's;
+else the tracked pose stays (and, with `cooldown_frames`, no restart is tried for that many
+frames).
 
 Chosen on the tuning motions (heldout.TUNING_MOTIONS + TUNING_MOTIONS_2, 14 x 120 frames, one
-noise seed, MPJPE mm; scratch prototype, reproduced by this code to the last digit). Turning
-in place at 90 deg/s, where it mattered most (56.29 without the check): threshold 0.04 / 0.05 /
-0.06 m at gain 0.8: 53.72 / 53.99 / 55.40, restarts tried on 54% / 25% / 12% of the frames and
-kept 19 / 10 / 4 times; gain 0.9 at 0.05: 54.41; a cooldown after a restart not kept of
-2 / 5 / 10 frames: 54.84 / 55.15 / 55.41 (at 10: 62 restarts tried, 3 kept), so none by
-default. At 0.05 / 0.8, no cooldown, the other scenes: on a treadmill 36.86 -> 36.64 (restarts
-tried on 9% of frames), crossing the room 61.51 -> 61.24, starting back to the camera 61.11 ->
-61.11 (the prototype at full resolution: the same to 0.1 mm). Its gains are rare, large
-restarts (a run of frames tracked turned round or lost); most checks change nothing. What it
-cannot fix: a restart starts from the same markers, so where the markers themselves are wrong
-(a fast run seen from behind, tuning 127_31: 8-9 cm for the tracked pose and both restarts;
-a walk towards the camera with both lower-leg markers on the thighs, tuning 02_02 crossing the
-room: the feet 0.7 m off, MPJPE 135-221 mm, and restarts without the leg markers, 62-110 mm,
-score no better, since the 10 cm cap cannot tell a leg 20 cm off from one 70 cm off)
-nothing better is on offer.
+noise seed unless said, MPJPE mm; a scratch prototype first, reproduced by this code to the last
+digit). With the first two restarts only: turning in place at 90 deg/s, where it mattered most
+(56.29 without the check), threshold 0.04 / 0.05 / 0.06 m at gain 0.8: 53.72 / 53.99 / 55.40,
+restarts tried on 54% / 25% / 12% of the frames and kept 19 / 10 / 4 times; gain 0.9 at 0.05:
+54.41; a cooldown after a restart not kept of 2 / 5 / 10 frames: 54.84 / 55.15 / 55.41 (at 10:
+62 restarts tried, 3 kept), so none by default; clip 0.2 m with threshold 0.08: 53.88, and
+crossing the room 61.31 against 61.24. At 0.05 / 0.8 the other scenes: on a treadmill 36.86 ->
+36.64 (restarts tried on 9% of frames), crossing the room 61.51 -> 61.24, starting back to the
+camera 61.11 -> 61.11. The third restart, without the leg markers: crossing the room 61.24 ->
+58.08, turning 53.99 -> 53.99. Three seeds (42 runs a scene; deg / mm / %), without the check
+-> two restarts -> three (shipped): on a treadmill 6.26 / 36.68 / 94.49 -> 6.24 / 36.58 / 94.55
+-> 6.24 / 36.56 / 94.55; turning 7.73 / 56.89 / 88.34 -> 7.61 / 55.23 / 88.86 -> 7.56 / 54.22 /
+89.11; crossing the room 7.80 / 61.75 / 81.34 -> 7.77 / 61.57 / 81.46 -> 7.70 / 59.39 / 82.02;
+back start 7.78 / 59.90 / 87.92 -> 7.77 / 59.77 / 87.98 -> 7.77 / 59.80 / 88.00.
 
 Held out, three seeds per motion (`edgemocap eval --experiment crossval --frames 120 --seeds
-3`, 21 runs a scene, before -> after, deg / mm / %): crossing the room 7.67 / 93.2 / 77.3 ->
-6.80 / 56.4 / 87.3; on a treadmill 5.33 / 32.3 / 95.8 -> 5.32 / 32.2 / 95.8; turning 6.45 /
-48.8 / 91.0, unchanged; back start 7.09 / 60.9 / 87.7 -> 7.09 / 60.8 / 87.7. Tuning, three
-seeds (42 runs a scene): 6.26 / 36.68 / 94.49 -> 6.24 / 36.58 / 94.55, turning 7.73 / 56.89 /
-88.34 -> 7.61 / 55.23 / 88.86, crossing the room 7.80 / 61.75 / 81.34 -> 7.77 / 61.57 / 81.46,
-back start 7.78 / 59.90 / 87.92 -> 7.77 / 59.77 / 87.98.
+3`, 21 runs a scene, without -> with the check): on a treadmill 5.33 / 32.3 / 95.8 -> 5.32 /
+32.2 / 95.8; turning 6.45 / 48.8 / 91.0 -> 6.33 / 46.4 / 91.7; crossing the room 7.67 / 93.2 /
+77.3 -> 6.80 / 56.4 / 87.3 (the walk 02_01, which entered the view side-on and stayed turned
+round, 274 / 264 / 261 -> 55 / 63 / 55 mm; 16_16's turned-round seed 215 -> 71); back start
+7.09 / 60.9 / 87.7 -> 7.05 / 60.2 / 87.9. (With two restarts: the same on a treadmill and
+crossing the room, turning and back start unchanged from without.)
+
+Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
+change nothing. What it cannot fix: a restart starts from the same markers, so where the
+markers themselves are wrong (a fast run seen from behind, tuning 127_31: 8-9 cm for the
+tracked pose and the restarts) nothing better is on offer; and the 10 cm cap cannot tell a leg
+20 cm off from one 70 cm off (tuning 02_02 crossing the room: the tracked pose 135-221 mm,
+restarts without the leg markers 62-110 mm, scores alike).
 
 Cost: a check renders the body model on the small image and compares (render.py's empty-room
-path skips the room's ray cast): +0.1-0.2 ms median solve time in `edgemocap bench` (bundled
-walk, where no restart is tried; 2.05-2.24 against 1.92-2.13 ms in alternating runs on a slow
-stretch of the box). A restart is two initialisations (KNN over the whole database, local
-model, three solves each). Turning in place, restarts are tried on a quarter of the frames:
-tuning 03_01 at 90 deg/s, same slow stretch, mean frame 17.3 -> 24.3 ms (median 11.0 -> 13.0,
-95th percentile 12.9 -> 28.2), 49_19 17.2 -> 19.2 ms; a 30 fps camera keeps up, and
-`cooldown_frames` trades the accuracy above for less. Both are counted in the tracker's "solve"
-time.
+path skips the room's ray cast): in `edgemocap bench` (bundled walk, no restart tried) solve
+2.01 / 2.10 against 2.08 / 2.02 ms median for the code before it, alternating runs on a slow
+stretch of the box (total 12.53 / 12.90 against 12.56 / 12.72 ms): within the noise. A
+restart is three initialisations (KNN over the whole database, local model, three solves
+each). Turning in place, restarts are tried on a quarter of the frames: tuning 03_01 at 90
+deg/s, two runs each, mean frame 18.9 / 18.6 -> 27.5 / 27.4 ms (median 12.4 / 12.0 -> 13.7 /
+14.7, 95th percentile 15.5 / 16.7 -> 36.5 / 38.5), 49_19 18.1 / 19.0 -> 23.4 / 22.5 ms (means
+include a first frame of 0.6-0.8 s); a 30 fps camera keeps up on average, and `cooldown_frames`
+trades the accuracy above for less. All of it is counted in the tracker's "solve" time.
 """
 
 from __future__ import annotations
@@ -63,7 +74,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from edgemocap._numba import jit
+from edgemocap.body.model import BodyModel
+from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.errors import ConfigError
+from edgemocap.frames import N_PARTS, PART_INDEX
+
+# left out of the third restart: the forest's least reliable markers (module doc)
+LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
+LEG_PARTS[[PART_INDEX[side + part] for side in ("l_", "r_") for part in ("upper_leg",
+                                                                          "lower_leg")]] = True
 
 
 @dataclass(frozen=True)
@@ -131,9 +150,6 @@ class DepthCheck:
     """Scores poses of one skeleton against depth frames of one camera (`disagreement`)."""
 
     def __init__(self, skeleton, intrinsics, params: DepthCheckParams = DepthCheckParams()):
-        from edgemocap.body.model import BodyModel
-        from edgemocap.body.render import Camera, Renderer, Room
-
         self.params = params
         self.intrinsics = intrinsics
         k = params.downscale
@@ -142,13 +158,12 @@ class DepthCheck:
                               height=(intrinsics.height + k - 1) // k, fx=intrinsics.fx / k,
                               fy=intrinsics.fy / k, cx=intrinsics.cx / k, cy=intrinsics.cy / k)
         self._body = BodyModel(skeleton)
-        self._camera = Camera
         self._renderer = Renderer(Camera(self._small, np.eye(4)), Room.empty())
 
     def score(self, pose: np.ndarray, depth: np.ndarray, mask: np.ndarray,
               world_from_camera: np.ndarray) -> float:
         """The disagreement (metres) of a world pose with the frame's person pixels."""
-        self._renderer.set_camera(self._camera(self._small, world_from_camera))
+        self._renderer.set_camera(Camera(self._small, world_from_camera))
         model_depth, _ = self._renderer.render(self._body.primitives(pose))
         return disagreement(depth, mask, model_depth, self.params.downscale, self.params.clip_m)
 
