@@ -77,7 +77,7 @@ from edgemocap._numba import jit
 from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.errors import ConfigError
-from edgemocap.frames import N_PARTS, PART_INDEX
+from edgemocap.frames import N_PARTS, PART_INDEX, Markers
 
 # left out of the third restart: the forest's least reliable markers (module doc)
 LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
@@ -144,6 +144,14 @@ def disagreement(depth: np.ndarray, mask: np.ndarray, model_depth: np.ndarray, s
                                np.ascontiguousarray(mask, dtype=np.bool_),
                                np.ascontiguousarray(model_depth, dtype=np.float32),
                                int(step), float(clip_m)))
+
+
+def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
+    """The restarts to try from a frame's markers, as (markers, swapped) for
+    `PoseEstimator.restart`: as labelled, every left/right pair swapped, and as labelled
+    without the leg markers (`LEG_PARTS`, module doc)."""
+    without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS, markers.confidence)
+    return (markers, False), (markers, True), (without_legs, False)
 
 
 class DepthCheck:

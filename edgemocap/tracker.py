@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edgemocap.contacts import low_points
-from edgemocap.depth_check import LEG_PARTS, DepthCheckParams
+from edgemocap.depth_check import DepthCheckParams, restart_markers
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import pose_record, transform_points
@@ -355,13 +355,9 @@ class Tracker:
         if tracked <= params.threshold_m:
             return estimate
         tracked_state = self.estimator.save_state()
-        markers = obs.markers_world
-        without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS,
-                               markers.confidence)
         best = None
-        for restart_markers, swapped in ((markers, False), (markers, True),
-                                         (without_legs, False)):
-            candidate = self.estimator.restart(restart_markers, swapped)
+        for markers, swapped in restart_markers(obs.markers_world):
+            candidate = self.estimator.restart(markers, swapped)
             if candidate.ok:
                 score = disagreement(candidate.pose)
                 if best is None or score < best[0]:
