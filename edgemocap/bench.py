@@ -37,8 +37,10 @@ Passes (all in one process, so the figures share the machine's state):
    - solve: `scipy.optimize.least_squares` (trf, the same pose limits as bounds, analytic
      Jacobian from `PointKinematics`) on the same energy written as residuals whose squares
      sum to 2 E(q): sqrt(2 lambda2 log(1 + |e_i|^2 / 2 sigma^2)) per marker,
-     sqrt(2 lambda1) (I - P P^T) scale (q - q_mean), sqrt(2 lambda3) scale (q - q_pred); same
-     start pose and the same relative stopping tolerance.
+     sqrt(2 lambda1) (I - P P^T) scale (q - q_mean), sqrt(2 lambda3) scale (q - q_pred), and
+     sqrt(2 lambda_d log(1 + (n_j . (s_j - p_j))^2 / 2 sigma_d^2)) per matched depth point (the
+     depth term, `edgemocap.depth_term`, the same matches); same start pose and the same
+     relative stopping tolerance.
 
 4. **Scaling** (optional): KNN + prior + solve per frame against the database size (the larger
    databases are the real one augmented with perturbed copies of its poses, markers recomputed
@@ -619,10 +621,11 @@ class ReferenceSolver:
         self.scale = np.sqrt(solver.scale2)
 
     def solve(self, q0, observed, present, prior=None, prev1=None, prev2=None,
-              max_iterations=None):
+              max_iterations=None, surface=None):
         from scipy.optimize import least_squares
 
         from edgemocap.prior import LocalPoseModel
+        from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 
         p = self.params
         observed = np.asarray(observed, np.float64).reshape(-1, 3)
@@ -645,6 +648,23 @@ class ReferenceSolver:
         lam_m = p.lambda_markers
         idx = np.flatnonzero(present)
         axis_w = self.solver.axis_weight[idx]
+        # the depth term (`edgemocap.depth_term`): point-to-plane distances of matched points
+        data = None
+        if surface is not None and len(surface.bone):
+            data = (PointKinematics(self.solver.skeleton, PointSet(surface.bone, surface.offset)),
+                    np.asarray(surface.target, np.float64), np.asarray(surface.normal, np.float64),
+                    float(surface.weight), 2.0 * float(surface.sigma_m) ** 2)
+
+        def depth_rows(q, want_jac):
+            kin_d, target, normal, lam_d, two_sd2 = data
+            if not want_jac:
+                d = np.sum(normal * (kin_d.positions(q) - target), axis=1)
+                return np.sqrt(2.0 * lam_d * np.log1p(d * d / two_sd2))
+            pts, jq = kin_d.positions_and_jacobian(q)
+            d = np.sum(normal * (pts - target), axis=1)
+            r = np.maximum(np.sqrt(2.0 * lam_d * np.log1p(d * d / two_sd2)), 1e-12)
+            return (lam_d * 2.0 * d / (two_sd2 + d * d) / r)[:, None] * \
+                np.einsum("pk,pkd->pd", normal, jq)
 
         def fun(q):
             pts = self.kin.positions(q)
@@ -652,6 +672,8 @@ class ReferenceSolver:
             s = np.sum(axis_w * e * e, axis=1)
             r = [np.sqrt(2.0 * lam_m * np.log1p(s / two_s2))]
             r += [a @ q - c for a, c in blocks_a]
+            if data is not None:
+                r.append(depth_rows(q, False))
             return np.concatenate(r)
 
         def jac(q):
@@ -661,7 +683,10 @@ class ReferenceSolver:
             r = np.maximum(np.sqrt(2.0 * lam_m * np.log1p(s / two_s2)), 1e-12)
             # d(r^2 / 2) = lam_m * 2 e^T J / (2 sigma^2 + s)  =>  dr = that / r
             rows = (lam_m * 2.0 / (two_s2 + s) / r)[:, None] * np.einsum("pk,pkd->pd", e, jq[idx])
-            return np.concatenate([rows] + [a for a, _ in blocks_a])
+            blocks = [rows] + [a for a, _ in blocks_a]
+            if data is not None:
+                blocks.append(depth_rows(q, True))
+            return np.concatenate(blocks)
 
         lower, upper = self.solver.lower, self.solver.upper
         q = np.clip(np.asarray(q0, np.float64).ravel(), lower, upper)
@@ -829,7 +854,8 @@ def reference_pass(tracker, scene, recording, ref_forest: ReferenceForest | None
                 agree["solve_resid_ours_m"].append(float(np.nanmedian(ro.marker_error)))
                 agree["solve_resid_ref_m"].append(float(np.nanmedian(
                     est.solver.marker_error(rq, sa["observed"], sa["present"]))))
-                e_args = (sa["observed"], sa["present"], sa["prior"], sa["prev1"], sa["prev2"])
+                e_args = (sa["observed"], sa["present"], sa["prior"], sa["prev1"], sa["prev2"],
+                          sa["surface"])
                 agree["solve_energy_ours"].append(float(est.solver.energy(ro.pose, *e_args)))
                 agree["solve_energy_ref"].append(float(est.solver.energy(rq, *e_args)))
         if log and (done + 1) % 10 == 0:

@@ -212,7 +212,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                skeleton_mode: str = "true", shape=None, progress=None,
                treadmill: bool = True, feed: str = "forest",
                turn_deg_per_s: float = 0.0, start_heading_deg: float = 0.0,
-               intrinsics: CameraIntrinsics | None = None) -> RunResult:
+               intrinsics: CameraIntrinsics | None = None, depth_term: bool = True
+               ) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
@@ -220,7 +221,10 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     turn_deg_per_s: turn the performer in place at this rate (`turning`), the camera framed
     on the motion before the turn; start_heading_deg: the performer turned by this much at
     the first frame (180: back to the camera), with or without a turn. intrinsics: the depth
-    camera's (default `CameraIntrinsics.kinect_default()`; `CameraIntrinsics.preset` names others)."""
+    camera's (default `CameraIntrinsics.kinect_default()`; `CameraIntrinsics.preset` names others).
+    shape: the rendered performer's build (`BodyShape`; default: the body model's own, the
+    one the tracker's depth term and depth check assume). depth_term: False tracks without
+    the depth term (`edgemocap.depth_term`; the condition is then named so)."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
@@ -234,6 +238,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
                                  limb_sides=feed == "forest", **ABLATIONS[condition])
+        options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
         skeleton = scene.skeleton if skeleton_mode == "true" else None
         tracker = (Tracker if feed == "forest" else TruthFedTracker).load(options=options,
                                                                            skeleton=skeleton)
@@ -269,7 +274,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                    for n in JOINT_NAMES]))
         if progress:
             progress(index, len(scene))
-    return RunResult(motion_name, condition + FEEDS[feed], len(scene), tracked,
+    suffix = FEEDS[feed] + ("" if depth_term else ", no depth term")
+    return RunResult(motion_name, condition + suffix, len(scene), tracked,
                      np.array(angle_err), np.array(joint_err), timings)
 
 

@@ -94,6 +94,7 @@ import numpy as np
 from edgemocap import knn as knn_mod
 from edgemocap import prior as prior_mod
 from edgemocap.contacts import ContactParams, foot_contacts
+from edgemocap.depth_term import DepthTermParams, SurfaceMatcher
 from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
 from edgemocap.markerset import MIRRORED, anchor_points, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
@@ -159,6 +160,8 @@ class EstimatorParams:
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
     solver: SolverParams = field(default_factory=SolverParams)
+    # the person's depth points fitted to the body surface after the markers (`depth_term`)
+    depth_term: DepthTermParams = field(default_factory=DepthTermParams)
 
     def __post_init__(self):
         if not self.k_grid or min(self.k_grid) < 3:
@@ -347,6 +350,7 @@ class PoseEstimator:
         self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
+        self.surface = SurfaceMatcher(skeleton, self.params.depth_term)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
         # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
@@ -386,16 +390,18 @@ class PoseEstimator:
         self._predicted, self._neighbours = state.predicted, state.neighbours
         self._last_pose = np.array(state.last_pose, dtype=np.float64)
 
-    def restart(self, markers: Markers, swapped: bool = False) -> EstimateResult:
+    def restart(self, markers: Markers, swapped: bool = False,
+                depth_points: np.ndarray | None = None) -> EstimateResult:
         """Forget the history and initialise from `markers`, as labelled or with every
         left/right pair swapped (`swapped`), without the mirror choice of `estimate`'s
-        initialisation: a candidate pose for the tracker's depth check."""
+        initialisation: a candidate pose for the tracker's depth check. depth_points: as for
+        `estimate`."""
         self.reset()
         if swapped:
             markers = Markers(np.asarray(markers.positions)[MIRRORED],
                               np.asarray(markers.present)[MIRRORED],
                               np.asarray(markers.confidence)[MIRRORED])
-        return self.estimate(markers, choose_mirror=False)
+        return self.estimate(markers, choose_mirror=False, depth_points=depth_points)
 
     def _prediction(self) -> np.ndarray:
         """(19, 3) world marker anchors, sole points (left, right) and hands (left, right) on
@@ -427,13 +433,16 @@ class PoseEstimator:
         return transform_root(poses, -yaw, shift, self.root_axis)
 
     def estimate(self, markers: Markers, floor_points: np.ndarray | None = None,
-                 frames_in_view: int = 0, choose_mirror: bool = True) -> EstimateResult:
+                 frames_in_view: int = 0, choose_mirror: bool = True,
+                 depth_points: np.ndarray | None = None) -> EstimateResult:
         """The world pose for one frame of world-frame markers. floor_points: the person's
         lowest world points (`contacts.low_points`), for the floor contacts while tracking.
         frames_in_view: for how many frames, this one included, the performer has been clear
         of the image's side edges (`Tracker`; the far-marker gate waits for
         `marker_gate_in_view`). choose_mirror: on initialisation, search the swapped markers
-        too (`init_mirror_ratio`); False takes them as given (`restart`)."""
+        too (`init_mirror_ratio`); False takes them as given (`restart`). depth_points: the
+        person's world points (`depth_term.person_points`), fitted to the body surface after
+        the markers' solve when `EstimatorParams.depth_term` is enabled."""
         p = self.params
         positions = np.asarray(markers.positions, dtype=np.float64)
         present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
@@ -506,14 +515,19 @@ class PoseEstimator:
         d = positions - origin
         observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
                             axis=1)
-        if smooth:
-            prev_local = self._to_local(np.stack([prev1, prev2]), yaw, origin)
-            result = self.solver.solve(prev_local[0], observed, present, model, prev_local[0],
-                                       prev_local[1])
-            n_iter = result.n_iterations
-        elif tracking:
+        term = p.depth_term
+        local_points = None
+        if term.enabled and depth_points is not None and len(depth_points):
+            dp = np.asarray(depth_points, dtype=np.float64) - origin
+            local_points = np.stack([c * dp[:, 0] + s * dp[:, 2], dp[:, 1],
+                                     -s * dp[:, 0] + c * dp[:, 2]], axis=1)
+        rounds = term.rounds if local_points is not None else 0
+        prev_a = prev_b = None
+        if tracking:
             start = self._to_local(self._history[-1], yaw, origin)
-            result = self.solver.solve(start, observed, present, model)
+            if smooth:
+                prev_a, prev_b = self._to_local(np.stack([prev1, prev2]), yaw, origin)
+            result = self.solver.solve(start, observed, present, model, prev_a, prev_b)
             n_iter = result.n_iterations
         else:
             result, n_iter = None, 0
@@ -522,6 +536,14 @@ class PoseEstimator:
                 n_iter += r.n_iterations
                 if result is None or r.energy < result.energy:
                     result = r
+        # the depth term after the markers' solve: matched at the last pose instead (one
+        # solve fewer) its stale matches hold the body back (tuning, treadmill, weight 320:
+        # 3.99 -> 4.77 deg, 20.0 -> 29.1 mm; `depth_term` module doc)
+        for _round in range(rounds):  # match at the pose so far, solve, match again
+            surface = self.surface.match(result.pose, local_points)
+            result = self.solver.solve(result.pose, observed, present, model, prev_a, prev_b,
+                                       max_iterations=term.iterations, surface=surface)
+            n_iter += result.n_iterations
         t3 = time.perf_counter()
         timings = {"knn": (t1 - t0) * 1e3, "prior": (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
         residual = float(np.nanmedian(result.marker_error))

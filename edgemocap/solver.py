@@ -3,11 +3,15 @@
     E(q) = lambda1 || (P_B P_B^T - I) scale (q - q_mean) ||^2          local prior
          + lambda2 sum_i log(1 + |f_i(q; s, v) - a_i|^2 / (2 sigma^2))  markers (Lorentzian)
          + lambda3 || scale (q - 2 q_-1 + q_-2) ||^2                    smoothness
+         [+ w_d sum_j log(1 + (n_j . (s_j(q) - p_j))^2 / (2 sigma_d^2))  depth points]
 
 f: forward kinematics of the 15 marker anchors (`PointKinematics` kernels, analytic Jacobian);
-missing markers are left out of the sum. `scale` is the unit choice of `edgemocap.prior`
-(root translation divided by translation_scale_m = 0.5 m, angles in radians); the prior term is
-written q^T W q with W = diag(scale) (I - P P^T) diag(scale) (`LocalPoseModel.prior_matrix`).
+missing markers are left out of the sum. The bracketed term is the depth term of
+`edgemocap.depth_term` (`SurfacePoints`: depth points p_j matched to body-surface points s_j,
+which ride on their bones like marker anchors, normals n_j), present when `solve` is given
+it. `scale` is the unit choice of `edgemocap.prior` (root translation divided by
+translation_scale_m = 0.5 m, angles in radians); the prior term is written q^T W q with
+W = diag(scale) (I - P P^T) diag(scale) (`LocalPoseModel.prior_matrix`).
 
 Robust term: iteratively reweighted least squares. With s_i = |e_i|^2, the exact gradient of
 log(1 + s_i / 2 sigma^2) is w_i J_i^T e_i with w_i = 2 / (2 sigma^2 + s_i); the Hessian is
@@ -25,6 +29,7 @@ linearisations (Jacobian evaluations). The whole loop is one Numba kernel.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -113,6 +118,20 @@ class SolverParams:
             raise ValueError("SolverParams.max_iterations must be >= 1")
 
 
+class SurfacePoints(NamedTuple):
+    """The depth term's data (`edgemocap.depth_term`), in the frame of q: depth point j, target
+    (D, 3), matched to the body surface point on bone[j] at rest-frame offset[j] (D, 3), where the
+    surface normal was normal[j] (D, 3, unit). E gains, per point,
+    weight * log(1 + (normal . (s_j(q) - target))^2 / (2 sigma_m^2))."""
+
+    bone: np.ndarray
+    offset: np.ndarray
+    target: np.ndarray
+    normal: np.ndarray
+    weight: float
+    sigma_m: float
+
+
 @dataclass(frozen=True)
 class SolveResult:
     """pose (36,) float64; energy E at the pose; n_iterations linearisations; marker_error (15,)
@@ -131,9 +150,16 @@ class SolveResult:
 
 @jit
 def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p, prior_w,
-                  prior_mean, use_smooth, lam_s, pred, scale2):
+                  prior_mean, use_smooth, lam_s, pred, scale2, targets, normals, lam_d,
+                  two_sigma2_d):
     e = 0.0
-    for i in range(points.shape[0]):
+    n_m = observed.shape[0]
+    for j in range(targets.shape[0]):  # depth points: point-to-plane, after the markers' rows
+        r = 0.0
+        for k in range(3):
+            r += normals[j, k] * (points[n_m + j, k] - targets[j, k])
+        e += lam_d * np.log(1.0 + r * r / two_sigma2_d)
+    for i in range(n_m):
         if present[i, 0] + present[i, 1] + present[i, 2] > 0.0:
             s = 0.0
             for k in range(3):
@@ -157,14 +183,34 @@ def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, la
 
 @jit
 def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
-                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g):
+                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
+                      lam_d, two_sigma2_d, h, g):
     """IRLS normal matrix h (36, 36) and exact gradient g (36,) of E at q."""
     n = q.shape[0]
     for a in range(n):
         g[a] = 0.0
         for b in range(n):
             h[a, b] = 0.0
-    for i in range(points.shape[0]):
+    n_m = observed.shape[0]
+    row = np.empty(n)
+    for j in range(targets.shape[0]):  # depth points: one residual n . (s - p) each
+        i = n_m + j
+        r = 0.0
+        for k in range(3):
+            r += normals[j, k] * (points[i, k] - targets[j, k])
+        w = lam_d * 2.0 / (two_sigma2_d + r * r)
+        for a in range(n):
+            row[a] = normals[j, 0] * jac[i, 0, a] + normals[j, 1] * jac[i, 1, a] \
+                + normals[j, 2] * jac[i, 2, a]
+        for a in range(n):
+            ja = row[a]
+            if ja == 0.0:
+                continue
+            g[a] += w * r * ja
+            wja = w * ja
+            for b in range(a, n):
+                h[a, b] += wja * row[b]
+    for i in range(n_m):
         if present[i, 0] + present[i, 1] + present[i, 2] <= 0.0:
             continue
         s = 0.0
@@ -177,15 +223,15 @@ def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_
             if wk == 0.0:
                 continue
             r = wk * (points[i, k] - observed[i, k])
-            row = jac[i, k]
+            jrow = jac[i, k]
             for a in range(n):
-                ja = row[a]
+                ja = jrow[a]
                 if ja == 0.0:
                     continue
                 g[a] += r * ja
                 wja = wk * ja
                 for b in range(a, n):
-                    h[a, b] += wja * row[b]
+                    h[a, b] += wja * jrow[b]
     for a in range(n):
         for b in range(a):
             h[a, b] = h[b, a]
@@ -242,8 +288,8 @@ def _kinematics_scratch(n_bones, n_pts, n_dof):
 @jit
 def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bone,
               point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
-              prior_mean, use_smooth, lam_s, pred, scale2, lower, upper, max_iter, tol, tol_abs,
-              mu0, info):
+              prior_mean, use_smooth, lam_s, pred, scale2, targets, normals, lam_d, two_sigma2_d,
+              lower, upper, max_iter, tol, tol_abs, mu0, info):
     """LM in place on q (36,). info <- [linearisations, energy, converged]."""
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
@@ -261,7 +307,8 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
     _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
                 ancestors, points, jac, True, rot, start, end, axis_world)
     energy = _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
-                           prior_w, prior_mean, use_smooth, lam_s, pred, scale2)
+                           prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
+                           normals, lam_d, two_sigma2_d)
     mu = mu0
     n_lin = 0
     converged = False
@@ -272,7 +319,8 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
                         point_blend, ancestors, points, jac, True, rot, start, end, axis_world)
         n_lin += 1
         _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior,
-                          lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
+                          lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
+                          normals, lam_d, two_sigma2_d, h, g)
         # active set: a dof at a bound whose descent direction points outside stays fixed
         # (projected Newton); without it the clipped steps crawl along the limits
         for a in range(n):
@@ -307,7 +355,7 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
                         point_blend, ancestors, points, jac, False, rot, start, end, axis_world)
             e_new = _energy_terms(trial, points, observed, present, two_sigma2, lam_m,
                                   use_prior, lam_p, prior_w, prior_mean, use_smooth, lam_s,
-                                  pred, scale2)
+                                  pred, scale2, targets, normals, lam_d, two_sigma2_d)
             if e_new < energy:
                 decrease = energy - e_new
                 for a in range(n):
@@ -335,7 +383,8 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
 @jit
 def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, point_bone,
                      point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p,
-                     prior_w, prior_mean, use_smooth, lam_s, pred, scale2, g):
+                     prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
+                     lam_d, two_sigma2_d, g):
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
                                                                    point_bone.shape[0], n)
@@ -343,9 +392,11 @@ def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, po
     _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
                 ancestors, points, jac, True, rot, start, end, axis_world)
     _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
-                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, h, g)
+                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
+                      lam_d, two_sigma2_d, h, g)
     return _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
-                         prior_w, prior_mean, use_smooth, lam_s, pred, scale2)
+                         prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
+                         normals, lam_d, two_sigma2_d)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,8 +437,9 @@ class PoseSolver:
         self.scale2 = pose_scale(self.params.translation_scale_m) ** 2
         self._zero_w = np.zeros((N_DOF, N_DOF))
         self._zero_q = np.zeros(N_DOF)
+        self._no_surface = (np.zeros((0, 3)), np.zeros((0, 3)), 0.0, 1.0)
 
-    def _terms(self, observed, present, prior, prev1, prev2):
+    def _terms(self, observed, present, prior, prev1, prev2, surface=None):
         p = self.params
         observed = np.ascontiguousarray(observed, dtype=np.float64).reshape(-1, 3)
         present = np.asarray(present, dtype=np.bool_).ravel() & np.isfinite(observed).all(axis=1)
@@ -409,21 +461,34 @@ class PoseSolver:
                       and p.lambda_smooth > 0)
         pred = (2.0 * np.asarray(prev1, dtype=np.float64) - np.asarray(prev2, dtype=np.float64)
                 if use_smooth else self._zero_q)
+        kin, data = self._kin, self._no_surface
+        if surface is not None and len(surface.bone):
+            # the matched surface points ride on their bones like markers, after the markers
+            n = len(surface.bone)
+            kin = (*kin[:4], np.concatenate([kin[4], np.asarray(surface.bone, np.int32)]),
+                   np.concatenate([kin[5], np.asarray(surface.offset, np.float64)]),
+                   np.concatenate([kin[6], np.zeros((n, 5))]), kin[7])
+            data = (np.ascontiguousarray(surface.target, dtype=np.float64),
+                    np.ascontiguousarray(surface.normal, dtype=np.float64),
+                    float(surface.weight), 2.0 * float(surface.sigma_m) ** 2)
         return (np.ascontiguousarray(observed), np.ascontiguousarray(present),
-                *self._kin, 2.0 * p.sigma_m ** 2, p.lambda_markers, use_prior, p.lambda_prior,
-                w, mean, use_smooth, p.lambda_smooth, np.ascontiguousarray(pred), self.scale2)
+                *kin, 2.0 * p.sigma_m ** 2, p.lambda_markers, use_prior, p.lambda_prior,
+                w, mean, use_smooth, p.lambda_smooth, np.ascontiguousarray(pred), self.scale2,
+                *data)
 
     def solve(self, q0, observed, present, prior=None, prev1=None, prev2=None,
-              max_iterations: int | None = None) -> SolveResult:
+              max_iterations: int | None = None, surface: SurfacePoints | None = None
+              ) -> SolveResult:
         """Minimise E from q0 (36,). observed (15, 3) metres in the frame of q; present (15,).
 
         prior: a `LocalPoseModel`, or (mean (36,), W (36, 36)), or None (term off);
-        prev1, prev2: the last two poses in the same frame (smoothness off if either is None).
+        prev1, prev2: the last two poses in the same frame (smoothness off if either is None);
+        surface: depth points matched to the body surface, the depth term (None: off).
         """
         q = np.array(q0, dtype=np.float64).ravel()
         if q.shape != (N_DOF,):
             raise ValueError(f"q0 must have {N_DOF} values")
-        terms = self._terms(observed, present, prior, prev1, prev2)
+        terms = self._terms(observed, present, prior, prev1, prev2, surface)
         info = np.zeros(3)
         iters = self.params.max_iterations if max_iterations is None else int(max_iterations)
         _lm_solve(q, *terms, self.lower, self.upper, iters, self.params.tolerance,
@@ -461,15 +526,18 @@ class PoseSolver:
                     axis_world)
         return points
 
-    def energy_and_gradient(self, q, observed, present, prior=None, prev1=None, prev2=None):
+    def energy_and_gradient(self, q, observed, present, prior=None, prev1=None, prev2=None,
+                            surface: SurfacePoints | None = None):
         """E(q) and its exact gradient (36,) (the tests compare it with finite differences)."""
         q = np.ascontiguousarray(q, dtype=np.float64)
         g = np.empty(N_DOF)
-        e = _energy_gradient(q, *self._terms(observed, present, prior, prev1, prev2), g)
+        e = _energy_gradient(q, *self._terms(observed, present, prior, prev1, prev2, surface),
+                             g)
         return float(e), g
 
-    def energy(self, q, observed, present, prior=None, prev1=None, prev2=None) -> float:
-        return self.energy_and_gradient(q, observed, present, prior, prev1, prev2)[0]
+    def energy(self, q, observed, present, prior=None, prev1=None, prev2=None,
+               surface: SurfacePoints | None = None) -> float:
+        return self.energy_and_gradient(q, observed, present, prior, prev1, prev2, surface)[0]
 
     def warmup(self) -> None:
         obs = self.positions(np.zeros(N_DOF))

@@ -21,6 +21,7 @@ import numpy as np
 
 from edgemocap.contacts import low_points
 from edgemocap.depth_check import DepthCheckParams, restart_markers
+from edgemocap.depth_term import DepthTermParams, person_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import pose_record, transform_points
@@ -59,7 +60,8 @@ class TrackerOptions:
     depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give lower-leg
     pixels (and every left/right part's, when the performer is turned away from the camera)
     to the side the previous pose puts them on (`edgemocap.limb_sides`). depth_check: check
-    each tracked pose against the depth image (`edgemocap.depth_check`)."""
+    each tracked pose against the depth image (`edgemocap.depth_check`). depth_term: fit the
+    person's depth points to the body surface in the solve (`edgemocap.depth_term`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
@@ -71,6 +73,8 @@ class TrackerOptions:
     # every tracked pose rendered and compared with the depth image; restarted when it
     # disagrees and a restart agrees better (`edgemocap.depth_check`)
     depth_check: DepthCheckParams = DepthCheckParams()
+    # the person's depth points fitted to the body surface after the markers (`depth_term`)
+    depth_term: DepthTermParams = DepthTermParams()
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,7 @@ class Tracker:
             keep = ~np.isin(names[database.motion_id], np.asarray(options.exclude_motions))
             poses = poses[keep]
         self.n_database_poses = int(poses.shape[0])
-        params = EstimatorParams()
+        params = EstimatorParams(depth_term=options.depth_term)
         solver = replace(params.solver, use_prior=options.use_prior,
                          use_smooth=options.use_smoothness)
         self.estimator = PoseEstimator(skeleton, poses, marker_offsets,
@@ -187,7 +191,7 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, depth_check, limb_sides, markers, segmentation
+        from edgemocap import contacts, depth_check, depth_term, limb_sides, markers, segmentation
         from edgemocap import forest as forest_pkg
         from edgemocap.body import render
         from edgemocap.skeleton import kinematics
@@ -195,6 +199,7 @@ class Tracker:
         kinematics.warmup()
         render.warmup()
         depth_check.warmup()
+        depth_term.warmup()
         contacts.warmup()
         limb_sides.warmup()
         segmentation.warmup()
@@ -338,9 +343,11 @@ class Tracker:
                                                    replace(params, downscale=downscale))
         return check
 
-    def _check_against_depth(self, frame: DepthFrame, obs: Observation, estimate):
+    def _check_against_depth(self, frame: DepthFrame, obs: Observation, estimate,
+                             depth_points=None):
         """`estimate`, or a restart from this frame's markers that agrees better with the depth
-        image (`edgemocap.depth_check`); the estimator then tracks on from the restart."""
+        image (`edgemocap.depth_check`); the estimator then tracks on from the restart. A
+        restart is fitted to the frame's depth points too, as the tracked pose was."""
         params = self.options.depth_check
         check = self.depth_check_for(frame.intrinsics)
         seg = obs.segmentation
@@ -357,7 +364,7 @@ class Tracker:
         tracked_state = self.estimator.save_state()
         best = None
         for markers, swapped in restart_markers(obs.markers_world):
-            candidate = self.estimator.restart(markers, swapped)
+            candidate = self.estimator.restart(markers, swapped, depth_points)
             if candidate.ok:
                 score = disagreement(candidate.pose)
                 if best is None or score < best[0]:
@@ -387,12 +394,22 @@ class Tracker:
         if self.estimator.params.floor_contacts:
             floor_points = low_points(obs.depth, obs.segmentation, frame.intrinsics,
                                       self.estimator.params.contacts)
-        estimate = self.estimator.estimate(obs.markers_world, floor_points, self._frames_in_view)
+        t_points = time.perf_counter()
+        depth_points = None
+        if self.estimator.params.depth_term.enabled:  # for the depth term (`depth_term`)
+            seg = obs.segmentation
+            depth_points = transform_points(world_from_camera, person_points(
+                obs.depth, seg.mask, frame.intrinsics, self.estimator.params.depth_term.n_points,
+                seg.bbox))
+        t_points = (time.perf_counter() - t_points) * 1e3
+        estimate = self.estimator.estimate(obs.markers_world, floor_points, self._frames_in_view,
+                                           depth_points=depth_points)
         for key in ("knn", "prior", "solve"):
             timings[key] = float(estimate.timings_ms.get(key, 0.0))
+        timings["solve"] += t_points
         if estimate.ok and self.options.depth_check.enabled:
             t_check = time.perf_counter()
-            estimate = self._check_against_depth(frame, obs, estimate)
+            estimate = self._check_against_depth(frame, obs, estimate, depth_points)
             # the check (and any restart's KNN, prior and solves) is counted as solve time
             timings["solve"] += (time.perf_counter() - t_check) * 1e3
         timings["total"] = (time.perf_counter() - t_start) * 1e3

@@ -1,8 +1,9 @@
 """The error split of `edgemocap eval --feed`: the tracker fed a perfect forest or perfect markers.
 
-On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 36 mm,
-true labels 29 mm, true markers 10 mm MPJPE; the bounds leave room for noise but fail if the
-truth is not what reaches the solver (it would then track like the forest).
+On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 13 mm,
+true labels 11 mm, true markers 8 mm MPJPE (before the depth term, `edgemocap.depth_term`: 36,
+29 and 10 mm); the bounds leave room for noise but fail if the truth is not what reaches the
+solver (it would then track like the forest).
 """
 
 from importlib import resources
@@ -59,15 +60,17 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
         assert s["tracked_pct"] == 100
     print({s["condition"]: round(s["mpjpe_mm"], 1) for s in (forest, labels, anchors)})
     assert anchors["mpjpe_mm"] < 25
-    assert anchors["mpjpe_mm"] < 0.6 * labels["mpjpe_mm"]
+    # the depth term sees the body whatever the markers are, so better markers gain less than
+    # before it (true markers 0.5 x true labels' MPJPE without it, 0.7 x with it)
+    assert anchors["mpjpe_mm"] < 0.8 * labels["mpjpe_mm"]
     assert labels["mpjpe_mm"] < forest["mpjpe_mm"]
 
 
 def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
     """An OAK-D's stereo depth at 640x400 has a focal length of ~441 px against the training
     views' 525: the forest's offsets are scaled to it (`forest.kernel.camera_offsets`).
-    Measured on 20 frames of the walk: Kinect 27 mm, OAK-D 28 mm, OAK-D unscaled 42 mm
-    (OAK-D Lite, 432 px: 29 / 46 mm)."""
+    Measured on 20 frames of the walk: OAK-D 14 mm, OAK-D unscaled 21 mm (before the depth
+    term: Kinect 27 mm, OAK-D 28, unscaled 42; OAK-D Lite, 432 px: 29 / 46 mm)."""
     from edgemocap.forest import kernel
 
     oak = CameraIntrinsics.preset("oak-d")
@@ -80,8 +83,8 @@ def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
 def test_an_oaks_stereo_depth_needs_subpixel_disparity():
     """Why the OAK profiles turn subpixel disparity on (`firmware_cfg/oak-*.toml`): without it
     an OAK-D at 640x400 resolves depth at 3 m in 27 cm steps (`SensorModel.stereo`). Measured
-    on 20 frames of the walk: stereo depth with DepthAI's 1/8 px steps 28 mm, whole pixels
-    76 mm (the Kinect-like model on the same camera 28 mm)."""
+    on 20 frames of the walk: stereo depth with DepthAI's 1/8 px steps 14 mm, whole pixels
+    62 mm (before the depth term 28 and 76 mm; the Kinect-like model on the same camera 28)."""
     oak = CameraIntrinsics.preset("oak-d")
     subpixel = _walk(intrinsics=oak, noise="stereo")
     whole_pixels = _walk(intrinsics=oak, noise="stereo-integer")
@@ -138,7 +141,8 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     limb sides from the last pose carry them (measured: 70 mm MPJPE, 84% within 10 cm; with the
     lower legs only, as when facing the camera, 161 mm and 59%; over the first 60 frames, half
     a turn, 62 and 70 mm: the way back round is where the sides are lost). Without the depth
-    check, which restarts the lower-legs-only run as well (67 mm, and 67 with all limbs)."""
+    check, which restarts the lower-legs-only run as well (67 mm, and 67 with all limbs).
+    With the depth term (`edgemocap.depth_term`): 15 mm, lower legs only 48 mm."""
     import edgemocap.limb_sides as limb_sides
 
     _without_depth_check(monkeypatch)
@@ -153,8 +157,9 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
     """The bundled walk turned 180 deg from the first frame on (`start_heading_deg`): the
     forest labels a back as a mirrored front and at the first frame there is no last pose to
     correct it; the swapped markers' database match decides (measured, 30 frames: 32 mm MPJPE;
-    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm). Without
-    the depth check, which rescues that run too (next test)."""
+    with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm; with the
+    depth term 18 and 255 mm). Without the depth check, which rescues that run too (next
+    test)."""
     import functools
 
     import edgemocap.pose_estimator as pose_estimator

@@ -9,7 +9,7 @@ from edgemocap.prior import fit_local_model
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.standard import standard_skeleton
-from edgemocap.solver import PoseSolver, SolverParams
+from edgemocap.solver import PoseSolver, SolverParams, SurfacePoints
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,16 @@ def _pose(rng, scale=0.3):
     return q
 
 
-@pytest.mark.parametrize("terms", ["markers", "prior", "all"])
+def _surface(rng, sk, n=40):
+    """Depth-term data: random points on random bones, random targets and unit normals."""
+    normal = rng.normal(size=(n, 3))
+    return SurfacePoints(rng.integers(0, sk.n_bones, n).astype(np.int32),
+                         rng.normal(scale=0.05, size=(n, 3)),
+                         np.array([0.2, 0.95, -0.3]) + rng.normal(scale=0.3, size=(n, 3)),
+                         normal / np.linalg.norm(normal, axis=1, keepdims=True), 0.3, 0.02)
+
+
+@pytest.mark.parametrize("terms", ["markers", "prior", "all", "depth"])
 def test_gradient_matches_central_differences(standard, terms):
     _, solver, kin = standard
     rng = np.random.default_rng(1)
@@ -36,17 +45,21 @@ def test_gradient_matches_central_differences(standard, terms):
     observed[~present] = np.nan
     prior = fit_local_model(q + rng.normal(scale=0.1, size=(30, N_DOF))) if terms != "markers" \
         else None
-    prev = (q + 0.05, q - 0.02) if terms == "all" else (None, None)
-    e, g = solver.energy_and_gradient(q, observed, present, prior, *prev)
+    prev = (q + 0.05, q - 0.02) if terms in ("all", "depth") else (None, None)
+    surface = _surface(rng, standard[0]) if terms == "depth" else None
+    e, g = solver.energy_and_gradient(q, observed, present, prior, *prev, surface=surface)
     eps = 1e-6
     fd = np.empty(N_DOF)
     for j in range(N_DOF):
         d = np.zeros(N_DOF)
         d[j] = eps
-        fd[j] = (solver.energy(q + d, observed, present, prior, *prev)
-                 - solver.energy(q - d, observed, present, prior, *prev)) / (2 * eps)
+        fd[j] = (solver.energy(q + d, observed, present, prior, *prev, surface=surface)
+                 - solver.energy(q - d, observed, present, prior, *prev, surface=surface)) \
+            / (2 * eps)
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * np.abs(g).max())
     assert np.isfinite(e) and e > 0
+    if surface is not None:  # the term is in E, not only in the gradient
+        assert e > solver.energy(q, observed, present, prior, *prev) + 0.1
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,9 @@
 --start-heading 180 starts them with their back to the camera; --camera renders another depth
 camera (e.g. oak-d: 640x400, focal length 441 px).
 --seeds N runs each motion with N sensor-noise seeds (the means then cover all runs).
+--random-builds renders each run's performer with a random build (girth, torso depth, limb
+girth, height: `BodyShape.random`, seeded by motion and seed) instead of the body model's own;
+--no-depth-term tracks without the depth term (`edgemocap.depth_term`).
 Prints a Markdown table (the runs, then each condition's mean), writes it and PNG plots to
 --output.
 """
@@ -46,12 +49,21 @@ def add_arguments(parser) -> None:
                              "over all runs: single runs of a performer crossing the room or "
                              "turning swing by tens of mm with the noise alone")
     add_render_camera_arguments(parser)
+    parser.add_argument("--random-builds", action="store_true",
+                        help="render each performer with a random build (thin to heavy; seeded "
+                             "by motion and noise seed) instead of the body model the tracker "
+                             "assumes")
+    parser.add_argument("--no-depth-term", action="store_true",
+                        help="track without fitting the depth points to the body surface")
     parser.add_argument("--start-heading", type=float, default=0.0, metavar="DEG",
                         help="turn each performer by this much at the first frame (180: their "
                              "back to the camera), the camera framed as without it")
 
 
 def run(args) -> int:
+    import numpy as np
+
+    from edgemocap.body.model import BodyShape
     from edgemocap.evaluation import ABLATIONS, markdown_table, run_motion, save_plots
     from edgemocap.frames import CameraIntrinsics
     from edgemocap.heldout import HELD_OUT_MOTIONS
@@ -77,7 +89,11 @@ def run(args) -> int:
             raise BadFileError(f"{amc}: motion or its .asf not found (pass --mocap)")
         name = rel.removeprefix("cmu/")
         for seed in range(args.seeds):
-            result = run_motion(amc, asfs[0], condition, max_frames=args.frames,
+            shape = None
+            if args.random_builds:  # the same build for a motion and seed in every condition
+                shape = BodyShape.random(np.random.default_rng([motions.index(rel), seed, 77]))
+            result = run_motion(amc, asfs[0], condition, max_frames=args.frames, shape=shape,
+                                depth_term=not args.no_depth_term,
                                 noise=args.noise, motion_name=name, seed=seed,
                                 treadmill=not args.travel, feed=args.feed,
                                 turn_deg_per_s=args.turn, start_heading_deg=args.start_heading,

@@ -1,0 +1,212 @@
+"""The depth term: the person's depth points fitted to the body model's surface (ICP).
+
+The 15 markers say roughly where each part's centre is. They say little about the angles
+between them: a lower-leg marker is the mean of a shin and a foot (`edgemocap.markers`), so the
+knee and the foot are seen through one blurred point. The depth image shows the shin itself.
+The depth term adds to the solver's energy (`edgemocap.solver`, `SurfacePoints`)
+
+    E_depth(q) = (lambda_depth / D) sum_j log(1 + (n_j . (s_j(q) - p_j))^2 / (2 sigma_d^2))
+
+over D depth points p_j of the person (an even spread over the segmentation mask), each matched
+to the nearest point s_j of the body model's surface (`edgemocap.body.model`) at the pose the
+markers gave, n_j the surface normal there: point-to-plane ICP, the point free to slide along
+the surface. A match is a point fixed on its bone, so s_j(q) moves with the pose as a marker
+anchor does and the solver's Jacobian serves it; after a solve the points are matched again at
+the new pose (`rounds`). The Lorentzian keeps a depth point the model does not explain (a wrong
+segmentation, a loose sleeve) from pulling hard. Matches farther than `max_distance_m` from the
+surface are left out: the markers, the prior and the depth check (`edgemocap.depth_check`) put
+the body near its pixels; ICP only refines.
+
+The body model is the default build on the actor's skeleton (`BodyModel`); a performer thinner
+or heavier than it pulls the surface, and so the bones, by the difference along the normals.
+Learning the performer's girth from the matches was tried and dropped: the points' distance
+from the axes over the radii, a median over each frame's matches, read 1.03 for a performer of
+the model's own build (misfit leaves the data outside the model more often than inside) and
+drifted up for every build (after 120 frames 1.14 for the model's build, 1.09 for a thin one
+of girth 0.85), costing 2.8 mm on the model's build.
+
+Parameters chosen on the tuning motions (`heldout.TUNING_MOTIONS` + `_2`, 14 x 120 frames on a
+treadmill, one noise seed; deg / MPJPE mm / mAP@10cm %). Without the term 6.24 / 36.64 / 94.56.
+Weight 10 / 20 / 40 / 80 / 160 / 320: 5.68 / 31.53, 5.27 / 28.43, 4.96 / 26.07, 4.56 / 23.17,
+4.31 / 21.61, 3.99 / 19.98 / 97.55. The renders there use the body model's own build, which
+flatters the term, so the weight was chosen on the same motions with a random build per motion
+(`BodyShape.random`, `edgemocap eval --random-builds`; without the term 6.58 / 40.38 / 93.13):
+weight 80 / 160 / 320 / 640 / 1280: 5.20 / 34.92, 5.13 / 34.00, 4.76 / 32.38 / 96.12, 5.04 /
+32.17, 5.10 / 31.93: 320. At 320, random builds: sigma 0.01 / 0.03 m: 5.22 / 34.77, 4.85 /
+32.09; 300 points: 4.77 / 32.15; rounds 1 / 3: 5.23 / 35.26, 4.62 / 31.25; 5 iterations per
+round: 4.80 / 31.92. Builds far from the model's, weight 80: girth 0.85 6.72 / 41.97 -> 4.84 /
+26.98, girth 1.3 with a deeper torso 6.73 / 42.68 -> 5.56 / 41.10.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgemocap._numba import jit
+from edgemocap.body.model import BodyModel
+from edgemocap.errors import ConfigError
+from edgemocap.solver import SurfacePoints
+
+
+@dataclass(frozen=True)
+class DepthTermParams:
+    """enabled: fit the depth points after the markers' solve; n_points: depth points per
+    frame; weight: lambda_depth, the term's total weight (the 15 markers weigh 1.25 each);
+    sigma_m: the Lorentzian's scale on the point-to-plane distance; max_distance_m: matches
+    farther from the surface are left out; rounds: match-and-solve rounds per frame;
+    iterations: LM linearisations per round."""
+
+    enabled: bool = True
+    n_points: int = 160
+    weight: float = 320.0
+    sigma_m: float = 0.02
+    max_distance_m: float = 0.15
+    rounds: int = 2
+    iterations: int = 3
+
+    def __post_init__(self):
+        if self.n_points < 1 or self.rounds < 1 or self.iterations < 1:
+            raise ConfigError("depth_term.n_points, rounds and iterations must be >= 1")
+        if self.weight < 0:
+            raise ConfigError("depth_term.weight must be >= 0")
+        if self.sigma_m <= 0 or self.max_distance_m <= 0:
+            raise ConfigError("depth_term.sigma_m and max_distance_m must be > 0")
+
+
+@jit
+def _spread_pixels(depth, mask, top, left, bottom, right, n_points, rows, cols):
+    """The (i * count / n)-th of the count mask pixels with depth in the box, raster order."""
+    count = 0
+    for r in range(top, bottom):
+        for c in range(left, right):
+            if mask[r, c] and depth[r, c] > 0.0:
+                count += 1
+    n = min(count, n_points)
+    k = 0  # pixels seen so far
+    j = 0  # points taken
+    for r in range(top, bottom):
+        for c in range(left, right):
+            if mask[r, c] and depth[r, c] > 0.0:
+                # take pixel k when it is the j-th pick: floor(j * (count - 1) / (n - 1))
+                while j < n and (j * (count - 1)) // max(n - 1, 1) == k:
+                    rows[j] = r
+                    cols[j] = c
+                    j += 1
+                k += 1
+    return n
+
+
+def person_points(depth: np.ndarray, mask: np.ndarray, intrinsics, n_points: int,
+                  bbox=None) -> np.ndarray:
+    """(<= n_points, 3) camera-frame points (metres) spread evenly over the mask's pixels with
+    depth, inside bbox (top, left, bottom, right) if given (raster order: the same pixels for
+    the same mask)."""
+    top, left, bottom, right = bbox if bbox is not None else (0, 0, *mask.shape)
+    rows = np.empty(n_points, np.int64)
+    cols = np.empty(n_points, np.int64)
+    n = _spread_pixels(depth, mask, int(top), int(left), int(bottom), int(right), int(n_points),
+                       rows, cols)
+    rows, cols = rows[:n], cols[:n]
+    z = depth[rows, cols].astype(np.float64)
+    return np.stack([(cols - intrinsics.cx) * z / intrinsics.fx,
+                     (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1)
+
+
+@jit
+def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, bones,
+                   offsets, normals, keep):
+    """Each point's nearest primitive surface point (the scaled-capsule distance of
+    `edgemocap.body.model`, approximated along the ray from the capsule's axis): its bone, its
+    rest-frame offset from the bone start, the unit normal there (world), kept if near."""
+    y = np.empty(3)
+    for j in range(points.shape[0]):
+        best = np.inf
+        best_i = -1
+        for i in range(p0.shape[0]):
+            length = 0.0
+            for k in range(3):
+                length += (p1[i, k] - p0[i, k]) ** 2
+            length = np.sqrt(length)
+            for r in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += axes[i, r, k] * (points[j, k] - p0[i, k])
+                y[r] = acc
+            t = min(max(y[2], 0.0), length)
+            rc = min(radii[i, 0], radii[i, 1])
+            du, dv, dw = y[0], y[1], y[2] - t
+            rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
+            if rho < 1e-9:
+                continue
+            dist = abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
+            if dist < best:
+                best = dist
+                best_i = i
+        keep[j] = best_i >= 0 and best <= max_distance
+        if best_i < 0:
+            continue
+        i = best_i
+        for r in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += axes[i, r, k] * (points[j, k] - p0[i, k])
+            y[r] = acc
+        length = 0.0
+        for k in range(3):
+            length += (p1[i, k] - p0[i, k]) ** 2
+        t = min(max(y[2], 0.0), np.sqrt(length))
+        rc = min(radii[i, 0], radii[i, 1])
+        du, dv, dw = y[0], y[1], y[2] - t
+        rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
+        # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
+        su, sv, sw = du / rho, dv / rho, t + dw / rho
+        nu, nv, nw = du / radii[i, 0] ** 2, dv / radii[i, 1] ** 2, dw / rc ** 2
+        nn = np.sqrt(nu * nu + nv * nv + nw * nw)
+        nu, nv, nw = nu / nn, nv / nn, nw / nn
+        bones[j] = bone_of[i]
+        for k in range(3):
+            normals[j, k] = axes[i, 0, k] * nu + axes[i, 1, k] * nv + axes[i, 2, k] * nw
+        # rest frame: x_rest = t_p0 + W^T (x - p0), W^T v = A_rest^T (A v); (su, sv, sw) = A v
+        for k in range(3):
+            offsets[j, k] = t_p0[i, k] + t_axes[i, 0, k] * su + t_axes[i, 1, k] * sv \
+                + t_axes[i, 2, k] * sw
+
+
+class SurfaceMatcher:
+    """Matches depth points to the body surface of one skeleton (built once per actor)."""
+
+    def __init__(self, skeleton, params: DepthTermParams = DepthTermParams()):
+        self.params = params
+        self.body = BodyModel(skeleton)
+
+    def match(self, pose: np.ndarray, points: np.ndarray) -> SurfacePoints:
+        """The `SurfacePoints` of depth points (D, 3) on the surface at `pose` (36,), both in
+        the same frame; points far from the surface are left out."""
+        prims = self.body.primitives(pose)
+        t = self.body.templates
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        n = points.shape[0]
+        bones = np.zeros(n, np.int32)
+        offsets = np.zeros((n, 3))
+        normals = np.zeros((n, 3))
+        keep = np.zeros(n, np.bool_)
+        _match_surface(points, prims.p0, prims.p1, prims.radii, prims.axes, t.p0,
+                       t.axes, self.params.max_distance_m, t.bone, bones, offsets, normals,
+                       keep)
+        n_kept = max(int(keep.sum()), 1)
+        return SurfacePoints(bones[keep], offsets[keep], points[keep], normals[keep],
+                             self.params.weight / n_kept, self.params.sigma_m)
+
+
+def warmup() -> None:
+    """Compile the sampling and matching kernels on tiny inputs."""
+    depth = np.ones((2, 2), np.float32)
+    _spread_pixels(depth, depth > 0, 0, 0, 2, 2, 2, np.empty(2, np.int64), np.empty(2, np.int64))
+    axes = np.eye(3)[None].copy()
+    one = np.zeros((1, 3))
+    _match_surface(np.array([[0.1, 0.0, 0.5]]), one, np.array([[0.0, 0.0, 1.0]]),
+                   np.full((1, 2), 0.05), axes, one, axes, 0.15, np.zeros(1, np.int32),
+                   np.zeros(1, np.int32), np.zeros((1, 3)), np.zeros((1, 3)),
+                   np.zeros(1, np.bool_))

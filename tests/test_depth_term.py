@@ -1,0 +1,118 @@
+"""The depth term: the person's depth points, their match to the body surface, and a knee the
+markers do not show found from the depth image. Uses only files inside the package."""
+
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edgemocap.body.model import BodyModel
+from edgemocap.body.render import Renderer, Room
+from edgemocap.body.scene import prepare_motion
+from edgemocap.depth_term import DepthTermParams, SurfaceMatcher, person_points
+from edgemocap.errors import ConfigError
+from edgemocap.evaluation import frame_camera, run_motion
+from edgemocap.frames import PART_INDEX, CameraIntrinsics
+from edgemocap.markerset import anchor_points
+from edgemocap.skeleton.joints import transform_points
+from edgemocap.skeleton.kinematics import PointKinematics, PointSet
+from edgemocap.skeleton.pose import dof_index
+from edgemocap.solver import PoseSolver, SolverParams
+
+DATA = Path(str(resources.files("edgemocap") / "data"))
+WALK, SUBJECT = DATA / "demo_walk.amc", DATA / "demo_subject.asf"
+
+
+def test_person_points_spread_over_the_mask_and_back_project():
+    intr = CameraIntrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 3.0, (48, 64)).astype(np.float32)
+    mask = np.zeros((48, 64), bool)
+    mask[10:30, 20:40] = True
+    depth[15, 25] = 0.0  # a hole in the person: never a point
+    pts = person_points(depth, mask, intr, 50)
+    assert pts.shape == (50, 3)
+    cols = np.rint(pts[:, 0] / pts[:, 2] * intr.fx + intr.cx).astype(int)
+    rows = np.rint(pts[:, 1] / pts[:, 2] * intr.fy + intr.cy).astype(int)
+    assert mask[rows, cols].all()
+    np.testing.assert_allclose(pts[:, 2], depth[rows, cols], rtol=1e-6)
+    assert rows.max() - rows.min() >= 15  # spread over the mask, not its first rows
+    # the same points through the bounding box, and all of them when fewer than asked
+    np.testing.assert_allclose(person_points(depth, mask, intr, 50, (10, 20, 30, 40)), pts)
+    assert person_points(depth, mask, intr, 10_000).shape == (399, 3)
+
+
+def test_params_are_checked():
+    with pytest.raises(ConfigError, match="n_points"):
+        DepthTermParams(n_points=0)
+    with pytest.raises(ConfigError, match="sigma_m"):
+        DepthTermParams(sigma_m=0.0)
+
+
+@pytest.fixture(scope="module")
+def walk_frame():
+    """Frame 10 of the bundled walk rendered with the default body: pose, depth, mask, camera,
+    and the person's points in the world frame."""
+    scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=12)
+    camera = frame_camera(scene)
+    scene = replace(scene, camera=camera)
+    pose = scene.poses[10]
+    depth, labels = Renderer(camera, Room.empty()).render(BodyModel(scene.skeleton)
+                                                          .primitives(pose))
+    points = transform_points(camera.world_from_camera,
+                              person_points(depth, labels > 0, camera.intrinsics, 400))
+    return scene.skeleton, pose, points
+
+
+def test_rendered_points_match_the_surface_they_came_from(walk_frame):
+    """At the pose a frame was rendered from, every person pixel lies on the model's surface:
+    matched at distance ~0, and the matched points, posed on their bones, are the pixels."""
+    skeleton, pose, points = walk_frame
+    surface = SurfaceMatcher(skeleton).match(pose, points)
+    assert len(surface.bone) == len(points)  # none far from the surface
+    np.testing.assert_allclose(np.linalg.norm(surface.normal, axis=1), 1.0, atol=1e-9)
+    posed = PointKinematics(skeleton, PointSet(surface.bone, surface.offset)).positions(pose)
+    gap = np.linalg.norm(posed - surface.target, axis=1)
+    assert np.median(gap) < 1e-3 and np.percentile(gap, 95) < 5e-3
+    assert surface.weight == pytest.approx(DepthTermParams().weight / len(points))
+
+
+def test_the_depth_term_finds_a_knee_the_markers_do_not_show(walk_frame):
+    """Without the two lower-leg markers (and no prior) nothing tells the solver where the
+    shins point: started with both knees bent 20 degrees more, the markers alone leave them
+    there; the depth points bring them back (the feet, without a prior or markers, are free to
+    turn about the shin, so only the knees are asserted)."""
+    skeleton, pose, points = walk_frame
+    solver = PoseSolver(skeleton, params=SolverParams(use_prior=False, use_smooth=False))
+    kin = PointKinematics(skeleton, anchor_points(skeleton))
+    observed = kin.positions(pose)
+    present = np.ones(15, bool)
+    present[[PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]] = False
+    knees = [dof_index("ltibia", "rx"), dof_index("rtibia", "rx")]
+    start = pose.copy()
+    start[knees] += np.radians(20.0)
+    alone = solver.solve(start, observed, present)
+    matcher = SurfaceMatcher(skeleton)
+    fitted = alone
+    for _ in range(4):
+        fitted = solver.solve(fitted.pose, observed, present, max_iterations=5,
+                              surface=matcher.match(fitted.pose, points))
+    err_alone = np.degrees(np.abs(alone.pose[knees] - pose[knees]))
+    err_fitted = np.degrees(np.abs(fitted.pose[knees] - pose[knees]))
+    assert err_alone.min() > 19.0
+    assert err_fitted.max() < 1.0
+
+
+def test_the_tracker_follows_the_walk_closer_with_the_depth_term():
+    """The bundled walk (CMU 02_01, left out of the database) tracked with and without the
+    depth term: with it the joint angles and positions are nearer the truth."""
+    runs = {on: run_motion(WALK, SUBJECT, max_frames=40, seed=3, motion_name="02/02_01.amc",
+                           depth_term=on).summary() for on in (False, True)}
+    off, on = runs[False], runs[True]
+    print(f"bundled walk, 40 frames: {off['angle_err_deg']:.2f} deg / {off['mpjpe_mm']:.1f} mm "
+          f"without the depth term, {on['angle_err_deg']:.2f} / {on['mpjpe_mm']:.1f} with it")
+    assert on["tracked_pct"] == off["tracked_pct"] == 100.0
+    assert on["angle_err_deg"] < off["angle_err_deg"] - 0.3
+    assert on["mpjpe_mm"] < off["mpjpe_mm"] - 3.0
