@@ -35,7 +35,10 @@ weight 80 / 160 / 320 / 640 / 1280: 5.20 / 34.92, 5.13 / 34.00, 4.76 / 32.38 / 9
 32.17, 5.10 / 31.93: 320. At 320, random builds: sigma 0.01 / 0.03 m: 5.22 / 34.77, 4.85 /
 32.09; 300 points: 4.77 / 32.15; rounds 1 / 3: 5.23 / 35.26, 4.62 / 31.25; 5 iterations per
 round: 4.80 / 31.92. Builds far from the model's, weight 80: girth 0.85 6.72 / 41.97 -> 4.84 /
-26.98, girth 1.3 with a deeper torso 6.73 / 42.68 -> 5.56 / 41.10.
+26.98, girth 1.3 with a deeper torso 6.73 / 42.68 -> 5.56 / 41.10. Left out at (re)
+initialisation (where a database match can leave a leg far off and the first matches lock it
+there: held-out 05_02, noise seed 0, 99 -> 21 mm): tuning, one seed, treadmill 19.81 -> 20.68
+mm, crossing the room 33.93 -> 35.06: kept in.
 """
 
 from __future__ import annotations
