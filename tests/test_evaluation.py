@@ -246,6 +246,30 @@ def test_eval_command_runs_each_motion_with_several_noise_seeds_and_averages(tmp
     assert row["frames"] == 4 and row["mpjpe_mm"] != rows[0]["mpjpe_mm"]  # another camera
 
 
+def test_eval_command_renders_random_builds_and_tracks_without_the_depth_term(tmp_path):
+    """`--random-builds`: another performer's build than the body model's (so other depth and
+    other errors), the same build for a motion and seed every time; `--no-depth-term`: the
+    condition says so."""
+    import json
+
+    from edgemocap.cli import main
+
+    def run(*flags):
+        out = tmp_path / "_".join(flags or ("plain",))
+        assert main(["eval", "--mocap", str(DATA), "--motions", "demo_walk.amc", "--frames",
+                     "4", "--experiment", "crossval", "-o", str(out), *flags]) == 0
+        (row,) = json.loads((out / "results.json").read_text())
+        return row
+
+    plain, built, built_again = run(), run("--random-builds"), run("--random-builds")
+    assert built["mpjpe_mm"] != plain["mpjpe_mm"]
+    assert built_again["mpjpe_mm"] == built["mpjpe_mm"]
+    without = run("--no-depth-term")
+    assert without["condition"] == "all three terms, no depth term"
+    assert plain["condition"] == "all three terms"
+    assert without["mpjpe_mm"] != plain["mpjpe_mm"]
+
+
 def test_mean_rows_average_each_condition_over_its_runs():
     from edgemocap.evaluation import mean_rows
 
