@@ -118,29 +118,37 @@ def person_points(depth: np.ndarray, mask: np.ndarray, intrinsics, n_points: int
 
 
 @jit
+def _from_axis(points, j, p0, p1, axes, radii, i):
+    """Point j in primitive i's (u, v, w) frame, relative to the nearest point of its axis
+    (t along w): (du, dv, dw, t, rho), rho the scaled distance from the axis (1 on the
+    surface, the scaled capsule of `edgemocap.body.model`)."""
+    length = 0.0
+    for k in range(3):
+        length += (p1[i, k] - p0[i, k]) ** 2
+    y0 = y1 = y2 = 0.0
+    for k in range(3):
+        x = points[j, k] - p0[i, k]
+        y0 += axes[i, 0, k] * x
+        y1 += axes[i, 1, k] * x
+        y2 += axes[i, 2, k] * x
+    t = min(max(y2, 0.0), np.sqrt(length))
+    rc = min(radii[i, 0], radii[i, 1])
+    du, dv, dw = y0, y1, y2 - t
+    rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
+    return du, dv, dw, t, rho
+
+
+@jit
 def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, bones,
                    offsets, normals, keep):
-    """Each point's nearest primitive surface point (the scaled-capsule distance of
-    `edgemocap.body.model`, approximated along the ray from the capsule's axis): its bone, its
-    rest-frame offset from the bone start, the unit normal there (world), kept if near."""
-    y = np.empty(3)
+    """Each point's nearest primitive surface point (the distance approximated along the ray
+    from the capsule's axis, `_from_axis`): its bone, its rest-frame offset from the bone
+    start, the unit normal there (world), kept if near."""
     for j in range(points.shape[0]):
         best = np.inf
         best_i = -1
         for i in range(p0.shape[0]):
-            length = 0.0
-            for k in range(3):
-                length += (p1[i, k] - p0[i, k]) ** 2
-            length = np.sqrt(length)
-            for r in range(3):
-                acc = 0.0
-                for k in range(3):
-                    acc += axes[i, r, k] * (points[j, k] - p0[i, k])
-                y[r] = acc
-            t = min(max(y[2], 0.0), length)
-            rc = min(radii[i, 0], radii[i, 1])
-            du, dv, dw = y[0], y[1], y[2] - t
-            rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
+            du, dv, dw, _t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
             if rho < 1e-9:
                 continue
             dist = abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
@@ -151,18 +159,8 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
         if best_i < 0:
             continue
         i = best_i
-        for r in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += axes[i, r, k] * (points[j, k] - p0[i, k])
-            y[r] = acc
-        length = 0.0
-        for k in range(3):
-            length += (p1[i, k] - p0[i, k]) ** 2
-        t = min(max(y[2], 0.0), np.sqrt(length))
+        du, dv, dw, t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
         rc = min(radii[i, 0], radii[i, 1])
-        du, dv, dw = y[0], y[1], y[2] - t
-        rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
         # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
         su, sv, sw = du / rho, dv / rho, t + dw / rho
         nu, nv, nw = du / radii[i, 0] ** 2, dv / radii[i, 1] ** 2, dw / rc ** 2

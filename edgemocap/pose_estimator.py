@@ -219,6 +219,13 @@ class EstimatorState(NamedTuple):
     last_pose: np.ndarray
 
 
+def _turned(points: np.ndarray, c: float, s: float) -> np.ndarray:
+    """Points (..., 3) turned about the vertical (Y) axis, c, s = cos, sin of the angle: world
+    -> the solver's local frame (the estimator's markers, depth points and root shifts)."""
+    return np.stack([c * points[..., 0] + s * points[..., 2], points[..., 1],
+                     -s * points[..., 0] + c * points[..., 2]], axis=-1)
+
+
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
 # rows of `PoseEstimator._prediction`: the 15 marker anchors, then the soles, then the hands
 _SOLES = [N_PARTS, N_PARTS + 1]
@@ -428,8 +435,7 @@ class PoseEstimator:
         return self._headings[-1]
 
     def _to_local(self, poses, yaw, origin):
-        c, s = np.cos(-yaw), np.sin(-yaw)
-        shift = -np.array([c * origin[0] + s * origin[2], origin[1], -s * origin[0] + c * origin[2]])
+        shift = -_turned(origin, np.cos(-yaw), np.sin(-yaw))
         return transform_root(poses, -yaw, shift, self.root_axis)
 
     def estimate(self, markers: Markers, floor_points: np.ndarray | None = None,
@@ -497,9 +503,7 @@ class PoseEstimator:
         # world -> local composed with each neighbour's alignment in one rigid motion:
         # Ry(-psi) (Ry(yaw_n) x + t_n - o) = Ry(yaw_n - psi) x + Ry(-psi) (t_n - o)
         c, s = np.cos(-yaw), np.sin(-yaw)
-        dt = found.translation - origin
-        shift = np.stack([c * dt[:, 0] + s * dt[:, 2], dt[:, 1], -s * dt[:, 0] + c * dt[:, 2]],
-                         axis=1)
+        shift = _turned(found.translation - origin, c, s)
         local = transform_root(self.db_poses[found.indices], found.yaw - yaw, shift,
                                self.root_axis)
         model = fit_local_model(local, p.k_grid, p.b_max, p.solver.translation_scale_m)
@@ -512,15 +516,11 @@ class PoseEstimator:
                                                 p.contacts)
             positions = np.concatenate([positions, soles])
             present = np.concatenate([present, on_floor])
-        d = positions - origin
-        observed = np.stack([c * d[:, 0] + s * d[:, 2], d[:, 1], -s * d[:, 0] + c * d[:, 2]],
-                            axis=1)
+        observed = _turned(positions - origin, c, s)
         term = p.depth_term
         local_points = None
         if term.enabled and depth_points is not None and len(depth_points):
-            dp = np.asarray(depth_points, dtype=np.float64) - origin
-            local_points = np.stack([c * dp[:, 0] + s * dp[:, 2], dp[:, 1],
-                                     -s * dp[:, 0] + c * dp[:, 2]], axis=1)
+            local_points = _turned(np.asarray(depth_points, dtype=np.float64) - origin, c, s)
         rounds = term.rounds if local_points is not None else 0
         prev_a = prev_b = None
         if tracking:
