@@ -38,7 +38,26 @@ round: 4.80 / 31.92. Builds far from the model's, weight 80: girth 0.85 6.72 / 4
 26.98, girth 1.3 with a deeper torso 6.73 / 42.68 -> 5.56 / 41.10. Left out at (re)
 initialisation (where a database match can leave a leg far off and the first matches lock it
 there: held-out 05_02, noise seed 0, 99 -> 21 mm): tuning, one seed, treadmill 19.81 -> 20.68
-mm, crossing the room 33.93 -> 35.06: kept in.
+mm, crossing the room 33.93 -> 35.06: kept in. That failure is the forest's: at 05_02's
+first frame the left lower leg is nearly hidden (3 of the 160 points) and the forest labels 11
+of the 16 points on the right lower leg left, so the model's left leg is fitted onto it; the
+limb sides (`edgemocap.limb_sides`) then follow the tracked legs. Matching a point the forest
+labels as one side's part only to that side (not the other side's same part) left it as it was
+(98 mm) and cost the tuning motions (one seed, treadmill 19.81 -> 21.19 mm; random builds 32.38
+-> 34.37): dropped.
+While tracking, the markers' solve before the rounds takes one LM linearisation from the last
+pose, not up to the solver's 10 (`markers_iterations`): fitted to convergence the pose first
+drifts towards the markers' biases, and the rounds start their matches from there. Tuning
+motions, one seed, MPJPE mm, up to 10 / 2 / 1 linearisations: treadmill 19.74 / 18.90 / 18.35
+(3.95 / 3.93 / 3.90 deg), random builds 32.38 / 31.36 / 30.49, turning at 90 deg/s 33.34 /
+29.21 / 28.12 (5.24 / 4.92 / 4.78 deg), crossing the room 33.93 / 32.61 / 31.21, back start
+31.56 / 32.55 / 31.70; and no LM step before the first match is worse (the stale matches
+above).
+The rounds have not converged after two: a first round moved some marker anchor by 20 mm or
+more on every frame (median 24-28 mm, tuning 16_32 and 135_11), the second by 3-20 mm (median
+6-12), so a stop once a round moves no anchor by more than 3 mm almost never fires (8 of 180
+rounds with three; figures the same to the last digit) and a third round, better, costs a
+solve.
 """
 
 from __future__ import annotations
@@ -59,7 +78,9 @@ class DepthTermParams:
     frame; weight: lambda_depth, the term's total weight (the 15 markers weigh 1.25 each);
     sigma_m: the Lorentzian's scale on the point-to-plane distance; max_distance_m: matches
     farther from the surface are left out; rounds: match-and-solve rounds per frame;
-    iterations: LM linearisations per round."""
+    iterations: LM linearisations per round; markers_iterations: at most this many for the
+    markers' solve before the rounds while tracking (the initialisation's solves keep the
+    solver's `max_iterations`)."""
 
     enabled: bool = True
     n_points: int = 160
@@ -68,10 +89,12 @@ class DepthTermParams:
     max_distance_m: float = 0.15
     rounds: int = 2
     iterations: int = 3
+    markers_iterations: int = 1
 
     def __post_init__(self):
-        if self.n_points < 1 or self.rounds < 1 or self.iterations < 1:
-            raise ConfigError("depth_term.n_points, rounds and iterations must be >= 1")
+        if min(self.n_points, self.rounds, self.iterations, self.markers_iterations) < 1:
+            raise ConfigError("depth_term.n_points, rounds, iterations and markers_iterations "
+                              "must be >= 1")
         if self.weight < 0:
             raise ConfigError("depth_term.weight must be >= 0")
         if self.sigma_m <= 0 or self.max_distance_m <= 0:

@@ -527,7 +527,10 @@ class PoseEstimator:
             start = self._to_local(self._history[-1], yaw, origin)
             if smooth:
                 prev_a, prev_b = self._to_local(np.stack([prev1, prev2]), yaw, origin)
-            result = self.solver.solve(start, observed, present, model, prev_a, prev_b)
+            # the depth rounds move the pose on anyway: a markers' fit to convergence only
+            # drifts towards the markers' biases first (`depth_term` module doc)
+            result = self.solver.solve(start, observed, present, model, prev_a, prev_b,
+                                       max_iterations=term.markers_iterations if rounds else None)
             n_iter = result.n_iterations
         else:
             result, n_iter = None, 0

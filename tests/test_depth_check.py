@@ -96,7 +96,7 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     """The estimator is put on a turned-round pose mid-stream (the failure of a walker who
     entered the view side-on): without the depth check the next frames stay turned round;
     with it the tracker restarts from the markers and follows the walk again (measured:
-    216 mm median over the 18 frames after without the check, 13 mm with it, one restart;
+    223 mm median over the 18 frames after without the check, 11 mm with it, one restart;
     221 and 29 mm before the depth term, `edgemocap.depth_term`)."""
     frames = list(render_scene(walk_scene, "kinect", seed=5))
     intr = walk_scene.camera.intrinsics
