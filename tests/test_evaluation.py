@@ -1,8 +1,9 @@
 """The error split of `edgemocap eval --feed`: the tracker fed a perfect forest or perfect markers.
 
-On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 13 mm,
-true labels 11 mm, true markers 8 mm MPJPE (before the depth term, `edgemocap.depth_term`: 36,
-29 and 10 mm); the bounds leave room for noise but fail if the truth is not what reaches the
+On the bundled demo walk (left out of the pose database). Measured on 20 frames: forest 11 mm,
+true labels 11 mm, true markers 8 mm MPJPE (13, 11 and 8 with the markers' solve run to
+convergence before the depth rounds; before the depth term, `edgemocap.depth_term`: 36, 29 and
+10 mm); the bounds leave room for noise but fail if the truth is not what reaches the
 solver (it would then track like the forest).
 """
 
@@ -69,7 +70,8 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
 def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
     """An OAK-D's stereo depth at 640x400 has a focal length of ~441 px against the training
     views' 525: the forest's offsets are scaled to it (`forest.kernel.camera_offsets`).
-    Measured on 20 frames of the walk: OAK-D 14 mm, OAK-D unscaled 21 mm (before the depth
+    Measured on 20 frames of the walk: OAK-D 13 mm, OAK-D unscaled 18 mm (14 and 21 with the markers' solve
+    run to convergence before the depth rounds; before the depth
     term: Kinect 27 mm, OAK-D 28, unscaled 42; OAK-D Lite, 432 px: 29 / 46 mm)."""
     from edgemocap.forest import kernel
 
@@ -84,7 +86,8 @@ def test_an_oaks_stereo_depth_needs_subpixel_disparity():
     """Why the OAK profiles turn subpixel disparity on (`firmware_cfg/oak-*.toml`): without it
     an OAK-D at 640x400 resolves depth at 3 m in 27 cm steps (`SensorModel.stereo`). Measured
     on 20 frames of the walk: stereo depth with DepthAI's 1/8 px steps 14 mm, whole pixels
-    62 mm (before the depth term 28 and 76 mm; the Kinect-like model on the same camera 28)."""
+    63 mm (62 with the markers' solve run to convergence first; before the depth term 28 and
+    76 mm; the Kinect-like model on the same camera 28)."""
     oak = CameraIntrinsics.preset("oak-d")
     subpixel = _walk(intrinsics=oak, noise="stereo")
     whole_pixels = _walk(intrinsics=oak, noise="stereo-integer")
@@ -142,7 +145,8 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     lower legs only, as when facing the camera, 161 mm and 59%; over the first 60 frames, half
     a turn, 62 and 70 mm: the way back round is where the sides are lost). Without the depth
     check, which restarts the lower-legs-only run as well (67 mm, and 67 with all limbs).
-    With the depth term (`edgemocap.depth_term`): 15 mm, lower legs only 48 mm."""
+    With the depth term (`edgemocap.depth_term`): 13 mm, lower legs only 42 mm (15 and 48
+    with the markers' solve run to convergence before its rounds)."""
     import edgemocap.limb_sides as limb_sides
 
     _without_depth_check(monkeypatch)
@@ -158,7 +162,8 @@ def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away
     forest labels a back as a mirrored front and at the first frame there is no last pose to
     correct it; the swapped markers' database match decides (measured, 30 frames: 32 mm MPJPE;
     with `init_mirror_ratio` 0 the whole walk is tracked facing the camera, 249 mm; with the
-    depth term 18 and 255 mm). Without the depth check, which rescues that run too (next
+    depth term 16 and 251 mm; 18 and 255 with the markers' solve run to convergence before its
+    rounds). Without the depth check, which rescues that run too (next
     test)."""
     import functools
 
