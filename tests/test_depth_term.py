@@ -10,16 +10,17 @@ import pytest
 
 from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Renderer, Room
-from edgemocap.body.scene import prepare_motion
+from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.depth_term import DepthTermParams, SurfaceMatcher, person_points
 from edgemocap.errors import ConfigError
 from edgemocap.evaluation import frame_camera, run_motion
-from edgemocap.frames import PART_INDEX, CameraIntrinsics
+from edgemocap.frames import PART_INDEX, CameraIntrinsics, DepthFrame
 from edgemocap.markerset import anchor_points
 from edgemocap.skeleton.joints import transform_points
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 from edgemocap.skeleton.pose import dof_index
 from edgemocap.solver import PoseSolver, SolverParams
+from edgemocap.tracker import Tracker, TrackerOptions
 
 DATA = Path(str(resources.files("edgemocap") / "data"))
 WALK, SUBJECT = DATA / "demo_walk.amc", DATA / "demo_subject.asf"
@@ -49,6 +50,8 @@ def test_params_are_checked():
         DepthTermParams(n_points=0)
     with pytest.raises(ConfigError, match="sigma_m"):
         DepthTermParams(sigma_m=0.0)
+    with pytest.raises(ConfigError, match="markers_iterations"):
+        DepthTermParams(markers_iterations=0)
 
 
 @pytest.fixture(scope="module")
@@ -117,3 +120,36 @@ def test_the_tracker_follows_the_walk_closer_with_the_depth_term():
     assert on["tracked_pct"] == off["tracked_pct"] == 100.0
     assert on["angle_err_deg"] < off["angle_err_deg"] - 0.3
     assert on["mpjpe_mm"] < off["mpjpe_mm"] - 3.0
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds(enabled,
+                                                                               monkeypatch):
+    """Each frame's solves, in order, as (max_iterations, with depth points): the first frame
+    initialises from database candidates solved to convergence, then the depth rounds; a
+    tracked frame takes `markers_iterations` linearisations from the last pose, then the
+    rounds. Without the depth term the markers' solve runs to convergence every frame."""
+    scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=4)
+    scene = replace(scene, camera=frame_camera(scene))
+    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",))
+    options = replace(options, depth_term=replace(options.depth_term, enabled=enabled))
+    tracker = Tracker.load(options=options, skeleton=scene.skeleton)
+    solve, calls = tracker.estimator.solver.solve, []
+
+    def recorded(*args, max_iterations=None, surface=None, **kwargs):
+        calls[-1].append((max_iterations, surface is not None))
+        return solve(*args, max_iterations=max_iterations, surface=surface, **kwargs)
+
+    monkeypatch.setattr(tracker.estimator.solver, "solve", recorded)
+    intr = scene.camera.intrinsics
+    states = []
+    for i, (depth, _labels, _truth, t) in enumerate(render_scene(scene, "kinect", seed=2)):
+        calls.append([])
+        states.append(tracker.process(DepthFrame(depth, intr, i, t)).state)
+    assert states == ["init", "ok", "ok", "ok"]
+    term = options.depth_term
+    rounds = [(term.iterations, True)] * term.rounds if enabled else []
+    n_candidates = tracker.estimator.params.init_candidates
+    assert calls[0] == [(None, False)] * n_candidates + rounds
+    for frame in calls[1:]:
+        assert frame == [(term.markers_iterations if enabled else None, False)] + rounds
