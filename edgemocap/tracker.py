@@ -24,7 +24,8 @@ from edgemocap.depth_check import DepthCheckParams, restart_markers
 from edgemocap.depth_term import DepthTermParams, person_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
-from edgemocap.skeleton.joints import pose_record, transform_points
+from edgemocap.skeleton.joints import camera_joints, joint_indices, transform_points
+from edgemocap.skeleton.kinematics import KinematicModel
 from edgemocap.skeleton.pose import angles_by_bone
 from edgemocap.skeleton.skeleton import Skeleton
 
@@ -109,6 +110,8 @@ class Tracker:
         from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
 
         self.skeleton = skeleton
+        self._kinematics = KinematicModel.of(skeleton)  # for the output joints, per frame
+        self._joint_bones = joint_indices(skeleton)
         self.forest = forest
         self.options = options
         self.actor = actor
@@ -418,9 +421,10 @@ class Tracker:
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state=estimate.state)
         camera_from_world = invert_rigid(world_from_camera)
-        record = pose_record(self.skeleton, estimate.pose, camera_from_world)
+        joints = camera_joints(self._kinematics, estimate.pose, camera_from_world,
+                               self._joint_bones)
         return PoseResult(frame.index, frame.timestamp_s, True, pose=estimate.pose,
-                          joints=record["joints"],
+                          joints=joints,
                           angles_deg=angles_by_bone(estimate.pose, self.skeleton),
                           markers=obs.markers_camera, world_from_camera=world_from_camera,
                           timings_ms=timings, state=estimate.state)

@@ -35,12 +35,18 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ transform[:3, :3].T + transform[:3, 3]
 
 
+def camera_joints(skeleton: Skeleton | KinematicModel, pose: np.ndarray,
+                  camera_from_world: np.ndarray, bone_index=None) -> dict[str, list[float]]:
+    """The `joints` of one JSONL frame: {name: [x, y, z]} camera frame, metres to the micrometre
+    (per frame: pass a `KinematicModel` and `joint_indices` built once)."""
+    camera = transform_points(camera_from_world, joint_positions(skeleton, pose, bone_index))
+    return dict(zip(JOINT_NAMES, np.round(camera, 6).tolist()))
+
+
 def pose_record(skeleton: Skeleton, pose: np.ndarray, camera_from_world: np.ndarray) -> dict:
     """The `joints` (camera frame, metres) and `angles` (degrees) keys of one JSONL frame."""
-    world = joint_positions(skeleton, pose)
-    camera = transform_points(camera_from_world, world)
     return {
-        "joints": {n: [round(float(v), 6) for v in p] for n, p in zip(JOINT_NAMES, camera)},
+        "joints": camera_joints(skeleton, pose, camera_from_world),
         "angles": {b: [round(v, 4) for v in vals]
                    for b, vals in angles_by_bone(pose, skeleton).items()},
     }
