@@ -58,7 +58,9 @@ more on every frame (median 24-28 mm, tuning 16_32 and 135_11), the second by 3-
 6-12), so a stop once a round moves no anchor by more than 3 mm almost never fires (8 of 180
 rounds with three; figures the same to the last digit) and a third round, better, costs a
 solve (with the single LM step before, random builds 30.49 -> 29.82 mm, 4.62 -> 4.54 deg, for
-about a millisecond a frame on the bench's slow box: kept at two).
+about a millisecond a frame on the bench's slow box: kept at two). The weight re-checked with
+the single step (random builds): 160 / 320 / 640: 32.18 / 30.49 / 30.64 mm, 4.80 / 4.62 / 4.74
+deg: 320 kept.
 """
 
 from __future__ import annotations
