@@ -82,8 +82,8 @@ class DepthTermParams:
     sigma_m: the Lorentzian's scale on the point-to-plane distance; max_distance_m: matches
     farther from the surface are left out; rounds: match-and-solve rounds per frame;
     iterations: LM linearisations per round; markers_iterations: at most this many for the
-    markers' solve before the rounds while tracking (the initialisation's solves keep the
-    solver's `max_iterations`)."""
+    markers' solve before the rounds while tracking with the prior (the initialisation's
+    solves, and IK without the prior, keep the solver's `max_iterations`)."""
 
     enabled: bool = True
     n_points: int = 160

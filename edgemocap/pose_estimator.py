@@ -528,9 +528,12 @@ class PoseEstimator:
             if smooth:
                 prev_a, prev_b = self._to_local(np.stack([prev1, prev2]), yaw, origin)
             # the depth rounds move the pose on anyway: a markers' fit to convergence only
-            # drifts towards the markers' biases first (`depth_term` module doc)
+            # drifts towards the markers' biases first (`depth_term` module doc); without the
+            # prior to hold it (the IK ablation) a single step is worse, so IK runs in full
+            held = p.solver.use_prior and p.solver.lambda_prior > 0
             result = self.solver.solve(start, observed, present, model, prev_a, prev_b,
-                                       max_iterations=term.markers_iterations if rounds else None)
+                                       max_iterations=term.markers_iterations
+                                       if rounds and held else None)
             n_iter = result.n_iterations
         else:
             result, n_iter = None, 0

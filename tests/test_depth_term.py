@@ -122,16 +122,17 @@ def test_the_tracker_follows_the_walk_closer_with_the_depth_term():
     assert on["mpjpe_mm"] < off["mpjpe_mm"] - 3.0
 
 
-@pytest.mark.parametrize("enabled", [True, False])
-def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds(enabled,
+@pytest.mark.parametrize("enabled, prior", [(True, True), (False, True), (True, False)])
+def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds(enabled, prior,
                                                                                monkeypatch):
     """Each frame's solves, in order, as (max_iterations, with depth points): the first frame
     initialises from database candidates solved to convergence, then the depth rounds; a
     tracked frame takes `markers_iterations` linearisations from the last pose, then the
-    rounds. Without the depth term the markers' solve runs to convergence every frame."""
+    rounds. Without the depth term, or without the prior (the IK ablation), the markers'
+    solve runs to convergence every frame."""
     scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=4)
     scene = replace(scene, camera=frame_camera(scene))
-    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",))
+    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",), use_prior=prior)
     options = replace(options, depth_term=replace(options.depth_term, enabled=enabled))
     tracker = Tracker.load(options=options, skeleton=scene.skeleton)
     solve, calls = tracker.estimator.solver.solve, []
@@ -152,4 +153,4 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
     n_candidates = tracker.estimator.params.init_candidates
     assert calls[0] == [(None, False)] * n_candidates + rounds
     for frame in calls[1:]:
-        assert frame == [(term.markers_iterations if enabled else None, False)] + rounds
+        assert frame == [(term.markers_iterations if enabled and prior else None, False)] + rounds
