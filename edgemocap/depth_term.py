@@ -45,9 +45,11 @@ limb sides (`edgemocap.limb_sides`) then follow the tracked legs. Matching a poi
 labels as one side's part only to that side (not the other side's same part) left it as it was
 (98 mm) and cost the tuning motions (one seed, treadmill 19.81 -> 21.19 mm; random builds 32.38
 -> 34.37): dropped.
-While tracking, the markers' solve before the rounds takes one LM linearisation from the last
-pose, not up to the solver's 10 (`markers_iterations`): fitted to convergence the pose first
-drifts towards the markers' biases, and the rounds start their matches from there. Tuning
+While tracking with the prior, the markers' solve before the rounds takes one LM linearisation
+from the last pose, not up to the solver's 10 (`markers_iterations`; IK, with no prior to hold
+the pose, keeps the full solve: held out 9.33 / 42.1 mm with one step, 8.27 / 34.9 in full):
+fitted to convergence the pose first drifts towards the markers' biases, and the rounds start
+their matches from there. Tuning
 motions, one seed, MPJPE mm, up to 10 / 2 / 1 linearisations: treadmill 19.74 / 18.90 / 18.35
 (3.95 / 3.93 / 3.90 deg), random builds 32.38 / 31.36 / 30.49, turning at 90 deg/s 33.34 /
 29.21 / 28.12 (5.24 / 4.92 / 4.78 deg), crossing the room 33.93 / 32.61 / 31.21, back start

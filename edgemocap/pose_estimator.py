@@ -530,10 +530,10 @@ class PoseEstimator:
             # the depth rounds move the pose on anyway: a markers' fit to convergence only
             # drifts towards the markers' biases first (`depth_term` module doc); without the
             # prior to hold it (the IK ablation) a single step is worse, so IK runs in full
-            held = p.solver.use_prior and p.solver.lambda_prior > 0
+            prior_on = p.solver.use_prior and p.solver.lambda_prior > 0
             result = self.solver.solve(start, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.markers_iterations
-                                       if rounds and held else None)
+                                       if rounds and prior_on else None)
             n_iter = result.n_iterations
         else:
             result, n_iter = None, 0
