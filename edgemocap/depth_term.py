@@ -44,7 +44,10 @@ of the 16 points on the right lower leg left, so the model's left leg is fitted 
 limb sides (`edgemocap.limb_sides`) then follow the tracked legs. Matching a point the forest
 labels as one side's part only to that side (not the other side's same part) left it as it was
 (98 mm) and cost the tuning motions (one seed, treadmill 19.81 -> 21.19 mm; random builds 32.38
--> 34.37): dropped.
+-> 34.37): dropped. Letting the limb sides follow the tracked pose only after 5 tracked frames
+from a (re)initialisation fixes 05_02 (83 -> 23 mm, with the single LM step below) but is mixed
+on the tuning motions (one seed, MPJPE: treadmill 18.35 -> 18.28, turning 28.12 -> 28.79,
+crossing the room 31.21 -> 34.06, back start 31.70 -> 31.37): not shipped.
 While tracking with the prior, the markers' solve before the rounds takes one LM linearisation
 from the last pose, not up to the solver's 10 (`markers_iterations`; IK, with no prior to hold
 the pose, keeps the full solve: held out 9.33 / 42.1 mm with one step, 8.27 / 34.9 in full):
