@@ -77,6 +77,8 @@ import numpy as np
 from edgemocap._numba import jit
 from edgemocap.body.model import BodyModel
 from edgemocap.errors import ConfigError
+from edgemocap.frames import CameraIntrinsics
+from edgemocap.markers import _backproject
 from edgemocap.solver import SurfacePoints
 
 
@@ -142,10 +144,10 @@ def person_points(depth: np.ndarray, mask: np.ndarray, intrinsics, n_points: int
     cols = np.empty(n_points, np.int64)
     n = _spread_pixels(depth, mask, int(top), int(left), int(bottom), int(right), int(n_points),
                        rows, cols)
-    rows, cols = rows[:n], cols[:n]
-    z = depth[rows, cols].astype(np.float64)
-    return np.stack([(cols - intrinsics.cx) * z / intrinsics.fx,
-                     (rows - intrinsics.cy) * z / intrinsics.fy, z], axis=1)
+    points, area = np.empty((n, 3)), np.empty(n)  # the pixels' areas are not needed here
+    _backproject(rows[:n], cols[:n], depth, intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                 intrinsics.cy, 1, points, area)
+    return points
 
 
 @jit
@@ -236,6 +238,7 @@ def warmup() -> None:
     """Compile the sampling and matching kernels on tiny inputs."""
     depth = np.ones((2, 2), np.float32)
     _spread_pixels(depth, depth > 0, 0, 0, 2, 2, 2, np.empty(2, np.int64), np.empty(2, np.int64))
+    person_points(depth, depth > 0, CameraIntrinsics(2, 2, 1.0, 1.0, 0.5, 0.5), 2)
     axes = np.eye(3)[None].copy()
     one = np.zeros((1, 3))
     _match_surface(np.array([[0.1, 0.0, 0.5]]), one, np.array([[0.0, 0.0, 1.0]]),
