@@ -21,15 +21,24 @@ vectorised over a chunk of poses on a structure-of-arrays copy of the database: 
 least-squares yaw from two dot products S, C (cos = C / |(S, C)|, no atan2), the present-marker
 centroid from the precomputed 15-marker centroid minus the (usually one or two) missing
 markers, and the Lorentzian in product form P = prod_i (1 + x_i), rho = log P, so that no
-logarithm is taken per pose: P > exp(thr / alpha + slack) rejects the pose. The candidates left
-get a smoothness bound ||U^T (q_n - p)||^2 <= ||q_n - p||^2 (U: the 6 leading principal
-directions of the database's body angles, projections precomputed), the exact smoothness, and
-finally the exact float64 d on a pose-major copy (one pose's markers in three cache lines).
+logarithm is taken per pose: P > exp(thr / alpha + slack) rejects the pose. Only the `N_LEAD`
+present markers with the largest residuals over the threshold's sample (below) enter the
+vectorised product: every factor is >= 1, so a partial product already rejects; on the bench
+walk about 5% of the poses pass six markers, and only these get the other markers' factors
+(pose-major, stopping once over the threshold). The candidates left get a smoothness bound
+||U^T (q_n - p)||^2 <= ||q_n - p||^2 (U: the 6 leading principal directions of the database's
+body angles, projections precomputed), the exact smoothness, and finally the exact float64 d
+on a pose-major copy (one pose's markers in three cache lines). Measured in the tracker on the
+bench walk, the calls alternated frame by frame with the previous kernel (all 15 markers in
+the vectorised product, a 256-pose sample): 2.08 -> 1.47 ms median per search (2.14 -> 1.54 in
+a second run), the same neighbours on every call; a chunk-major copy of the markers (one
+memory stream instead of 45) was slower there (1.63 / 1.69 ms) and was dropped.
 A first version bounded rho by log(1 + D / (2 sigma^2)) with D the squared residual
 (subadditivity): exact but weak when the error is spread over many markers; for a dance motion
 missing from the database it rejected almost nothing (35k exact evaluations out of 39k).
 The threshold starts from the exact distances of `seed` poses (e.g. the previous frame's
-neighbours) and of a strided sample of the database, and follows the K-th best found so far.
+neighbours) and of a strided sample of the database (`N_PROBE` poses; their residuals also
+order the markers), and follows the K-th best found so far.
 
 Threads: the database is split into contiguous blocks, one bounded max-heap per block, heaps
 merged at the end; the blocks run on numba's threads (`prange`) only for databases of at least
@@ -57,7 +66,8 @@ SIGMA_M = 0.05
 N_BODY = BODY_ANGLES.stop - BODY_ANGLES.start  # 30
 N_ANGLE_PROJ = 6  # principal directions of the body angles used by the smoothness bound
 CHUNK = 256  # poses per vectorised chunk: 15 * 3 * 256 float32 = 46 KB, stays in L2
-N_PROBE = 256  # strided database sample that seeds the threshold
+N_PROBE = 64  # strided database sample that seeds the threshold and orders the markers
+N_LEAD = 6  # markers whose factors are computed for every pose (the rest only for candidates)
 PARALLEL_MIN_POSES = 250_000  # below this the scan runs on the calling thread (docstring)
 # Slack (in rho units) of the float32 Lorentzian used as the bound: its rounding (float32 yaw,
 # centroid and residuals of ~0.5 m coordinates, 15 factors) stays below 1e-4; 1e-2 keeps the
@@ -172,11 +182,12 @@ def _heap_push(heap_d, heap_i, size, d, idx):
 
 
 @jit
-def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt):
+def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt, marker_x):
     """Exact Lorentzian rho of pose n (float64) against centred observed markers obs_c.
 
     Writes cos and sin of the aligning yaw into out_rt[4:6]; if want_rt, also the yaw, then the
-    centred-frame translation (3,) into out_rt[0:4]."""
+    centred-frame translation (3,) into out_rt[0:4]. marker_x: (15,) to which each present
+    marker's |e_i|^2 / (2 sigma^2) is added, or empty."""
     b = aos[n]
     n_present = 0
     cbx = 0.0
@@ -216,7 +227,10 @@ def _exact_one(aos, n, obs_c, present, two_sigma2, out_rt, want_rt):
         ex = obs_c[i, 0] - (ct * bx + st * bz)
         ey = obs_c[i, 1] - by
         ez = obs_c[i, 2] - (-st * bx + ct * bz)
-        prod *= 1.0 + (ex * ex + ey * ey + ez * ez) / two_sigma2
+        x = (ex * ex + ey * ey + ez * ez) / two_sigma2
+        if marker_x.shape[0]:
+            marker_x[i] += x
+        prod *= 1.0 + x
         if prod > _PROD_RESCALE:
             rho += np.log(prod)
             prod = 1.0
@@ -282,28 +296,46 @@ def _accumulate_lorentz(ax, ay, az, bxs, bys, bzs, ct, st, cx, cy, cz, inv_2s2, 
 
 
 @jit
-def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
-                heading_cs, use_heading, alpha, beta, two_sigma2, threshold0, block_start,
-                heap_d, heap_i, heap_size, work, n_exact):
+def _rest_lorentz(aos_n, ct, st, cx, cy, cz, obs32, rest, inv_2s2, prod, p_thr):
+    """Continue one pose's product over the markers `rest` (pose-major float32 row aos_n),
+    stopping once it exceeds p_thr: every factor is >= 1, so the pose is then rejected."""
+    for r in range(rest.shape[0]):
+        i = rest[r]
+        bx = aos_n[i, 0] - cx
+        by = aos_n[i, 1] - cy
+        bz = aos_n[i, 2] - cz
+        ex = obs32[i, 0] - (ct * bx + st * bz)
+        ey = obs32[i, 1] - by
+        ez = obs32[i, 2] - (ct * bz - st * bx)
+        prod *= 1.0 + (ex * ex + ey * ey + ez * ez) * inv_2s2
+        if prod > p_thr:
+            break
+    return prod
+
+
+@jit
+def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, lead, rest, pred, pred_proj,
+                use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+                block_start, heap_d, heap_i, heap_size, work, n_exact):
     """Block b scans poses block_start[b]:block_start[b+1] chunk by chunk.
 
     Per chunk, vectorised over poses in float32: the least-squares yaw (S, C) and centroid of
-    the present markers, then the Lorentzian in product form P = prod_i (1 + x_i), so that
-    rho = log P needs no logarithm per pose; P <= exp(thr / alpha) (1 + slack) selects the
-    candidates, which then get the smoothness bound, the exact smoothness and the float64
-    Lorentzian. The heading term (use_heading) is added to the exact distance only: the
-    float32 yaw of a near-degenerate marker set is no safe bound for it."""
+    the present markers, then the Lorentzian in product form P = prod_i (1 + x_i) over the
+    leading markers `lead` only (the present markers that reject most, `knn_search`), so that
+    rho = log P needs no logarithm per pose. A partial product is a lower bound of P (every
+    factor is >= 1): P <= exp(thr / alpha) (1 + slack) keeps the few candidates, whose product
+    is then completed over the markers `rest` one pose at a time, then the smoothness bound, the
+    exact smoothness and the float64 Lorentzian. The heading term (use_heading) is added to the
+    exact distance only: the float32 yaw of a near-degenerate marker set is no safe bound."""
     n_markers = obs_c.shape[0]
-    n_present = 0
-    for i in range(n_markers):
-        if present[i]:
-            n_present += 1
+    n_present = lead.shape[0] + rest.shape[0]
     n_missing = n_markers - n_present
     inv_np = np.float32(1.0 / n_present)
     obs32 = obs_c.astype(np.float32)
     pp32 = pred_proj.astype(np.float32)
     inv_2s2 = np.float32(1.0 / two_sigma2)
     smooth_w = beta / alpha
+    no_marker_x = np.empty(0)
     hd = heap_d[b]
     hi = heap_i[b]
     size = 0
@@ -324,7 +356,6 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
         cy = acc[3, :m]
         cz = acc[4, :m]
         prod = acc[5, :m]
-        smlb = acc[6, :m]
         ct[:] = 0.0
         st[:] = 0.0
         cx[:] = 0.0
@@ -352,35 +383,34 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
             cy[j] = -cy[j] * inv_np
             cz[j] = -cz[j] * inv_np
             prod[j] = 1.0
-        for i in range(n_markers):
-            if present[i]:
-                _accumulate_lorentz(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
-                                    soa[i, 1, n0:n1], soa[i, 2, n0:n1], ct, st, cx, cy, cz,
-                                    inv_2s2, prod)
-        if use_smooth:  # projected smoothness bound ||U^T (q_n - p)||^2 (vectorised)
-            smlb[:] = 0.0
-            for r in range(angle_proj.shape[0]):
-                p = pp32[r]
-                row = angle_proj[r, n0:n1]
-                for j in range(m):
-                    e = row[j] - p
-                    smlb[j] += e * e
+        for r in range(lead.shape[0]):
+            i = lead[r]
+            _accumulate_lorentz(obs32[i, 0], obs32[i, 1], obs32[i, 2], soa[i, 0, n0:n1],
+                                soa[i, 1, n0:n1], soa[i, 2, n0:n1], ct, st, cx, cy, cz, inv_2s2,
+                                prod)
         for j in range(m):
-            pj = np.float64(prod[j])
-            if pj > p_thr:
+            if prod[j] > p_thr:
                 continue
             n = n0 + j
+            pj = np.float64(_rest_lorentz(aos[n], ct[j], st[j], cx[j], cy[j], cz[j], obs32, rest,
+                                          inv_2s2, prod[j], p_thr))
+            if pj > p_thr:
+                continue
             smooth = 0.0
             if use_smooth:
                 lb = np.log(pj) - _LOG_SLACK
-                sm_lb = np.float64(smlb[j]) * (1.0 - 1e-5) - 1e-5
+                sm = np.float32(0.0)  # projected smoothness bound ||U^T (q_n - p)||^2
+                for r in range(angle_proj.shape[0]):
+                    e = angle_proj[r, n] - pp32[r]
+                    sm += e * e
+                sm_lb = np.float64(sm) * (1.0 - 1e-5) - 1e-5
                 if lb + smooth_w * sm_lb > thr / alpha:
                     continue
                 smooth = _smooth_one(angles, n, pred)
                 if alpha * lb + beta * smooth > thr:
                     continue
             exact_count += 1
-            d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False)
+            d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, rt, False, no_marker_x)
             d += beta * smooth
             if use_heading:
                 d += beta * _heading_penalty(rt[4], rt[5], heading_cs)
@@ -396,33 +426,50 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj
 
 
 @pjit
-def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj, use_smooth,
-                heading_cs, use_heading, alpha, beta, two_sigma2, threshold0, block_start,
-                heap_d, heap_i, heap_size, work, n_exact):
+def _knn_blocks(soa, aos, angles, angle_proj, obs_c, present, lead, rest, pred, pred_proj,
+                use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+                block_start, heap_d, heap_i, heap_size, work, n_exact):
     """The blocks in parallel (prange), one heap each."""
     for b in prange(block_start.shape[0] - 1):
-        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                    use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
-                    block_start, heap_d, heap_i, heap_size, work, n_exact)
+        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, lead, rest, pred,
+                    pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2,
+                    threshold0, block_start, heap_d, heap_i, heap_size, work, n_exact)
 
 
 @jit
-def _knn_blocks_serial(soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                       use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
-                       block_start, heap_d, heap_i, heap_size, work, n_exact):
+def _knn_blocks_serial(soa, aos, angles, angle_proj, obs_c, present, lead, rest, pred,
+                       pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2,
+                       threshold0, block_start, heap_d, heap_i, heap_size, work, n_exact):
     """The blocks one after the other on the calling thread."""
     for b in range(block_start.shape[0] - 1):
-        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, pred, pred_proj,
-                    use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
-                    block_start, heap_d, heap_i, heap_size, work, n_exact)
+        _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, lead, rest, pred,
+                    pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2,
+                    threshold0, block_start, heap_d, heap_i, heap_size, work, n_exact)
+
+
+@jit
+def _probe_rows(seed, n, step):
+    """The rows 0, step, 2 step, ... < n and the distinct seeds in 0..n-1 not among them."""
+    seed = np.sort(seed)
+    out = np.empty(seed.shape[0] + (n + step - 1) // step, dtype=np.int64)
+    count = 0
+    for r in range(seed.shape[0]):
+        v = seed[r]
+        if 0 <= v < n and v % step != 0 and (r == 0 or v != seed[r - 1]):
+            out[count] = v
+            count += 1
+    for v in range(0, n, step):
+        out[count] = v
+        count += 1
+    return out[:count]
 
 
 @jit
 def _exact_many(aos, angles, indices, obs_c, present, pred, use_smooth, heading_cs,
-                use_heading, alpha, beta, two_sigma2, out_d, out_rt):
+                use_heading, alpha, beta, two_sigma2, out_d, out_rt, marker_x):
     for r in range(indices.shape[0]):
         n = indices[r]
-        d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, out_rt[r], True)
+        d = alpha * _exact_one(aos, n, obs_c, present, two_sigma2, out_rt[r], True, marker_x)
         if use_smooth:
             d += beta * _smooth_one(angles, n, pred)
         if use_heading:
@@ -493,24 +540,26 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     threshold0 = np.inf
     # the threshold starts from the k-th best exact distance among the seeds and a strided
     # sample of the database (exact either way; the sample helps the first frame)
-    probe = np.arange(0, n, max(1, n // N_PROBE), dtype=np.int64)
-    if seed is not None:
-        seed = np.asarray(seed, dtype=np.int64).ravel()
-        probe = np.concatenate([seed[(seed >= 0) & (seed < n)], probe])
-    probe = np.unique(probe)
+    seed = np.zeros(0, np.int64) if seed is None else np.asarray(seed, dtype=np.int64).ravel()
+    probe = _probe_rows(seed, n, max(1, n // N_PROBE))
+    marker_x = np.zeros(N_PARTS)
     if probe.shape[0] >= k:
         sd = np.empty(probe.shape[0])
         srt = np.empty((probe.shape[0], 6))
         _exact_many(db.markers_aos, db.angles, probe, obs_c, present, pred, use_smooth,
-                    heading_cs, use_heading, alpha, beta, two_sigma2, sd, srt)
+                    heading_cs, use_heading, alpha, beta, two_sigma2, sd, srt, marker_x)
         threshold0 = float(np.partition(sd, k - 1)[k - 1])
+    # the leading markers: those with the largest residuals over the sample reject most poses
+    # after a few factors of the product (module docstring)
+    by_residual = np.flatnonzero(present)[np.argsort(-marker_x[present], kind="stable")]
+    lead, rest = by_residual[:N_LEAD], by_residual[N_LEAD:]
 
     if parallel is None:
-        parallel = numba.get_num_threads() > 1 and n >= PARALLEL_MIN_POSES
+        parallel = n >= PARALLEL_MIN_POSES and numba.get_num_threads() > 1
     if n_blocks is None:
         n_blocks = 4 * numba.get_num_threads() if parallel else 1
     n_blocks = max(1, min(int(n_blocks), (n + k - 1) // k))
-    block_start = np.linspace(0, n, n_blocks + 1).astype(np.int64)
+    block_start = np.arange(n_blocks + 1) * n // n_blocks  # integer linspace(0, n)
     heap_d = np.empty((n_blocks, k))
     heap_i = np.empty((n_blocks, k), dtype=np.int64)
     heap_size = np.zeros(n_blocks, dtype=np.int64)
@@ -518,8 +567,8 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     work = np.empty((n_blocks, 8, CHUNK), dtype=np.float32)
     pred_proj = db.angle_basis.T @ pred
     kernel = _knn_blocks if parallel else _knn_blocks_serial
-    kernel(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, pred,
-           pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
+    kernel(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, lead, rest,
+           pred, pred_proj, use_smooth, heading_cs, use_heading, alpha, beta, two_sigma2, threshold0,
            block_start, heap_d, heap_i, heap_size, work, n_exact)
     sizes = heap_size.tolist()
     cand_d = np.concatenate([heap_d[b, :sizes[b]] for b in range(n_blocks)])
@@ -532,7 +581,7 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     dist = np.empty(idx.shape[0])
     rt = np.empty((idx.shape[0], 6))
     _exact_many(db.markers_aos, db.angles, idx, obs_c, present, pred, use_smooth, heading_cs,
-                use_heading, alpha, beta, two_sigma2, dist, rt)
+                use_heading, alpha, beta, two_sigma2, dist, rt, np.empty(0))
     yaw = rt[:, 0].copy()
     c, s = np.cos(yaw), np.sin(yaw)
     cen = db.centroids[idx]

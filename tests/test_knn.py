@@ -36,7 +36,8 @@ def _observe(markers, n, rng, yaw=2.4, shift=(1.5, 0.05, -3.0), noise=0.01):
     return obs + rng.normal(scale=noise, size=obs.shape)
 
 
-@pytest.mark.parametrize("missing", [(), (0, 6, 13), (1, 2, 3, 4, 5, 6, 7, 8)])
+# the last case leaves fewer present markers than the scan's leading ones (knn.N_LEAD)
+@pytest.mark.parametrize("missing", [(), (0, 6, 13), (1, 2, 3, 4, 5, 6, 7, 8), tuple(range(11))])
 @pytest.mark.parametrize("smooth", [False, True, "heading"])
 def test_topk_matches_full_sort(database, missing, smooth):
     markers, poses = database
@@ -92,6 +93,11 @@ def test_seed_and_blocks_do_not_change_result(database):
     stats = {}
     seeded = knn_search(db, None, obs, present, k=20, seed=base.indices[::-1], stats=stats)
     np.testing.assert_array_equal(seeded.indices, base.indices)
+    # repeated seeds count once: five rows given 10 times each would otherwise make their
+    # distances the 20th best of the sample and cut the threshold below the true 20th
+    repeated = np.concatenate([np.repeat(base.indices[:5], 10), [-3, 10**6, 0, 0]])
+    np.testing.assert_array_equal(knn_search(db, None, obs, present, k=20, seed=repeated).indices,
+                                  base.indices)
     for blocks in (1, 3, 17):
         for parallel in (False, True):
             np.testing.assert_array_equal(knn_search(db, None, obs, present, k=20,
