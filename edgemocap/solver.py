@@ -28,7 +28,9 @@ linearisations (Jacobian evaluations). The whole loop is one Numba kernel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -134,14 +136,19 @@ class SurfacePoints(NamedTuple):
 
 @dataclass(frozen=True)
 class SolveResult:
-    """pose (36,) float64; energy E at the pose; n_iterations linearisations; marker_error (15,)
-    metres |f_i(q) - a_i| (NaN for missing markers); converged: stopped by the tolerance."""
+    """pose (36,) float64; energy E at the pose; n_iterations linearisations; converged: stopped
+    by the tolerance; marker_error (15 + extra,) metres |f_i(q) - a_i| (NaN for missing
+    markers), computed when first read: a tracked frame solves three times and reads it once."""
 
     pose: np.ndarray
     energy: float
     n_iterations: int
-    marker_error: np.ndarray
     converged: bool
+    _errors: Callable[[], np.ndarray] = field(repr=False, compare=False)
+
+    @cached_property
+    def marker_error(self) -> np.ndarray:
+        return self._errors()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -494,8 +501,8 @@ class PoseSolver:
         _lm_solve(q, *terms, self.lower, self.upper, iters, self.params.tolerance,
                   self.params.tolerance_abs, self.params.initial_damping, info)
         obs, pres = terms[0], terms[1]
-        err = self.marker_error(q, obs, pres)
-        return SolveResult(q, float(info[1]), int(info[0]), err, bool(info[2]))
+        return SolveResult(q, float(info[1]), int(info[0]), bool(info[2]),
+                           lambda: self.marker_error(q, obs, pres))
 
     @property
     def points(self) -> PointSet:
