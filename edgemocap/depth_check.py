@@ -178,4 +178,6 @@ class DepthCheck:
 
 def warmup() -> None:
     depth = np.ones((4, 4), np.float32)
-    _disagreement(depth, depth > 0, depth[:2, :2], 2, 0.1)
+    # the model image C-contiguous, as `DepthCheck.score` passes it (a slice would compile
+    # another layout and leave this one to the first tracked frame)
+    _disagreement(depth, depth > 0, np.ones((2, 2), np.float32), 2, 0.1)

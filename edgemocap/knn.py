@@ -592,8 +592,10 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     return KnnResult(idx, dist, yaw, translation)
 
 
-def warmup() -> None:
-    """Compile the kernels on a tiny database."""
+def warmup(threaded: bool = True) -> None:
+    """Compile the kernels on a tiny database; threaded=False leaves out the threaded scan,
+    which `knn_search` uses only for databases of `PARALLEL_MIN_POSES` or more (4 s of the
+    first run's compiling here)."""
     rng = np.random.default_rng(0)
     markers = rng.normal(size=(8, N_PARTS, 3))
     angles = rng.normal(size=(8, N_BODY))
@@ -601,7 +603,7 @@ def warmup() -> None:
     present = np.ones(N_PARTS, dtype=bool)
     present[0] = False
     knn_search(db, None, markers[0], present, k=2)
-    for parallel in (False, True):
+    for parallel in (False, True) if threaded else (False,):
         knn_search(db, None, markers[0], present, k=2, parallel=parallel)
         knn_search(db, None, markers[0], present, angles[0], angles[1], k=2, seed=np.arange(4),
                    heading=0.5, parallel=parallel)

@@ -573,7 +573,7 @@ class PoseEstimator:
 
     def warmup(self) -> None:
         """Compile every kernel (KNN, prior, solver, kinematics) on tiny inputs."""
-        knn_mod.warmup()
+        knn_mod.warmup(threaded=self.db.n_poses >= knn_mod.PARALLEL_MIN_POSES)
         prior_mod.warmup()
         self.solver.warmup()
         saved = (self._history, self._headings, self._neighbours, self._last_pose,

@@ -762,7 +762,11 @@ def warmup() -> None:
     rows = np.arange(24, dtype=np.float32)[:, None]
     depth = np.where(rows > 12, 1.2 * 26.0 / np.maximum(rows - 11.5, 0.5), 2.0)
     depth = np.ascontiguousarray(np.broadcast_to(depth, (24, 32)), dtype=np.float32)
-    seg = segment_person(depth, intr, params=SegmentationParams(floor_min_points=3, min_cells=1,
-                                                                min_height_m=0.0 + 1e-3))
-    segment_person(depth, intr, previous=seg,
-                   params=SegmentationParams(floor_min_points=3, min_cells=1, min_height_m=1e-3))
+    # a 2-pixel floor grid: on the default 8 the tiny frame's floor samples fall on one row,
+    # no plane is found and the floor kernels would compile on a camera's first frame (2 s)
+    params = SegmentationParams(floor_min_points=3, floor_grid_step_px=2, min_cells=1,
+                                min_height_m=1e-3)
+    seg = segment_person(depth, intr, params=params)
+    if seg.floor_plane is None:
+        raise AssertionError("segmentation warm-up: the synthetic floor was not found")
+    segment_person(depth, intr, previous=seg, params=params)

@@ -206,7 +206,10 @@ class Tracker:
         contacts.warmup()
         limb_sides.warmup()
         segmentation.warmup()
-        forest_pkg.warmup()
+        # the loaded forests' leaf dtype only (the others would cost seconds of a first run)
+        tpose = self._tpose_forest or None
+        forest_pkg.warmup({f.leaves.dtype.type for f in (self.forest, tpose) if f is not None})
+        _ = self.forest.compact  # the kernel's layout, else built on the first frame (0.6 s here)
         markers.warmup()
         self.estimator.warmup()
 

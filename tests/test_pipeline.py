@@ -402,3 +402,60 @@ def test_frames_with_the_person_at_the_image_edge_hold_back_the_far_marker_gate(
         assert tracker.frames_in_view == 0
     finally:
         tracker.reset()
+
+
+_FIRST_FRAMES_SCRIPT = r"""
+import sys
+from dataclasses import replace
+from numba.core.dispatcher import Dispatcher
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.evaluation import frame_camera
+from edgemocap.frames import DepthFrame
+from edgemocap.tracker import Tracker
+
+walk, subject, n_frames = sys.argv[1], sys.argv[2], 4
+scene = prepare_motion(walk, subject, fps=30.0, max_frames=n_frames)
+scene = replace(scene, camera=frame_camera(scene))
+frames = list(render_scene(scene, "kinect", seed=3))  # the renderer's kernels are not counted
+
+
+def specialisations():
+    found = {}
+    for name, module in list(sys.modules.items()):
+        if name.startswith("edgemocap"):
+            for attr, value in vars(module).items():
+                if isinstance(value, Dispatcher):
+                    found[f"{name}.{attr}"] = len(value.overloads)
+    return found
+
+
+tracker = Tracker.load()
+tracker.warmup()
+before = specialisations()
+print("compact", "compact" in vars(tracker.forest))  # the walk's layout, built in 0.6 s
+states = []
+for i, (depth, _labels, _truth, t) in enumerate(frames):
+    states.append(tracker.process(DepthFrame(depth, scene.camera.intrinsics, i, t)).state)
+after = specialisations()
+added = sorted(k for k in after if after[k] != before.get(k, 0))
+print("states", *states)
+print("added", *added)
+"""
+
+
+def test_after_warmup_the_first_frames_compile_nothing(tmp_path):
+    """`Tracker.warmup` compiles (or loads from numba's cache) every kernel specialisation the
+    first frames use: initialisation, then tracking with the depth term and the depth check.
+    A specialisation first met on a camera's first frame costs seconds there (a floor-plane
+    refit and the depth check's layout once did: 1.9 s). Counted in a fresh interpreter, as
+    numba's own dispatchers see it, so earlier tests cannot have compiled them already."""
+    script = tmp_path / "first_frames.py"
+    script.write_text(_FIRST_FRAMES_SCRIPT)
+    out = subprocess.run([sys.executable, str(script), str(WALK), str(SUBJECT)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = dict(line.split(" ", 1) for line in out.stdout.splitlines() if " " in line)
+    states = lines["states"].split()
+    assert states[0] == "init" and "ok" in states[1:], states
+    assert lines["compact"] == "True"
+    assert lines.get("added", "").strip() == "", lines["added"]

@@ -24,9 +24,10 @@ __all__ = [
 ]
 
 
-def warmup() -> None:
-    """Compile every forest kernel on tiny inputs."""
+def warmup(leaf_dtypes=None) -> None:
+    """Compile every forest kernel on tiny inputs, for forests with these leaf dtypes (default:
+    all that `quantise_leaves` makes)."""
     from edgemocap.forest import features, kernel
 
     features.warmup()
-    kernel.warmup()
+    kernel.warmup(leaf_dtypes)

@@ -319,9 +319,10 @@ def predict_from_features(forest: Forest, x: np.ndarray, feature_index: np.ndarr
     return out
 
 
-def warmup() -> None:
-    """Compile the kernels for every leaf dtype on a one-node-per-tree forest (a height node:
-    the height path compiles too, the same kernels serve offset nodes)."""
+def warmup(leaf_dtypes=None) -> None:
+    """Compile the kernels on a one-node-per-tree forest (a height node: the height path
+    compiles too, the same kernels serve offset nodes) for these leaf dtypes (default: uint8,
+    uint16 and float32; each costs about 3 s of a first run's compiling here)."""
     from edgemocap.forest.model import _pack
     from edgemocap.frames import CameraIntrinsics
 
@@ -330,7 +331,7 @@ def warmup() -> None:
     depth = np.full((6, 6), 2.0, np.float32)
     mask = np.ones((6, 6), np.bool_)
     intrinsics = CameraIntrinsics(6, 6, 5.0, 5.0, 2.5, 2.5)
-    for dt in (np.uint8, np.uint16, np.float32):
+    for dt in (np.uint8, np.uint16, np.float32) if leaf_dtypes is None else leaf_dtypes:
         forest = Forest(nodes, np.array([0], np.int32), np.ones((2, N_PARTS + 1), dt), 1.0)
         for parallel in (True, False):
             ws = ForestWorkspace(6, 6, 1, parallel)
