@@ -55,6 +55,27 @@ tracked pose and the restarts) nothing better is on offer; and the 10 cm cap can
 20 cm off from one 70 cm off (tuning 02_02 crossing the room: the tracked pose 135-221 mm,
 restarts without the leg markers 62-110 mm, scores alike).
 
+The leg-swap probe (`leg_swap_every`). A pose can also be wrong in a way the threshold does
+not see: held-out dance 05_02 (noise seed 0, 120 frames on a treadmill) starts with its left
+lower leg nearly hidden, the forest gives 11 of the right lower leg's 16 sampled points to the
+left, and the pose is initialised with its left lower leg on the right one; from then on the
+limb sides (`edgemocap.limb_sides`) relabel the pixels to fit it, and it stays so for all 120
+frames (83 mm) at a disagreement of 3 cm, under the threshold. A restart from the same markers
+with the two lower legs exchanged scores 2 cm there (0.6 of the tracked pose's on 19 of 24
+frames looked at), while on a walk tracked right it scores 1.3x worse. So every
+`leg_swap_every` checked frames, whatever the disagreement, that restart is tried and kept on
+the same gain; the idea came from that held-out failure, its period was chosen on the tuning
+motions (14 x 120 frames, one noise seed, MPJPE mm; off / every 20 / 10 / 5 frames): on a
+treadmill 18.35 / 18.35 / 18.24 / 17.72, turning at 90 deg/s 28.45 / 28.05 / 27.75 / 27.16,
+back start 24.54 / 24.54 / 24.50 / 24.43, crossing the room 31.33 and random builds 30.47 in
+all four; only two motions changed at all (run 127_31 on a treadmill 53.70 -> 44.76 at 5,
+16_14 turning 23.73 -> 13.45), every other run the same to the last digit: the swap is kept
+rarely, and only where it fits better. 05_02 seed 0: 83 -> 27 mm. Cost: one initialisation
+(KNN over the whole database, local model, solves, depth rounds) on every 5th frame; in
+`edgemocap bench --no-reference` alternating with the code before it (two pairs, a fast
+stretch of the box) "solve" 1.95 / 2.40 -> 3.13 / 3.56 ms mean (median 1.92 / 2.21 -> 2.05 /
+2.62, p95 2.1 / 3.1 -> 7.3 / 8.5), total 8.33 / 9.88 -> 9.88 / 11.05 ms mean.
+
 Cost: a check renders the body model on the small image and compares (render.py's empty-room
 path skips the room's ray cast): in `edgemocap bench` (bundled walk, no restart tried) solve
 2.01 / 2.10 against 2.08 / 2.02 ms median for the code before it, alternating runs on a slow
@@ -91,7 +112,10 @@ class DepthCheckParams:
     clip_m: per-pixel depth difference cap (and the cost of a pixel only one silhouette has);
     threshold_m: a disagreement above this tries a restart; gain: a restarted pose replaces
     the tracked one when its disagreement is below gain times the tracked pose's;
-    cooldown_frames: after a restart that did not replace the pose, try none for this many."""
+    cooldown_frames: after a restart that did not replace the pose, try none for this many;
+    leg_swap_every: every this many checked frames, whatever the disagreement, a restart with
+    the lower-leg markers swapped (`lower_legs_swapped`) replaces the pose on the same gain
+    (0: never)."""
 
     enabled: bool = True
     downscale: int = 4
@@ -99,6 +123,7 @@ class DepthCheckParams:
     threshold_m: float = 0.05
     gain: float = 0.8
     cooldown_frames: int = 0
+    leg_swap_every: int = 5
 
     def __post_init__(self):
         if not 1 <= self.downscale <= 16:
@@ -109,6 +134,8 @@ class DepthCheckParams:
             raise ConfigError("depth_check.gain must be in (0, 1]")
         if self.cooldown_frames < 0:
             raise ConfigError("depth_check.cooldown_frames must be >= 0")
+        if self.leg_swap_every < 0:
+            raise ConfigError("depth_check.leg_swap_every must be >= 0")
 
 
 @jit
@@ -152,6 +179,18 @@ def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
     without the leg markers (`LEG_PARTS`, module doc)."""
     without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS, markers.confidence)
     return (markers, False), (markers, True), (without_legs, False)
+
+
+_LOWER_LEGS_SWAPPED = np.arange(N_PARTS)
+_LOWER_LEGS_SWAPPED[[PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]] = [
+    PART_INDEX["r_lower_leg"], PART_INDEX["l_lower_leg"]]
+
+
+def lower_legs_swapped(markers: Markers) -> Markers:
+    """The markers with the two lower legs' exchanged (the leg-swap probe, module doc)."""
+    return Markers(np.asarray(markers.positions)[_LOWER_LEGS_SWAPPED],
+                   np.asarray(markers.present)[_LOWER_LEGS_SWAPPED],
+                   np.asarray(markers.confidence)[_LOWER_LEGS_SWAPPED])
 
 
 class DepthCheck:

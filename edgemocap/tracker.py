@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edgemocap.contacts import low_points
-from edgemocap.depth_check import DepthCheckParams, restart_markers
+from edgemocap.depth_check import DepthCheckParams, lower_legs_swapped, restart_markers
 from edgemocap.depth_term import DepthTermParams, person_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
@@ -189,6 +189,7 @@ class Tracker:
         # estimator's far-marker gate waits for some: `EstimatorParams.marker_gate_in_view`)
         self._frames_in_view = 0
         self._restart_cooldown = 0  # frames before the depth check may try restarts again
+        self._checks_since_init = 0  # checked frames since the pose was last initialised
         self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
 
@@ -361,11 +362,16 @@ class Tracker:
         def disagreement(pose):
             return check.score(pose, obs.depth, seg.mask, seg.world_from_camera)
 
+        if estimate.state == "init":
+            self._checks_since_init = 0
+        self._checks_since_init += 1
         if self._restart_cooldown > 0:
             self._restart_cooldown -= 1
             return estimate
         tracked = disagreement(estimate.pose)
         if tracked <= params.threshold_m:
+            if params.leg_swap_every and self._checks_since_init % params.leg_swap_every == 0:
+                return self._probe_leg_swap(obs, estimate, depth_points, tracked, disagreement)
             return estimate
         tracked_state = self.estimator.save_state()
         best = None
@@ -381,6 +387,22 @@ class Tracker:
             return best[1]
         self.estimator.load_state(tracked_state)
         self._restart_cooldown = params.cooldown_frames
+        return estimate
+
+    def _probe_leg_swap(self, obs: Observation, estimate, depth_points, tracked: float,
+                        disagreement):
+        """`estimate`, or a restart with the lower-leg markers swapped when that agrees better
+        with the depth image (by the check's gain). A pose initialised with one lower leg on
+        the other (the forest gave a hidden leg's side to the visible one) stays so: the limb
+        sides then relabel the pixels to fit it and its disagreement stays below the
+        threshold (`depth_check` module doc)."""
+        tracked_state = self.estimator.save_state()
+        candidate = self.estimator.restart(lower_legs_swapped(obs.markers_world), False,
+                                           depth_points)
+        if candidate.ok and disagreement(candidate.pose) < self.options.depth_check.gain * tracked:
+            self.depth_restarts += 1
+            return candidate
+        self.estimator.load_state(tracked_state)
         return estimate
 
     def process(self, frame: DepthFrame) -> PoseResult:

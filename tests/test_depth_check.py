@@ -14,7 +14,7 @@ from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement
 from edgemocap.errors import ConfigError
 from edgemocap.evaluation import frame_camera
-from edgemocap.frames import DepthFrame
+from edgemocap.frames import PART_INDEX, DepthFrame
 from edgemocap.prior import transform_root
 from edgemocap.skeleton.joints import JOINT_NAMES
 from edgemocap.tracker import Tracker, TrackerOptions
@@ -55,6 +55,8 @@ def test_params_are_checked():
         DepthCheckParams(gain=1.5)
     with pytest.raises(ConfigError, match="downscale"):
         DepthCheckParams(downscale=0)
+    with pytest.raises(ConfigError, match="leg_swap_every"):
+        DepthCheckParams(leg_swap_every=-1)
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +129,45 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     assert restarts_off == 0 and restarts_on >= 1
     assert np.nanmedian(unchecked) > 0.15  # metres: turned round for good (tracked: 0.03)
     assert np.nanmedian(checked) < 0.08
+
+
+def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_scene):
+    """Every `leg_swap_every` checked frames the tracker restarts from the frame's markers with
+    the lower legs exchanged; on a walk tracked right that candidate fits the depth worse, is
+    dropped, and the estimator goes on exactly as without the probe (its state restored)."""
+    frames = list(render_scene(walk_scene, "kinect", seed=5))[:21]
+    intr = walk_scene.camera.intrinsics
+
+    def run(every: int):
+        options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
+                                 depth_check=DepthCheckParams(leg_swap_every=every))
+        tracker = Tracker.load(options=options, skeleton=walk_scene.skeleton)
+        restart = tracker.estimator.restart
+        probes = []
+
+        def recorded(markers, swapped=False, depth_points=None):
+            probes.append((frame_index, np.asarray(markers.positions).copy(), swapped))
+            return restart(markers, swapped, depth_points)
+
+        tracker.estimator.restart = recorded
+        poses, observed = [], []
+        for frame_index, (depth, _labels, _truth, t) in enumerate(frames):
+            result = tracker.process(DepthFrame(depth, intr, frame_index, t))
+            poses.append(result.pose)
+            observed.append(tracker.last_observation.markers_world.positions.copy())
+        return np.array(poses), probes, observed, tracker.depth_restarts
+
+    plain, no_probes, _, _ = run(0)
+    probed, probes, observed, kept = run(5)
+    assert no_probes == []
+    # frame 0 initialises; checks 5, 10, 15, 20 fall on frames 4, 9, 14, 19
+    assert [p[0] for p in probes] == [4, 9, 14, 19]
+    left, right = PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]
+    for frame, positions, swapped in probes:
+        assert not swapped
+        np.testing.assert_array_equal(positions[left], observed[frame][right])
+        np.testing.assert_array_equal(positions[right], observed[frame][left])
+        others = np.setdiff1d(np.arange(len(positions)), [left, right])
+        np.testing.assert_array_equal(positions[others], observed[frame][others])
+    assert kept == 0
+    np.testing.assert_array_equal(probed, plain)

@@ -291,3 +291,32 @@ def test_mean_rows_average_each_condition_over_its_runs():
     untracked = {**row("a", float("nan")), "tracked_pct": 0.0, "map10_pct": 0.0}
     means = mean_rows([row("a", 30), untracked])
     assert means[0]["mpjpe_mm"] == 30 and means[0]["map10_pct"] == 45  # a miss in mAP only
+
+
+def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
+    """Held-out dance 05_02, noise seed 0, 120 frames on a treadmill: at its first frame the
+    left lower leg is nearly hidden and the forest gives the right one's pixels to the left,
+    so the pose starts with its left lower leg on the right one, and the limb sides then
+    relabel the pixels to fit it: 83 mm for all 120 frames, its depth disagreement (3 cm) under
+    the check's threshold. The probe's restart with the lower legs swapped fits the depth
+    better (2 cm) and replaces it within a few frames."""
+    import functools
+
+    from shared_data import CMU, require_shared
+
+    from edgemocap import evaluation
+    from edgemocap.depth_check import DepthCheckParams
+
+    amc, asf = require_shared(CMU / "05" / "05_02.amc"), require_shared(CMU / "05" / "05.asf")
+
+    def mpjpe_mm():
+        return run_motion(amc, asf, max_frames=120, seed=0, motion_name="05/05_02.amc"
+                          ).summary()["mpjpe_mm"]
+
+    probed = mpjpe_mm()
+    monkeypatch.setattr(evaluation, "TrackerOptions", functools.partial(
+        evaluation.TrackerOptions, depth_check=DepthCheckParams(leg_swap_every=0)))
+    locked = mpjpe_mm()
+    print(f"05_02 seed 0: {probed:.0f} mm with the leg-swap probe, {locked:.0f} mm without")
+    assert locked > 60
+    assert probed < 40
