@@ -67,10 +67,12 @@ frames looked at), while on a walk tracked right it scores 1.3x worse. So every
 the same gain; the idea came from that held-out failure, its period was chosen on the tuning
 motions (14 x 120 frames, one noise seed, MPJPE mm; off / every 20 / 10 / 5 frames): on a
 treadmill 18.35 / 18.35 / 18.24 / 17.72, turning at 90 deg/s 28.45 / 28.05 / 27.75 / 27.16,
-back start 24.54 / 24.54 / 24.50 / 24.43, crossing the room 31.33 and random builds 30.47 in
-all four; only two motions changed at all (run 127_31 on a treadmill 53.70 -> 44.76 at 5,
-16_14 turning 23.73 -> 13.45), every other run the same to the last digit: the swap is kept
-rarely, and only where it fits better. 05_02 seed 0: 83 -> 27 mm. Cost: one initialisation
+starting back to the camera 24.54 / 24.54 / 24.50 / 24.43, crossing the room 31.33 and random
+builds 30.47 in all four; in those runs only two motions changed at all (run 127_31 on a
+treadmill 53.70 -> 44.76 at 5, 16_14 turning 23.73 -> 13.45), every other run the same to the
+last digit: the swap is kept rarely, and only where it fits better. Starting back to the
+camera and turning at 45 deg/s, off / 5: 30.77 -> 29.68. Held out, 05_02 seed 0: 83 -> 24 mm;
+three seeds in the README. Cost: one initialisation
 (KNN over the whole database, local model, solves, depth rounds) on every 5th frame; in
 `edgemocap bench --no-reference` alternating with the code before it (two pairs, a fast
 stretch of the box) "solve" 1.95 / 2.40 -> 3.13 / 3.56 ms mean (median 1.92 / 2.21 -> 2.05 /

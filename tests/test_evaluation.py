@@ -299,7 +299,7 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
     so the pose starts with its left lower leg on the right one, and the limb sides then
     relabel the pixels to fit it: 83 mm for all 120 frames, its depth disagreement (3 cm) under
     the check's threshold. The probe's restart with the lower legs swapped fits the depth
-    better (2 cm) and replaces it within a few frames."""
+    better (2 cm) and replaces it within a few frames (measured 24 mm)."""
     import functools
 
     from shared_data import CMU, require_shared
