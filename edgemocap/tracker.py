@@ -189,7 +189,9 @@ class Tracker:
         # estimator's far-marker gate waits for some: `EstimatorParams.marker_gate_in_view`)
         self._frames_in_view = 0
         self._restart_cooldown = 0  # frames before the depth check may try restarts again
-        self._checks_since_init = 0  # checked frames since the pose was last initialised
+        # checked frames since the estimator last initialised on its own (not counting the
+        # check's restarts): the leg-swap probe runs when it is a multiple of leg_swap_every
+        self._checks_since_init = 0
         self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
 
