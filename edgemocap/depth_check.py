@@ -72,8 +72,12 @@ builds 30.47 in all four; in those runs only two motions changed at all (run 127
 treadmill 53.70 -> 44.76 at 5, 16_14 turning 23.73 -> 13.45), every other run the same to the
 last digit: the swap is kept rarely, and only where it fits better. Starting back to the
 camera and turning at 45 deg/s, off / 5: 30.77 -> 29.68. Held out, 05_02 seed 0: 83 -> 24 mm;
-three seeds in the README. Cost: one initialisation
-(KNN over the whole database, local model, solves, depth rounds) on every 5th frame; in
+three seeds in the README. The probe's restart starts from the best database match alone
+(`PoseEstimator.restart`'s init_candidates=1, against three for the check's restarts): the
+tuning figures above (treadmill, turning, back start turning at 45 deg/s) the same to the last
+digit, and the restart 4.09 -> 3.49 ms median (timed alternately on the bench walk's 51 probes).
+Cost: one initialisation (KNN over the whole database, local model, solves, depth rounds) on
+every 5th frame; with three starts, in
 `edgemocap bench --no-reference` alternating with the code before it (two pairs, a fast
 stretch of the box) "solve" 1.95 / 2.40 -> 3.13 / 3.56 ms mean (median 1.92 / 2.21 -> 2.05 /
 2.62, p95 2.1 / 3.1 -> 7.3 / 8.5), total 8.33 / 9.88 -> 9.88 / 11.05 ms mean.

@@ -398,17 +398,19 @@ class PoseEstimator:
         self._last_pose = np.array(state.last_pose, dtype=np.float64)
 
     def restart(self, markers: Markers, swapped: bool = False,
-                depth_points: np.ndarray | None = None) -> EstimateResult:
+                depth_points: np.ndarray | None = None,
+                init_candidates: int | None = None) -> EstimateResult:
         """Forget the history and initialise from `markers`, as labelled or with every
         left/right pair swapped (`swapped`), without the mirror choice of `estimate`'s
-        initialisation: a candidate pose for the tracker's depth check. depth_points: as for
-        `estimate`."""
+        initialisation: a candidate pose for the tracker's depth check. depth_points,
+        init_candidates: as for `estimate`."""
         self.reset()
         if swapped:
             markers = Markers(np.asarray(markers.positions)[MIRRORED],
                               np.asarray(markers.present)[MIRRORED],
                               np.asarray(markers.confidence)[MIRRORED])
-        return self.estimate(markers, choose_mirror=False, depth_points=depth_points)
+        return self.estimate(markers, choose_mirror=False, depth_points=depth_points,
+                             init_candidates=init_candidates)
 
     def _prediction(self) -> np.ndarray:
         """(19, 3) world marker anchors, sole points (left, right) and hands (left, right) on
@@ -440,7 +442,8 @@ class PoseEstimator:
 
     def estimate(self, markers: Markers, floor_points: np.ndarray | None = None,
                  frames_in_view: int = 0, choose_mirror: bool = True,
-                 depth_points: np.ndarray | None = None) -> EstimateResult:
+                 depth_points: np.ndarray | None = None,
+                 init_candidates: int | None = None) -> EstimateResult:
         """The world pose for one frame of world-frame markers. floor_points: the person's
         lowest world points (`contacts.low_points`), for the floor contacts while tracking.
         frames_in_view: for how many frames, this one included, the performer has been clear
@@ -448,7 +451,9 @@ class PoseEstimator:
         `marker_gate_in_view`). choose_mirror: on initialisation, search the swapped markers
         too (`init_mirror_ratio`); False takes them as given (`restart`). depth_points: the
         person's world points (`depth_term.person_points`), fitted to the body surface after
-        the markers' solve when `EstimatorParams.depth_term` is enabled."""
+        the markers' solve when `EstimatorParams.depth_term` is enabled. init_candidates: on
+        initialisation, this many database matches as first poses instead of
+        `EstimatorParams.init_candidates`."""
         p = self.params
         positions = np.asarray(markers.positions, dtype=np.float64)
         present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
@@ -537,7 +542,8 @@ class PoseEstimator:
             n_iter = result.n_iterations
         else:
             result, n_iter = None, 0
-            for start in local[:p.init_candidates]:
+            n_starts = p.init_candidates if init_candidates is None else int(init_candidates)
+            for start in local[:max(1, n_starts)]:
                 r = self.solver.solve(start, observed, present, model)
                 n_iter += r.n_iterations
                 if result is None or r.energy < result.energy:

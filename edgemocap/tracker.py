@@ -399,8 +399,10 @@ class Tracker:
         sides then relabel the pixels to fit it and its disagreement stays below the
         threshold (`depth_check` module doc)."""
         tracked_state = self.estimator.save_state()
+        # from the best database match only: on the tuning motions the same figures to the
+        # last digit as from three (`depth_check` module doc), two solves fewer per probe
         candidate = self.estimator.restart(lower_legs_swapped(obs.markers_world), False,
-                                           depth_points)
+                                           depth_points, init_candidates=1)
         if candidate.ok and disagreement(candidate.pose) < self.options.depth_check.gain * tracked:
             self.depth_restarts += 1
             return candidate

@@ -145,9 +145,10 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
         restart = tracker.estimator.restart
         probes = []
 
-        def recorded(markers, swapped=False, depth_points=None):
-            probes.append((frame_index, np.asarray(markers.positions).copy(), swapped))
-            return restart(markers, swapped, depth_points)
+        def recorded(markers, swapped=False, depth_points=None, init_candidates=None):
+            probes.append((frame_index, np.asarray(markers.positions).copy(), swapped,
+                           init_candidates))
+            return restart(markers, swapped, depth_points, init_candidates)
 
         tracker.estimator.restart = recorded
         poses, observed = [], []
@@ -163,8 +164,8 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
     # frame 0 initialises; checks 5, 10, 15, 20 fall on frames 4, 9, 14, 19
     assert [p[0] for p in probes] == [4, 9, 14, 19]
     left, right = PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]
-    for frame, positions, swapped in probes:
-        assert not swapped
+    for frame, positions, swapped, starts in probes:
+        assert not swapped and starts == 1  # from the best database match alone
         np.testing.assert_array_equal(positions[left], observed[frame][right])
         np.testing.assert_array_equal(positions[right], observed[frame][left])
         others = np.setdiff1d(np.arange(len(positions)), [left, right])
