@@ -194,9 +194,7 @@ _LOWER_LEGS_SWAPPED[[PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]] = [
 
 def lower_legs_swapped(markers: Markers) -> Markers:
     """The markers with the two lower-leg markers exchanged (the leg-swap probe, module doc)."""
-    return Markers(np.asarray(markers.positions)[_LOWER_LEGS_SWAPPED],
-                   np.asarray(markers.present)[_LOWER_LEGS_SWAPPED],
-                   np.asarray(markers.confidence)[_LOWER_LEGS_SWAPPED])
+    return markers.reordered(_LOWER_LEGS_SWAPPED)
 
 
 class DepthCheck:

@@ -97,6 +97,12 @@ class Markers:
     present: np.ndarray
     confidence: np.ndarray
 
+    def reordered(self, order) -> Markers:
+        """The markers with part i taken from part order[i] (e.g. `markerset.MIRRORED`: every
+        left/right pair exchanged)."""
+        return Markers(np.asarray(self.positions)[order], np.asarray(self.present)[order],
+                       np.asarray(self.confidence)[order])
+
 
 @dataclass(frozen=True)
 class PoseResult:

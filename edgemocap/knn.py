@@ -340,7 +340,7 @@ def _scan_block(b, soa, aos, angles, angle_proj, obs_c, present, lead, rest, pre
     hi = heap_i[b]
     size = 0
     exact_count = 0
-    acc = work[b]  # (8, CHUNK) float32
+    acc = work[b]  # (6, CHUNK) float32: C / cos, S / sin, centroid x y z, product
     rt = np.empty(6)
     thr = threshold0
     # rho > thr / alpha  <=>  P > exp(thr / alpha); the float32 P gets a relative slack
@@ -564,7 +564,7 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     heap_i = np.empty((n_blocks, k), dtype=np.int64)
     heap_size = np.zeros(n_blocks, dtype=np.int64)
     n_exact = np.zeros(n_blocks, dtype=np.int64)
-    work = np.empty((n_blocks, 8, CHUNK), dtype=np.float32)
+    work = np.empty((n_blocks, 6, CHUNK), dtype=np.float32)
     pred_proj = db.angle_basis.T @ pred
     kernel = _knn_blocks if parallel else _knn_blocks_serial
     kernel(db.markers_soa, db.markers_aos, db.angles, db.angle_proj, obs_c, present, lead, rest,

@@ -406,9 +406,7 @@ class PoseEstimator:
         init_candidates: as for `estimate`."""
         self.reset()
         if swapped:
-            markers = Markers(np.asarray(markers.positions)[MIRRORED],
-                              np.asarray(markers.present)[MIRRORED],
-                              np.asarray(markers.confidence)[MIRRORED])
+            markers = markers.reordered(MIRRORED)
         return self.estimate(markers, choose_mirror=False, depth_points=depth_points,
                              init_candidates=init_candidates)
 

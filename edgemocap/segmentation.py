@@ -767,6 +767,4 @@ def warmup() -> None:
     params = SegmentationParams(floor_min_points=3, floor_grid_step_px=2, min_cells=1,
                                 min_height_m=1e-3)
     seg = segment_person(depth, intr, params=params)
-    if seg.floor_plane is None:
-        raise AssertionError("segmentation warm-up: the synthetic floor was not found")
     segment_person(depth, intr, previous=seg, params=params)

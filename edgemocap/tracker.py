@@ -373,41 +373,42 @@ class Tracker:
         tracked = disagreement(estimate.pose)
         if tracked <= params.threshold_m:
             if params.leg_swap_every and self._checks_since_init % params.leg_swap_every == 0:
-                return self._probe_leg_swap(obs, estimate, depth_points, tracked, disagreement)
+                # the leg-swap probe: a pose initialised with one lower leg on the other (the
+                # forest gave a hidden leg's side to the visible one) stays so, the limb sides
+                # relabelling the pixels to fit it, under the threshold (`depth_check` module
+                # doc). From the best database match only: on the tuning motions the same
+                # figures to the last digit as from three, two solves fewer per probe.
+                swapped = ((lower_legs_swapped(obs.markers_world), False),)
+                restarted = self._restart(swapped, tracked, depth_points, disagreement, 1)
+                return estimate if restarted is None else restarted
             return estimate
+        restarted = self._restart(restart_markers(obs.markers_world), tracked, depth_points,
+                                  disagreement)
+        if restarted is None:
+            self._restart_cooldown = params.cooldown_frames
+            return estimate
+        return restarted
+
+    def _restart(self, candidates, tracked: float, depth_points, disagreement,
+                 init_candidates: int | None = None):
+        """The candidate restart ((markers, swapped) pairs for `PoseEstimator.restart`) that
+        disagrees least with the depth image, when below the check's gain times the tracked
+        pose's `tracked`: the estimator then tracks on from it. Else None, with the estimator
+        as it was."""
         tracked_state = self.estimator.save_state()
         best = None
-        for markers, swapped in restart_markers(obs.markers_world):
-            candidate = self.estimator.restart(markers, swapped, depth_points)
+        for markers, swapped in candidates:
+            candidate = self.estimator.restart(markers, swapped, depth_points, init_candidates)
             if candidate.ok:
                 score = disagreement(candidate.pose)
                 if best is None or score < best[0]:
                     best = (score, candidate, self.estimator.save_state())
-        if best is not None and best[0] < params.gain * tracked:
+        if best is not None and best[0] < self.options.depth_check.gain * tracked:
             self.estimator.load_state(best[2])
             self.depth_restarts += 1
             return best[1]
         self.estimator.load_state(tracked_state)
-        self._restart_cooldown = params.cooldown_frames
-        return estimate
-
-    def _probe_leg_swap(self, obs: Observation, estimate, depth_points, tracked: float,
-                        disagreement):
-        """`estimate`, or a restart with the lower-leg markers swapped when that agrees better
-        with the depth image (by the check's gain). A pose initialised with one lower leg on
-        the other (the forest gave a hidden leg's side to the visible one) stays so: the limb
-        sides then relabel the pixels to fit it and its disagreement stays below the
-        threshold (`depth_check` module doc)."""
-        tracked_state = self.estimator.save_state()
-        # from the best database match only: on the tuning motions the same figures to the
-        # last digit as from three (`depth_check` module doc), two solves fewer per probe
-        candidate = self.estimator.restart(lower_legs_swapped(obs.markers_world), False,
-                                           depth_points, init_candidates=1)
-        if candidate.ok and disagreement(candidate.pose) < self.options.depth_check.gain * tracked:
-            self.depth_restarts += 1
-            return candidate
-        self.estimator.load_state(tracked_state)
-        return estimate
+        return None
 
     def process(self, frame: DepthFrame) -> PoseResult:
         """Track one frame. Returns ok=False (never raises) for frames without a person."""
