@@ -729,6 +729,37 @@ def pipeline_pass(tracker, scene, frames) -> dict:
     return {"times": times, "wall_s": wall, "tracked": ok}
 
 
+def throughput_pass(tracker, scene, frames, rounds: int = 2) -> dict:
+    """Frames per second of wall time tracking the sequence on one thread (`Tracker.process`)
+    and pipelined on two (`edgemocap.pipeline.track_frames`), the two alternated `rounds`
+    times in the same run (each after the same untimed warm-up); the medians and their ratio.
+    The poses are the same either way (tests/test_tracking_pipeline.py)."""
+    from edgemocap.pipeline import pipelining_supported, track_frames
+
+    intr = scene.camera.intrinsics
+    depth_frames = [DepthFrame(depth, intr, index, t) for index, (depth, _truth, t)
+                    in enumerate(frames)]
+    supported = pipelining_supported()
+    fps = {"one_thread": [], "pipelined": []}
+    for _ in range(rounds):
+        for mode in fps:
+            if mode == "pipelined" and not supported:
+                continue
+            tracker.reset()
+            for _result in track_frames(tracker, depth_frames[:WARMUP_FRAMES], False):
+                pass
+            tracker.reset()
+            t0 = time.perf_counter()
+            for _result in track_frames(tracker, depth_frames, mode == "pipelined"):
+                pass
+            fps[mode].append(len(depth_frames) / (time.perf_counter() - t0))
+    one = float(np.median(fps["one_thread"]))
+    two = float(np.median(fps["pipelined"])) if fps["pipelined"] else float("nan")
+    return {"one_thread_fps": one, "pipelined_fps": two, "ratio": _ratio(two, one),
+            "rounds": rounds, "supported": supported,
+            "runs_fps": {k: [round(v, 1) for v in values] for k, values in fps.items()}}
+
+
 def _angle_diff_deg(a, b) -> np.ndarray:
     d = np.degrees(np.asarray(a)[3:] - np.asarray(b)[3:])
     return np.abs((d + 180.0) % 360.0 - 180.0)
@@ -1043,6 +1074,9 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
         f"warm-up {warmup_s:.1f} s")
     pipe = pipeline_pass(tracker, scene, frames)
     stages = {k: summary_ms(pipe["times"][k]) for k in (*PIPELINE_STAGES, "total")}
+    throughput = throughput_pass(tracker, scene, frames)
+    log(f"throughput: {throughput['one_thread_fps']:.0f} fps on one thread, "
+        f"{throughput['pipelined_fps']:.0f} pipelined")
     total_med = stages["total"]["median_ms"]
     result = {
         "benchmark": "edgemocap bench",
@@ -1053,6 +1087,7 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
         "stages": stages,
         "fps": {"from_median_total": 1000.0 / total_med if total_med > 0 else float("nan"),
                 "wall": len(frames) / pipe["wall_s"] if pipe["wall_s"] > 0 else float("nan")},
+        "throughput": throughput,
         "memory": {"rss_before_load_mb": round(rss_before, 1), "rss_after_load_mb": round(rss_load, 1),
                    "peak_rss_mb": round(peak_rss_mb(), 1)},
         "setup_s": {"render": round(render_s, 2), "load": round(load_s, 2),
@@ -1131,6 +1166,15 @@ def format_report(result: dict) -> str:
     fps = result["fps"]
     lines.append(f"\nfps: {_f(fps['from_median_total'], '{:.1f}')} (1000 / median total), "
                  f"{_f(fps['wall'], '{:.1f}')} (frames / wall time)")
+    tp = result.get("throughput")
+    if tp:
+        lines.append(
+            f"throughput (frames / wall time, median of {tp['rounds']} alternated runs): "
+            f"{_f(tp['one_thread_fps'], '{:.1f}')} fps on one thread, "
+            f"{_f(tp['pipelined_fps'], '{:.1f}')} pipelined (the next frame labelled on a "
+            f"second thread; the same poses), ratio {_f(tp['ratio'])}"
+            + ("" if tp["supported"] else " (numba's threading layer is not thread-safe: "
+               "no pipeline)"))
     rend = result.get("renderer")
     if rend:
         lines.append(f"synthetic renderer (640x480, body + room): {_f(rend['render_fps'], '{:.0f}')} "

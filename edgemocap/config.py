@@ -142,6 +142,9 @@ class DaemonSettings:
     max_reconnects: int = field(default=0, metadata=_limits(lo=0, hi=1_000_000))
     log_level: str = field(default="INFO",
                            metadata=_limits(choices=("DEBUG", "INFO", "WARNING", "ERROR")))
+    # label the next frame's pixels on a second thread while this frame is posed
+    # (`edgemocap.pipeline`): more frames per second on two cores, the same poses
+    pipeline: bool = field(default=True, metadata=_limits())
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,11 @@
 """The headless service: source -> tracker -> sinks, from a `DaemonConfig`.
 
 Threads: a capture thread reads the source into a small bounded queue; the calling thread
-(the worker) runs `tracker.process(frame)` and writes every sink. Policies:
+(the worker) runs `tracker.process(frame)` and writes every sink. With `pipeline` (the
+default, where numba allows it) a third thread takes the queue's frames and labels their
+pixels (`Tracker.label_pixels`) one frame ahead of the worker, which poses them
+(`Tracker.track_labelled`; `edgemocap.pipeline`): the same results, more frames per second.
+Policies:
 - Warm-up: `tracker.warmup()` (JIT compilation) runs before the camera opens.
 - Queue: for a live source (a camera, a real-time replay) a full queue drops its OLDEST frame
   (the tracker always works on the freshest one; drops are counted); for a source that is
@@ -241,8 +245,9 @@ class Daemon:
         signal.signal(signal.SIGTERM, handler)
 
     def _fault(self, kind: str, message: str, *args) -> None:
-        self._fault_counts[kind] += 1
-        n = self._fault_counts[kind]
+        with self._lock:  # the worker and the labelling thread both report
+            self._fault_counts[kind] += 1
+            n = self._fault_counts[kind]
         if n <= LOG_FIRST_FAULTS or n % LOG_EVERY == 0:
             suffix = f" ({n} so far)" if n > 1 else ""
             log.warning(f"{kind}: {message}{suffix}", *args)
@@ -333,7 +338,8 @@ class Daemon:
             log.debug("source close: %s", exc)
 
     # ------------------------------------------------------------------ worker
-    def _process(self, tracker, frame: DepthFrame) -> PoseResult:
+    def _checked(self, frame: DepthFrame) -> DepthFrame | PoseResult:
+        """The frame with bad values zeroed, or the `ok: false` answer to an unusable one."""
         checked, problem, fixed = check_frame(frame)
         if checked is None:
             with self._lock:
@@ -345,13 +351,63 @@ class Daemon:
             with self._lock:
                 self.stats.nonfinite_frames += 1
             self._fault("bad_values", "frame %d: %s", frame.index, problem)
+        return checked
+
+    def _tracker_fault(self, frame: DepthFrame, exc: Exception) -> PoseResult:
+        with self._lock:
+            self.stats.tracker_faults += 1
+        self._fault("tracker", "frame %d: %s: %s", frame.index, type(exc).__name__, exc)
+        return PoseResult(frame=frame.index, t=frame.timestamp_s, ok=False, state="error")
+
+    def _step(self, frame: DepthFrame, step, value):
+        """step(value), or `value` itself when it is already the frame's answer (a PoseResult);
+        an exception becomes the frame's `ok: false` answer (one bad frame must not stop the
+        service)."""
+        if isinstance(value, PoseResult):
+            return value
         try:
-            return tracker.process(checked)
-        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the service
-            with self._lock:
-                self.stats.tracker_faults += 1
-            self._fault("tracker", "frame %d: %s: %s", frame.index, type(exc).__name__, exc)
-            return PoseResult(frame=frame.index, t=frame.timestamp_s, ok=False, state="error")
+            return step(value)
+        except Exception as exc:  # noqa: BLE001
+            return self._tracker_fault(frame, exc)
+
+    def _process(self, tracker, frame: DepthFrame) -> PoseResult:
+        return self._step(frame, tracker.process, self._checked(frame))
+
+    def _label(self, tracker, frame: DepthFrame):
+        """The pipeline's first half, on its thread: a LabelledFrame, or the frame's answer."""
+        return self._step(frame, lambda checked: tracker.label_pixels(checked, own_buffers=True),
+                          self._checked(frame))
+
+    def _pose(self, tracker, frame: DepthFrame, labelled) -> PoseResult:
+        """The pipeline's second half, on the worker."""
+        return self._step(frame, tracker.track_labelled, labelled)
+
+    def _queued(self):
+        """The frame queue as a stream of (frame, capture time), None when a wait times out
+        (so the worker still logs its status), until the end of the stream or a stop."""
+        while not self.stop_event.is_set():
+            item = self._queue.get(timeout=0.1)
+            if item is _END:
+                return
+            yield item
+
+    def _results(self, tracker, pipelined: bool):
+        """(capture time, result) per queued frame, in order; None when a wait timed out."""
+        if not pipelined:
+            for item in self._queued():
+                yield None if item is None else (item[1], self._process(tracker, item[0]))
+            return
+        from edgemocap.pipeline import map_ahead
+
+        def label(item):
+            return None if item is None else (item, self._label(tracker, item[0]))
+
+        for entry in map_ahead(label, self._queued()):
+            if entry is None:
+                yield None
+                continue
+            (frame, captured_at), labelled = entry
+            yield captured_at, self._pose(tracker, frame, labelled)
 
     def _write_sinks(self, result: PoseResult) -> None:
         for sink in self.sinks:
@@ -401,6 +457,20 @@ class Daemon:
                     f"clients={sink_internal}) reconnects={s.reconnects} "
                     f"state={s.last_state}")
 
+    def _pipelined(self, tracker) -> bool:
+        """Whether to label frames on a thread of their own: the setting, a tracker with the
+        two halves (`Tracker.label_pixels` / `track_labelled`), a thread-safe numba layer."""
+        if not self.settings.pipeline or not hasattr(tracker, "label_pixels"):
+            return False
+        from edgemocap.pipeline import pipelining_supported
+
+        if not pipelining_supported():
+            log.info("numba's threading layer is not thread-safe: labelling frames on the "
+                     "worker thread (no pipeline)")
+            return False
+        log.info("pipeline: frames labelled on a thread of their own, posed on the worker")
+        return True
+
     def run(self) -> DaemonStats:
         """Run until the stream ends, `stop()` or a signal; returns the statistics.
         Raises the fatal error (SourceError) when the source could not be kept open."""
@@ -425,19 +495,16 @@ class Daemon:
                                                 name="capture", daemon=True)
         self._capture_thread.start()
         next_status = time.monotonic() + self.settings.status_interval_s
+        results = self._results(tracker, self._pipelined(tracker))
         try:
-            while not self.stop_event.is_set():
-                item = self._queue.get(timeout=0.1)
+            for entry in results:
                 now = time.monotonic()
                 if now >= next_status:
                     log.info(self.status_line())
                     next_status = now + self.settings.status_interval_s
-                if item is None:
+                if entry is None:
                     continue
-                if item is _END:
-                    break
-                frame, captured_at = item
-                result = self._process(tracker, frame)
+                captured_at, result = entry
                 self._write_sinks(result)
                 with self._lock:
                     self.stats.frames_processed += 1
@@ -447,6 +514,7 @@ class Daemon:
                     self.stats.latency_ms.append((time.monotonic() - captured_at) * 1000.0)
         finally:
             self.stop_event.set()
+            results.close()  # stops the labelling thread, if any
             if self._capture_thread is not None:
                 self._capture_thread.join(timeout=5.0)
                 if self._capture_thread.is_alive():

@@ -65,10 +65,10 @@ class TruthFedTracker(Tracker):
             parts.probs[on_body, part[on_body]] = 1.0
         return parts
 
-    def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride=None, floor_plane=None, predicted_limbs=None, all_limbs=False):
-        obs = super()._parts_and_markers(frame, depth, seg, forest, previous, timings, stride,
-                                         floor_plane, predicted_limbs, all_limbs)
+    def _markers_from_parts(self, frame, depth, seg, parts, previous, timings,
+                            predicted_limbs=None, all_limbs=False):
+        obs = super()._markers_from_parts(frame, depth, seg, parts, previous, timings,
+                                          predicted_limbs, all_limbs)
         if self.feed != "anchors":
             return obs
         present = np.ones(len(BODY_PARTS), dtype=bool)

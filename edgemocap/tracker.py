@@ -94,6 +94,21 @@ class Observation:
     markers_world: Markers | None
 
 
+@dataclass(frozen=True)
+class LabelledFrame:
+    """A frame after `Tracker.label_pixels`: the cleaned depth, its segmentation, the forest's
+    (smoothed) part probabilities (None: no person), the frames in view counted up to it, the
+    stage timings so far and the ms they took in all."""
+
+    frame: DepthFrame
+    depth: np.ndarray
+    segmentation: object
+    parts: PartProbabilities | None
+    frames_in_view: int
+    timings: dict
+    ms: float
+
+
 def invert_rigid(transform: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     r = transform[:3, :3]
@@ -247,9 +262,21 @@ class Tracker:
         (`process`), the limb labels also get their side from its last pose
         (`edgemocap.limb_sides`). `timings` gets the stage ms.
         """
+        timings = {} if timings is None else timings
+        return self._markers_of(self.label_pixels(frame), timings)
+
+    def label_pixels(self, frame: DepthFrame, own_buffers: bool = False) -> LabelledFrame:
+        """The first half of `process`: segmentation and the forest's part probabilities,
+        which do not depend on the pose (`process` = `track_labelled(label_pixels(frame))`).
+
+        Reads and updates only the segmentation's stream state (the previous mask, the floor,
+        the frames in view), so a `TrackingPipeline` runs it for the next frame on another
+        thread while `track_labelled` poses this one. own_buffers: copy the forest's output
+        out of the workspace (which the next call overwrites)."""
         from edgemocap.segmentation import segment_person
 
-        timings = {} if timings is None else timings
+        t_start = time.perf_counter()
+        timings = {}
         depth = frame.depth
         if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
             raise BadFileError(f"frame {frame.index}: depth shape {depth.shape} does not match "
@@ -268,8 +295,8 @@ class Tracker:
                  and right < depth.shape[1] - EDGE_MARGIN_PX)
         self._frames_in_view = self._frames_in_view + 1 if clear else 0
         if seg.n_pixels < self.options.min_person_pixels:
-            self._markers = None
-            return Observation(depth, seg, None, None, None)
+            return LabelledFrame(frame, depth, seg, None, self._frames_in_view, timings,
+                                 (time.perf_counter() - t_start) * 1e3)
         # the forest's height feature needs the floor; a frame that does not show it (the
         # performer close to the camera, legs out of view) uses the stream's last one: the
         # camera rarely moves, and the fallback, the person's lowest point as the floor, is
@@ -278,6 +305,22 @@ class Tracker:
         if seg.floor_plane is not None:
             self._last_floor = seg.floor_plane
         floor = seg.floor_plane if seg.floor_plane is not None else self._last_floor
+        parts = self._classify(frame, depth, seg, self.forest, None, floor)
+        if own_buffers:
+            parts = parts.copy()
+        t2 = time.perf_counter()
+        timings["forest"] = (t2 - t1) * 1e3
+        return LabelledFrame(frame, depth, seg, parts, self._frames_in_view, timings,
+                             (t2 - t_start) * 1e3)
+
+    def _markers_of(self, labelled: LabelledFrame, timings: dict) -> Observation:
+        """The rest of `observe`: limb sides from the estimator's last pose, mean-shift
+        markers; updates the previous markers."""
+        timings.update(labelled.timings)
+        seg = labelled.segmentation
+        if labelled.parts is None:
+            self._markers = None
+            return Observation(labelled.depth, seg, None, None, None)
         limbs = self.estimator.predicted_limbs() if self.options.limb_sides else None
         all_limbs = False
         if limbs is not None:  # world -> this frame's camera
@@ -285,9 +328,9 @@ class Tracker:
 
             limbs = transform_points(invert_rigid(seg.world_from_camera), limbs)
             all_limbs = turned_away(self.estimator.predicted_heading())
-        obs = self._parts_and_markers(frame, depth, seg, self.forest, self._markers, timings,
-                                      floor_plane=floor, predicted_limbs=limbs,
-                                      all_limbs=all_limbs)
+        obs = self._markers_from_parts(labelled.frame, labelled.depth, seg, labelled.parts,
+                                       self._markers, timings, predicted_limbs=limbs,
+                                       all_limbs=all_limbs)
         self._markers = obs.markers_camera
         return obs
 
@@ -315,20 +358,25 @@ class Tracker:
         return parts
 
     def _parts_and_markers(self, frame, depth, seg, forest, previous, timings,
-                           stride: int | None = None, floor_plane=None,
-                           predicted_limbs=None, all_limbs: bool = False) -> Observation:
+                           stride: int | None = None, floor_plane=None) -> Observation:
+        t1 = time.perf_counter()
+        parts = self._classify(frame, depth, seg, forest, stride, floor_plane)
+        timings["forest"] = (time.perf_counter() - t1) * 1e3
+        return self._markers_from_parts(frame, depth, seg, parts, previous, timings)
+
+    def _markers_from_parts(self, frame, depth, seg, parts, previous, timings,
+                            predicted_limbs=None, all_limbs: bool = False) -> Observation:
         """predicted_limbs: (6, 2, 3, 3) camera-frame limb points of the previous pose, or None;
         all_limbs: relabel every left/right part, not only the lower legs
-        (`edgemocap.limb_sides`)."""
+        (`edgemocap.limb_sides`). The limb sides count as forest time."""
         from edgemocap.limb_sides import assign_limb_sides
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
-        parts = self._classify(frame, depth, seg, forest, stride, floor_plane)
         if predicted_limbs is not None:
             assign_limb_sides(parts, depth, frame.intrinsics, predicted_limbs, all_limbs)
         t2 = time.perf_counter()
-        timings["forest"] = (t2 - t1) * 1e3
+        timings["forest"] = timings.get("forest", 0.0) + (t2 - t1) * 1e3
         # without a floor in view the legs are often cut off: weak lower-leg modes are dropped
         markers_cam = find_markers(parts.rows, parts.cols, parts.probs, depth, frame.intrinsics,
                                    parts.stride, previous,
@@ -412,14 +460,20 @@ class Tracker:
 
     def process(self, frame: DepthFrame) -> PoseResult:
         """Track one frame. Returns ok=False (never raises) for frames without a person."""
+        return self.track_labelled(self.label_pixels(frame))
+
+    def track_labelled(self, labelled: LabelledFrame) -> PoseResult:
+        """The second half of `process`: markers, pose, depth check. Frames must come in
+        order, each labelled by this tracker's `label_pixels`."""
         t_start = time.perf_counter()
+        frame = labelled.frame
         timings = dict.fromkeys(STAGES, 0.0)
-        obs = self.observe(frame, timings)
+        obs = self._markers_of(labelled, timings)
         self.last_observation = obs  # for tools that look inside a tracked frame
         world_from_camera = obs.segmentation.world_from_camera
         if obs.markers_world is None:
             self.estimator.reset()
-            timings["total"] = (time.perf_counter() - t_start) * 1e3
+            timings["total"] = labelled.ms + (time.perf_counter() - t_start) * 1e3
             return PoseResult(frame.index, frame.timestamp_s, False,
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state="no_person")
@@ -435,8 +489,8 @@ class Tracker:
                 obs.depth, seg.mask, frame.intrinsics, self.estimator.params.depth_term.n_points,
                 seg.bbox))
         t_points = (time.perf_counter() - t_points) * 1e3
-        estimate = self.estimator.estimate(obs.markers_world, floor_points, self._frames_in_view,
-                                           depth_points=depth_points)
+        estimate = self.estimator.estimate(obs.markers_world, floor_points,
+                                           labelled.frames_in_view, depth_points=depth_points)
         for key in ("knn", "prior", "solve"):
             timings[key] = float(estimate.timings_ms.get(key, 0.0))
         timings["solve"] += t_points
@@ -445,7 +499,7 @@ class Tracker:
             estimate = self._check_against_depth(frame, obs, estimate, depth_points)
             # the check (and any restart's KNN, prior and solves) is counted as solve time
             timings["solve"] += (time.perf_counter() - t_check) * 1e3
-        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        timings["total"] = labelled.ms + (time.perf_counter() - t_start) * 1e3
         if not estimate.ok:
             return PoseResult(frame.index, frame.timestamp_s, False, markers=obs.markers_camera,
                               world_from_camera=world_from_camera, timings_ms=timings,

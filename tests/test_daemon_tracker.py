@@ -1,6 +1,7 @@
 """The daemon with the real tracker (not a test double) on a rendered recording."""
 
 import json
+import logging
 from dataclasses import replace
 from importlib import resources
 from pathlib import Path
@@ -15,7 +16,9 @@ from edgemocap.recording import RecordingWriter
 DATA = Path(str(resources.files("edgemocap") / "data"))
 
 
-def test_daemon_runs_real_tracker_on_replay(tmp_path):
+def test_daemon_runs_real_tracker_on_replay(tmp_path, caplog):
+    """Pipelined (the default: frames labelled on a thread of their own) and not: the same
+    records but for the timings."""
     scene = prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf", fps=30.0,
                            max_frames=15)
     scene = replace(scene, camera=frame_camera(scene))
@@ -23,6 +26,17 @@ def test_daemon_runs_real_tracker_on_replay(tmp_path):
     with RecordingWriter(rec, scene.camera.intrinsics, fps=30.0, device="synthetic") as w:
         for depth, labels, truth, t in render_scene(scene, "kinect", seed=9):
             w.write(depth, labels, truth, t)
+    poses = {}
+    for pipeline in ("true", "false"):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="edgemocap.daemon"):
+            lines = _run_daemon(tmp_path, rec, pipeline)
+        assert ("pipeline: frames labelled" in caplog.text) == (pipeline == "true")
+        poses[pipeline] = [{k: v for k, v in r.items() if k != "ms"} for r in lines]
+    assert poses["true"] == poses["false"]
+
+
+def _run_daemon(tmp_path, rec, pipeline):
     config = tmp_path / "daemon.toml"
     config.write_text(f"""
 [source]
@@ -38,6 +52,7 @@ path = "{tmp_path / 'poses.bvh'}"
 [daemon]
 status_interval_s = 0.5
 max_reconnects = 1
+pipeline = {pipeline}
 """)
     stats = Daemon(load_daemon_config(config)).run()
     assert stats.frames_processed == 15 and stats.frames_dropped == 0
@@ -46,3 +61,4 @@ max_reconnects = 1
     assert [r["frame"] for r in lines] == list(range(15))
     assert sum(r["ok"] for r in lines) == stats.frames_ok
     assert read_bvh(tmp_path / "poses.bvh").motion.shape[0] == 15
+    return lines

@@ -4,6 +4,7 @@ reaches the outputs (counts asserted exactly)."""
 import json
 import logging
 import socket
+import threading
 
 import numpy as np
 import pytest
@@ -288,3 +289,60 @@ def test_a_sink_that_always_fails(tmp_path, skeleton):
     stats = d.run()
     assert stats.sink_faults == {"broken": 12}
     assert [r["frame"] for r in records(tmp_path)] == list(range(12))
+
+
+class TwoHalfTracker(FakeTracker):
+    """FakeTracker with the real tracker's two halves (`Tracker.label_pixels` and
+    `track_labelled`), so the daemon pipelines it; each half can fail on given frames.
+    Records the thread each half ran on."""
+
+    def __init__(self, skeleton, label_fails=(), pose_fails=()):
+        super().__init__(skeleton)
+        self.label_fails, self.pose_fails = set(label_fails), set(pose_fails)
+        self.threads = {"label": set(), "pose": set()}
+
+    def label_pixels(self, frame, own_buffers=False):
+        self.threads["label"].add(threading.current_thread().name)
+        if frame.index in self.label_fails:
+            raise RuntimeError("segmentation failed")
+        return frame
+
+    def track_labelled(self, frame):
+        self.threads["pose"].add(threading.current_thread().name)
+        if frame.index in self.pose_fails:
+            raise RuntimeError("solver diverged")
+        return self.process(frame)
+
+
+def test_pipelined_daemon_keeps_every_fault_in_its_frame(tmp_path, skeleton):
+    """Label fails on frame 2, pose on 5, frame 3 has the wrong size, frame 6 NaNs: each gets
+    its answer in its place, on two threads; without the pipeline the same answers."""
+    def frames():
+        out = [frame(i) for i in range(8)]
+        out[3] = frame(3, shape=(4, 8))
+        out[6] = frame(6, value=np.nan)
+        return out
+
+    answers = {}
+    for pipeline in (True, False):
+        tracker = TwoHalfTracker(skeleton, label_fails={2}, pose_fails={5})
+        _, stats, _ = run(tmp_path, skeleton, lambda: ScriptedSource(frames()), tracker=tracker,
+                          pipeline=pipeline)
+        out = records(tmp_path)
+        answers[pipeline] = [(r["frame"], r["ok"], r["state"]) for r in out]
+        assert [r["frame"] for r in out] == list(range(8))
+        assert (stats.bad_frames, stats.nonfinite_frames) == (1, 1)
+        if pipeline:
+            assert [r["state"] for r in out if not r["ok"]] == ["error", "bad_frame", "error",
+                                                                 "no_person"]
+            assert stats.tracker_faults == 2
+            assert tracker.threads["label"].isdisjoint(tracker.threads["pose"])
+            assert tracker.seen == [0, 1, 4, 6, 7]
+        else:  # process() only, which this double never fails
+            assert [r["state"] for r in out if not r["ok"]] == ["bad_frame", "no_person"]
+            assert stats.tracker_faults == 0
+            assert tracker.threads == {"label": set(), "pose": set()}
+            assert tracker.seen == [0, 1, 2, 4, 5, 6, 7]
+    # every other frame answered the same
+    assert [a for a in answers[True] if a[0] not in (2, 5)] == \
+        [a for a in answers[False] if a[0] not in (2, 5)]

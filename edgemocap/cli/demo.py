@@ -31,6 +31,7 @@ def run(args) -> int:
     from edgemocap.evaluation import frame_camera, on_treadmill, wrap_deg
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
+    from edgemocap.pipeline import track_frames
     from edgemocap.recording import RecordingWriter, check_output_folder
     from edgemocap.sinks.bvh_file import BvhFileSink
     from edgemocap.sinks.jsonl import JsonlSink
@@ -69,8 +70,13 @@ def run(args) -> int:
     angle_err, joint_err, totals, ok = [], [], [], 0
     with BvhFileSink(out / "demo.bvh", layout, fps=30.0) as bvh, \
             JsonlSink(out / "demo.jsonl") as jsonl:
-        for index, (depth, _labels, truth, t) in enumerate(frames):
-            result = tracker.process(DepthFrame(depth, scene.camera.intrinsics, index, t))
+        depth_frames = [DepthFrame(depth, scene.camera.intrinsics, index, t)
+                        for index, (depth, _labels, _truth, t) in enumerate(frames)]
+        t_track = time.perf_counter()
+        # the next frame labelled on a second thread while this one is posed, as the daemon
+        # does (`edgemocap.pipeline`): the same poses, more frames per second
+        for result, (_depth, _labels, truth, _t) in zip(track_frames(tracker, depth_frames),
+                                                        frames):
             bvh.write(result)
             jsonl.write(result)
             totals.append(result.timings_ms["total"])
@@ -82,6 +88,7 @@ def run(args) -> int:
                 joint_err.append([np.linalg.norm(np.subtract(result.joints[n],
                                                              truth["joints"][n]))
                                   for n in JOINT_NAMES])
+    wall_fps = len(frames) / (time.perf_counter() - t_track)
     joint_err = np.array(joint_err)
     ms = np.array(totals[3:] or totals)
     print(f"tracked {ok}/{len(frames)} frames")
@@ -89,8 +96,10 @@ def run(args) -> int:
         print(f"  MPJPE {1000 * joint_err.mean():.0f} mm, joints within 10 cm "
               f"{100 * (joint_err < 0.1).mean():.1f}%, joint-angle error "
               f"{np.mean(angle_err):.1f} deg per DoF")
-    print(f"  speed: median {np.median(ms):.1f} ms/frame ({1000 / np.median(ms):.0f} fps), "
-          f"95th percentile {np.percentile(ms, 95):.1f} ms")
+    print(f"  speed: {wall_fps:.0f} frames per second (two threads: a frame's pixels labelled "
+          f"while the previous one is posed); each frame {np.median(ms):.1f} ms from depth to "
+          f"pose (median; 95th percentile {np.percentile(ms, 95):.1f} ms) with the two sharing "
+          "the cores")
     print(f"wrote {out / 'demo.bvh'} (open it in Blender: File > Import > BVH) and "
           f"{out / 'demo.jsonl'}")
     return 0

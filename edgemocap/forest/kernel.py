@@ -100,6 +100,11 @@ class PartProbabilities:
     def n(self) -> int:
         return int(self.rows.shape[0])
 
+    def copy(self) -> PartProbabilities:
+        """The same, in arrays of its own (not views into a workspace)."""
+        return PartProbabilities(self.rows.copy(), self.cols.copy(), self.probs.copy(),
+                                 self.stride, None if self.votes is None else self.votes.copy())
+
 
 @jit
 def _pixel_list(mask, r0, r1, c0, c1, stride, rows, cols):
