@@ -200,7 +200,9 @@ def lower_legs_swapped(markers: Markers) -> Markers:
 class DepthCheck:
     """Scores poses of one skeleton against depth frames of one camera (`disagreement`)."""
 
-    def __init__(self, skeleton, intrinsics, params: DepthCheckParams = DepthCheckParams()):
+    def __init__(self, skeleton, intrinsics, params: DepthCheckParams = DepthCheckParams(),
+                 shape=None):
+        """shape: the performer's build (`BodyShape`), as for `SurfaceMatcher`."""
         self.params = params
         self.intrinsics = intrinsics
         k = params.downscale
@@ -208,7 +210,7 @@ class DepthCheck:
         self._small = replace(intrinsics, width=(intrinsics.width + k - 1) // k,
                               height=(intrinsics.height + k - 1) // k, fx=intrinsics.fx / k,
                               fy=intrinsics.fy / k, cx=intrinsics.cx / k, cy=intrinsics.cy / k)
-        self._body = BodyModel(skeleton)
+        self._body = BodyModel(skeleton, shape)
         self._renderer = Renderer(Camera(self._small, np.eye(4)), Room.empty())
 
     def score(self, pose: np.ndarray, depth: np.ndarray, mask: np.ndarray,

@@ -17,8 +17,11 @@ segmentation, a loose sleeve) from pulling hard. Matches farther than `max_dista
 surface are left out: the markers, the prior and the depth check (`edgemocap.depth_check`) put
 the body near its pixels; ICP only refines.
 
-The body model is the default build on the actor's skeleton (`BodyModel`); a performer thinner
-or heavier than it pulls the surface, and so the bones, by the difference along the normals.
+The body model is the actor's skeleton with the build calibration measured (`BodyModel`,
+`edgemocap.calibration.build`; without an actor file, or one without radii, the model's
+default build); a performer thinner or heavier than the model pulls the surface, and so the
+bones, by the difference along the normals. Random builds on the tuning motions (one seed):
+30.47 mm with the default build, 24.38 with the calibrated one, 24.22 with the true one.
 Learning the performer's girth from the matches was tried and dropped: the points' distance
 from the axes over the radii, a median over each frame's matches, read 1.03 for a performer of
 the model's own build (misfit leaves the data outside the model more often than inside) and
@@ -211,9 +214,11 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
 class SurfaceMatcher:
     """Matches depth points to the body surface of one skeleton (built once per actor)."""
 
-    def __init__(self, skeleton, params: DepthTermParams = DepthTermParams()):
+    def __init__(self, skeleton, params: DepthTermParams = DepthTermParams(), shape=None):
+        """shape: the performer's build (`BodyShape`, its height_scale 1: the skeleton is
+        the performer's already), e.g. from calibration; None = the model's default."""
         self.params = params
-        self.body = BodyModel(skeleton)
+        self.body = BodyModel(skeleton, shape)
 
     def match(self, pose: np.ndarray, points: np.ndarray) -> SurfacePoints:
         """The `SurfacePoints` of depth points (D, 3) on the surface at `pose` (36,), both in

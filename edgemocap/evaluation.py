@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from edgemocap.body.model import BodyShape
 from edgemocap.body.render import Camera, Room, room_from_camera
-from edgemocap.body.scene import MotionScene, prepare_motion, render_scene
+from edgemocap.body.scene import MotionScene, prepare_motion, render_scene, tpose_pose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.markerset import anchor_points
 from edgemocap.posedb import apply_heading, canonicalise
@@ -206,14 +207,54 @@ def wrap_deg(delta: np.ndarray) -> np.ndarray:
     return (delta + 180.0) % 360.0 - 180.0
 
 
+BUILDS = ("default", "calibrated", "true")
+
+
+def tpose_facing_the_camera(scene: MotionScene) -> MotionScene:
+    """The scene with its T-pose frames turned to face the camera, as a performer is asked to.
+    The camera is placed for the motion: for the tuning kick 135_07 it stands 54 deg off the
+    performer's start heading, and a T-pose held that way is refused by calibration (arms not
+    spread) or, its back hand at the back wall, not segmented."""
+    back = scene.camera.world_from_camera[:3, 3] - scene.poses[0, :3]  # performer -> camera
+    facing = tpose_pose(scene.skeleton, math.atan2(back[0], back[2]))
+    poses = scene.poses.copy()
+    for i in np.flatnonzero(scene.tpose):
+        poses[i, 3:] = facing[3:]  # same place and height, turned
+    return replace(scene, poses=poses)
+
+
+def calibrated_build(amc: Path, asf: Path, shape, noise: str = "kinect",
+                     intrinsics: CameraIntrinsics | None = None, tracker: Tracker | None = None):
+    """The build `edgemocap calibrate` finds for this performer (`shape` on the motion's
+    skeleton): 12 T-pose frames rendered facing the camera 3 m away, calibrated, the body
+    model's build from the radii (`calibration.build`); None when calibration fails."""
+    from edgemocap.calibration.capture import CalibrationError, calibrate
+
+    scene = prepare_motion(amc, asf, distance=3.0, fps=30.0, tpose_frames=12, max_frames=12,
+                           shape=shape)
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6, intrinsics=intrinsics))
+    scene = tpose_facing_the_camera(scene)
+    intr = scene.camera.intrinsics
+    frames = [DepthFrame(depth, intr, i, t)
+              for i, (depth, _labels, _truth, t) in enumerate(render_scene(scene, noise, seed=11))]
+    if tracker is None:
+        tracker = Tracker.load()
+        tracker.warmup()
+    try:
+        fit = calibrate(frames, tracker, log=lambda _msg: None)
+    except CalibrationError:
+        return None
+    return fit.actor.body_shape(fit.skeleton)
+
+
 def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                tracker: Tracker | None = None, max_frames: int | None = 150, seed: int = 0,
                noise: str = "kinect", motion_name: str | None = None,
                skeleton_mode: str = "true", shape=None, progress=None,
                treadmill: bool = True, feed: str = "forest",
                turn_deg_per_s: float = 0.0, start_heading_deg: float = 0.0,
-               intrinsics: CameraIntrinsics | None = None, depth_term: bool = True
-               ) -> RunResult:
+               intrinsics: CameraIntrinsics | None = None, depth_term: bool = True,
+               build: str = "default") -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
@@ -224,9 +265,14 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     camera's (default `CameraIntrinsics.kinect_default()`; `CameraIntrinsics.preset` names others).
     shape: the rendered performer's build (`BodyShape`; default: the body model's own, the
     one the tracker's depth term and depth check assume). depth_term: False tracks without
-    the depth term (`edgemocap.depth_term`; the condition is then named so)."""
+    the depth term (`edgemocap.depth_term`; the condition is then named so). build: the build
+    the tracker's body model assumes (a new tracker): "default" its own, "calibrated" what
+    calibration finds on a T-pose of the performer (`calibrated_build`), "true" the rendered
+    one."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
+    if build not in BUILDS:
+        raise ValueError(f"build must be one of {', '.join(BUILDS)}, got {build!r}")
     motion_name = motion_name or f"{Path(amc).parent.name}/{Path(amc).name}"
     scene = prepare_motion(amc, asf, fps=30.0, shape=shape, max_frames=max_frames)
     if treadmill:
@@ -234,14 +280,19 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6, intrinsics=intrinsics))
     if turn_deg_per_s or start_heading_deg:
         scene = turning(scene, turn_deg_per_s, start_heading_deg)
-    if tracker is None or feed != "forest":
+    body_shape = None
+    if build == "calibrated":
+        body_shape = calibrated_build(amc, asf, shape, noise, intrinsics)
+    elif build == "true":
+        body_shape = replace(shape or BodyShape(), height_scale=1.0)
+    if tracker is None or feed != "forest" or build != "default":
         # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
                                  limb_sides=feed == "forest", **ABLATIONS[condition])
         options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
         skeleton = scene.skeleton if skeleton_mode == "true" else None
-        tracker = (Tracker if feed == "forest" else TruthFedTracker).load(options=options,
-                                                                           skeleton=skeleton)
+        tracker = (Tracker if feed == "forest" else TruthFedTracker).load(
+            options=options, skeleton=skeleton, body_shape=body_shape)
         tracker.feed = feed
         tracker.warmup()
     tracker.reset()
@@ -275,6 +326,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         if progress:
             progress(index, len(scene))
     suffix = FEEDS[feed] + ("" if depth_term else ", no depth term")
+    suffix += "" if build == "default" else f", {build} build"
+    if build == "calibrated" and body_shape is None:
+        motion_name += " (calibration failed: default build)"
     return RunResult(motion_name, condition + suffix, len(scene), tracked,
                      np.array(angle_err), np.array(joint_err), timings)
 

@@ -341,7 +341,7 @@ class PoseEstimator:
     """KNN + local prior + LM for one actor; keeps the per-stream history (two last poses)."""
 
     def __init__(self, skeleton: Skeleton, database_poses, marker_offsets=None,
-                 params: EstimatorParams | None = None):
+                 params: EstimatorParams | None = None, body_shape=None):
         self.params = params or EstimatorParams()
         if self.params.single_thread_blas:
             _limit_blas_threads()
@@ -357,7 +357,7 @@ class PoseEstimator:
         self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
-        self.surface = SurfaceMatcher(skeleton, self.params.depth_term)
+        self.surface = SurfaceMatcher(skeleton, self.params.depth_term, body_shape)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
         # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)

@@ -121,7 +121,10 @@ class Tracker:
     """Depth frames in, `PoseResult`s out, with per-stage timings."""
 
     def __init__(self, skeleton: Skeleton, forest, database, marker_offsets=None,
-                 options: TrackerOptions = TrackerOptions(), actor=None):
+                 options: TrackerOptions = TrackerOptions(), actor=None, body_shape=None):
+        """body_shape: the performer's build for the depth term and the depth check
+        (`BodyShape`; default: from the actor's calibration if it has one, else the body
+        model's own)."""
         from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
 
         self.skeleton = skeleton
@@ -140,8 +143,11 @@ class Tracker:
         params = EstimatorParams(depth_term=options.depth_term)
         solver = replace(params.solver, use_prior=options.use_prior,
                          use_smooth=options.use_smoothness)
+        if body_shape is None and actor is not None:
+            body_shape = actor.body_shape(skeleton)
+        self.body_shape = body_shape
         self.estimator = PoseEstimator(skeleton, poses, marker_offsets,
-                                       replace(params, solver=solver))
+                                       replace(params, solver=solver), body_shape)
         self._workspace = None
         self._tpose_forest = None
         self._depth_check = None  # built for the first frame's camera (`_check_against_depth`)
@@ -161,11 +167,12 @@ class Tracker:
     @classmethod
     def load(cls, actor_path=None, forest_path=None, database_path=None,
              options: TrackerOptions = TrackerOptions(), skeleton: Skeleton | None = None,
-             log=None) -> Tracker:
+             log=None, body_shape=None) -> Tracker:
         """Build a tracker from model files (defaults: the bundled forest and database).
 
         actor_path: an actor.json from `edgemocap calibrate`; without it the standard skeleton
         is used (and `log`, if given, is told so). skeleton: use this skeleton instead (tests).
+        body_shape: the performer's build (default: from the actor file, see `__init__`).
         """
         from edgemocap.forest.model import load_forest
         from edgemocap.posedb import load_pose_database
@@ -193,7 +200,7 @@ class Tracker:
                 log("no actor file: tracking with the standard skeleton "
                     f"({skeleton_height(skeleton):.2f} m); run `edgemocap calibrate` for a "
                     "performer's own bone lengths")
-        return cls(skeleton, forest, database, offsets, options, actor)
+        return cls(skeleton, forest, database, offsets, options, actor, body_shape)
 
     def reset(self) -> None:
         """Forget the stream: the next frame initialises from the database."""
@@ -397,7 +404,8 @@ class Tracker:
             params = self.options.depth_check
             downscale = min(16, max(params.downscale, self.stream_stride(intrinsics)))
             check = self._depth_check = DepthCheck(self.skeleton, intrinsics,
-                                                   replace(params, downscale=downscale))
+                                                   replace(params, downscale=downscale),
+                                                   self.body_shape)
         return check
 
     def _check_against_depth(self, frame: DepthFrame, obs: Observation, estimate,

@@ -13,6 +13,7 @@ from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.calibration.fit import load_actor, standing_height
 from edgemocap.recording import RecordingWriter
+from edgemocap.skeleton.standard import standard_skeleton
 
 DATA = Path(str(resources.files("edgemocap") / "data"))
 
@@ -33,13 +34,30 @@ def calibrate(folder, out):
                           capture_output=True, text=True, timeout=600)
 
 
-def test_calibrate_a_short_performer(tmp_path):
-    scene = record(tmp_path / "rec", 12, 0, BodyShape(height_scale=0.95, girth=0.9))
+@pytest.mark.parametrize("shape", [BodyShape(height_scale=0.95, girth=0.9),
+                                   BodyShape(height_scale=1.04, girth=1.3, torso_depth=0.9,
+                                             limb_girth=1.08)],
+                         ids=["short and thin", "tall and heavy"])
+def test_calibrate_a_performer(tmp_path, shape):
+    scene = record(tmp_path / "rec", 12, 0, shape)
     out = tmp_path / "actor.json"
     run = calibrate(tmp_path / "rec", out)
     assert run.returncode == 0, run.stderr[-2000:]
     actor = load_actor(out)
     truth = scene.skeleton
+    # the build the tracker's body model takes from the radii (`calibration.build`)
+    build = actor.body_shape(actor.skeleton(standard_skeleton()))  # as `Tracker.load` does
+    assert abs(build.girth - shape.girth) < 0.06
+    assert abs(build.torso_depth - shape.torso_depth) < 0.12
+    assert abs(build.limb_girth - shape.limb_girth) < 0.12
+    assert f"girth {build.girth:.2f}" in run.stdout
+    # the tracker of this actor gives it to the depth term's and the depth check's body model
+    from edgemocap.tracker import Tracker
+
+    tracker = Tracker.load(actor_path=out)
+    assert tracker.body_shape == build
+    assert tracker.estimator.surface.body.shape == build
+    assert tracker.depth_check_for(scene.camera.intrinsics)._body.shape == build
     assert abs(actor.height_m - standing_height(truth)) < 0.03
     errors = [abs(actor.bone_lengths[b] - truth.lengths[truth.index(b)])
               for b in ("lfemur", "ltibia", "lhumerus", "upperback", "lclavicle")]

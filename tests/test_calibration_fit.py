@@ -73,6 +73,7 @@ def test_actor_file_round_trip_and_errors(tmp_path):
     assert isinstance(back, Actor)
     assert back.bone_lengths["lfemur"] == pytest.approx(fit.actor.bone_lengths["lfemur"], abs=1e-5)
     np.testing.assert_allclose(back.marker_offsets, fit.actor.marker_offsets, atol=1e-5)
+    assert back.body_shape(standard_skeleton()) is None  # no radii: the model's own build
     path.write_text('{"format": "something-else"}')
     with pytest.raises(BadFileError, match="edgemocap calibrate"):
         load_actor(path)

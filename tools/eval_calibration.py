@@ -10,7 +10,6 @@ Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 
 """
 
 import argparse
-import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -18,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.body.model import BodyShape
-from edgemocap.body.scene import prepare_motion, render_scene, tpose_pose
+from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.calibration.capture import calibrate
 from edgemocap.calibration.fit import standing_height
 from edgemocap.cli.options import add_render_camera_arguments
-from edgemocap.evaluation import frame_camera
+from edgemocap.evaluation import frame_camera, tpose_facing_the_camera
 from edgemocap.frames import CameraIntrinsics, DepthFrame
 from edgemocap.skeleton.joints import JOINT_NAMES
 from edgemocap.skeleton.standard import standard_skeleton
@@ -39,13 +38,13 @@ TUNING_PERFORMERS = ((1.55, 1.15), (1.68, 0.9), (1.78, 1.25), (1.90, 0.95))
 TUNING_MOTION = "cmu/135/135_07.amc"
 
 
-def track(frames, skeleton, offsets, intrinsics, motion, truth_frames):
+def track(frames, skeleton, offsets, intrinsics, motion, truth_frames, body_shape=None):
     from edgemocap.forest.model import load_forest
     from edgemocap.posedb import load_pose_database
     from edgemocap.tracker import default_forest_path
 
     tracker = Tracker(skeleton, load_forest(default_forest_path()), load_pose_database(),
-                      offsets, TrackerOptions(exclude_motions=(motion,)))
+                      offsets, TrackerOptions(exclude_motions=(motion,)), body_shape=body_shape)
     errors = []
     for i, (depth, t) in enumerate(frames):
         r = tracker.process(DepthFrame(depth, intrinsics, i, t))
@@ -53,19 +52,6 @@ def track(frames, skeleton, offsets, intrinsics, motion, truth_frames):
             errors.append([np.linalg.norm(np.subtract(r.joints[n], truth_frames[i]["joints"][n]))
                            for n in JOINT_NAMES])
     return 1000 * float(np.mean(errors)) if errors else float("nan"), len(errors)
-
-
-def _tpose_facing_the_camera(scene):
-    """The scene with its T-pose frames turned to face the camera, as a performer is asked to.
-    The camera is placed for the motion: for the tuning kick 135_07 it stands 54 deg off the
-    performer's start heading, and a T-pose held that way is refused by calibration (arms not
-    spread) or, its back hand at the back wall, not segmented."""
-    back = scene.camera.world_from_camera[:3, 3] - scene.poses[0, :3]  # performer -> camera
-    facing = tpose_pose(scene.skeleton, math.atan2(back[0], back[2]))
-    poses = scene.poses.copy()
-    for i in np.flatnonzero(scene.tpose):
-        poses[i, 3:] = facing[3:]  # same place and height, turned
-    return replace(scene, poses=poses)
 
 
 def main(argv=None):
@@ -77,6 +63,11 @@ def main(argv=None):
                     help="also track with the calibrated lengths and the default marker offsets")
     ap.add_argument("--tuning", action="store_true",
                     help="the tuning performers and motion (for choosing settings)")
+    ap.add_argument("--random-builds", type=int, default=0, metavar="N",
+                    help="N performers of random build (BodyShape.random: girth, torso depth, "
+                         "limb girth, head, height; seeds 100.. or 200.. with --tuning) instead")
+    ap.add_argument("--true-build", action="store_true",
+                    help="also track with the calibrated skeleton and the performer's true build")
     add_render_camera_arguments(ap)
     args = ap.parse_args(argv)
     from edgemocap.markerset import default_marker_offsets
@@ -84,20 +75,27 @@ def main(argv=None):
     performers = TUNING_PERFORMERS if args.tuning else PERFORMERS
     if args.tuning:
         args.motion = TUNING_MOTION
+    if args.random_builds:
+        first = 200 if args.tuning else 100
+        performers = [(None, BodyShape.random(np.random.default_rng(first + i)))
+                      for i in range(args.random_builds)]
     amc = Path(args.mocap) / args.motion
     asf = sorted(amc.parent.glob("*.asf"))[0]
     base_tracker = Tracker.load()
     base_tracker.warmup()
     rows = []
     for target, girth in performers:
-        probe = prepare_motion(amc, asf, max_frames=1)
-        scale = target / standing_height(probe.skeleton)
-        shape = BodyShape(height_scale=scale, girth=girth)
+        if target is None:  # a random build
+            shape, girth = girth, girth.girth
+        else:
+            probe = prepare_motion(amc, asf, max_frames=1)
+            scale = target / standing_height(probe.skeleton)
+            shape = BodyShape(height_scale=scale, girth=girth)
         scene = prepare_motion(amc, asf, distance=3.0, fps=30.0, tpose_frames=12,
                                max_frames=12 + args.frames, shape=shape)
         scene = replace(scene, camera=frame_camera(scene, min_depth=2.6,
                                                    intrinsics=CameraIntrinsics.preset(args.camera)))
-        scene = _tpose_facing_the_camera(scene)
+        scene = tpose_facing_the_camera(scene)
         rendered = list(render_scene(scene, args.noise, seed=11))
         intr = scene.camera.intrinsics
         tpose = [DepthFrame(d, intr, i, t) for i, (d, _, _, t) in enumerate(rendered[:12])]
@@ -105,12 +103,13 @@ def main(argv=None):
         try:
             fit = calibrate(tpose, base_tracker, log=lambda _m: None)
         except Exception as exc:  # report, keep going
-            print(f"{target:.2f} m: calibration failed: {exc}")
+            print(f"{standing_height(scene.skeleton):.2f} m: calibration failed: {exc}")
             continue
         signed = np.array([fit.skeleton.lengths[truth.index(b)] - truth.lengths[truth.index(b)]
                            for b in BONES])
         err = np.abs(signed)
-        print(f"{target:.2f} m girth {girth}: bone length error (cm, fitted - true) "
+        print(f"{standing_height(truth):.2f} m girth {girth:.2f}: bone length error (cm, "
+              "fitted - true) "
               + " ".join(f"{b}={100 * e:+.1f}" for b, e in zip(BONES, signed)), flush=True)
         motion = [(d, t) for d, _, _, t in rendered[12:]]
         truths = [tr for _, _, tr, _ in rendered[12:]]
@@ -119,20 +118,35 @@ def main(argv=None):
                           truths)
         mp_std, _ = track(motion, standard_skeleton(), default_marker_offsets(), intr,
                           args.motion, truths)
+        build = fit.actor.body_shape(fit.skeleton)
+        mp_build, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr, args.motion,
+                            truths, build)
+        print(f"  true build: girth {shape.girth:.2f}, torso depth {shape.torso_depth:.2f}, limb "
+              f"girth {shape.limb_girth:.2f}; from the radii: girth {build.girth:.2f}, torso "
+              f"depth {build.torso_depth:.2f}, limb girth {build.limb_girth:.2f}", flush=True)
+        if args.true_build:
+            true_build = replace(shape, height_scale=1.0)
+            mp_oracle, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr,
+                                 args.motion, truths, true_build)
+            print(f"  calibrated skeleton with the true build: MPJPE {mp_oracle:.1f} mm")
         if args.default_offsets:
             mp_def, _ = track(motion, fit.skeleton, default_marker_offsets(), intr, args.motion, truths)
             print(f"  calibrated lengths with the default marker offsets: MPJPE {mp_def:.0f} mm")
         rows.append((100 * standing_height(truth), girth,
                      100 * (fit.actor.height_m - standing_height(truth)),
                      100 * err.mean(), 100 * err.max(), BONES[int(err.argmax())], mp_true, mp_cal,
-                     mp_std))
+                     mp_std, mp_build))
     print("\n| performer standing height (cm) | girth | height error (cm) | mean bone error (cm) | "
           "worst bone (cm) | MPJPE true skeleton (mm) | MPJPE calibrated (mm) | "
-          "MPJPE standard (mm) |")
-    print("|---|---|---|---|---|---|---|---|")
-    for h, g, dh, me, mx, mb, a, b, c in rows:
-        print(f"| {h:.0f} | {g:.2f} | {dh:+.1f} | {me:.1f} | {mx:.1f} ({mb}) | {a:.0f} | {b:.0f} "
-              f"| {c:.0f} |")
+          "MPJPE standard (mm) | MPJPE calibrated, without the build (mm) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for h, g, dh, me, mx, mb, a, b, c, d in rows:
+        print(f"| {h:.0f} | {g:.2f} | {dh:+.1f} | {me:.1f} | {mx:.1f} ({mb}) | {a:.1f} | {d:.1f} "
+              f"| {c:.1f} | {b:.1f} |")
+    if rows:
+        means = np.nanmean(np.array([r[6:] for r in rows], dtype=float), axis=0)
+        print(f"| mean | | | | | {means[0]:.1f} | {means[3]:.1f} | {means[2]:.1f} | "
+              f"{means[1]:.1f} |")
     return 0
 
 

@@ -56,6 +56,13 @@ class Actor:
     def skeleton(self, base: Skeleton) -> Skeleton:
         return base.with_lengths(self.bone_lengths)
 
+    def body_shape(self, skeleton: Skeleton):
+        """The performer's build from the calibration's radii (`calibration.build`), on the
+        actor's `skeleton`; None when the file has no torso radius."""
+        from edgemocap.calibration.build import build_from_radii
+
+        return build_from_radii(self.limb_radii, skeleton)
+
     def to_json(self) -> dict:
         return {
             "format": ACTOR_FORMAT, "version": ACTOR_VERSION,

@@ -38,4 +38,8 @@ def run(args) -> int:
           f"{lengths['lfemur'] * 100:.1f} cm, tibia {lengths['ltibia'] * 100:.1f} cm, "
           f"humerus {lengths['lhumerus'] * 100:.1f} cm; marker fit rms "
           f"{fit.marker_rms_m * 100:.1f} cm; {time.perf_counter() - t0:.1f} s")
+    build = fit.actor.body_shape(fit.skeleton)
+    if build is not None:  # what the tracker's depth term and depth check will assume
+        print(f"build (body model, 1 = its default): girth {build.girth:.2f}, torso depth "
+              f"{build.torso_depth:.2f}, limbs {build.limb_girth:.2f}")
     return 0

@@ -9,7 +9,9 @@ camera (e.g. oak-d: 640x400, focal length 441 px).
 --seeds N runs each motion with N sensor-noise seeds (the means then cover all runs).
 --random-builds renders each run's performer with a random build (girth, torso depth, limb
 girth, height: `BodyShape.random`, seeded by motion and seed) instead of the body model's own;
---no-depth-term tracks without the depth term (`edgemocap.depth_term`).
+--no-depth-term tracks without the depth term (`edgemocap.depth_term`); --build calibrated
+gives the tracker's body model the build calibration finds on a T-pose of each performer
+(`edgemocap.calibration.build`), --build true the rendered one.
 Prints a Markdown table (the runs, then each condition's mean), writes it and PNG plots to
 --output.
 """
@@ -49,6 +51,10 @@ def add_arguments(parser) -> None:
                              "over all runs: single runs of a performer crossing the room or "
                              "turning swing by tens of mm with the noise alone")
     add_render_camera_arguments(parser)
+    parser.add_argument("--build", choices=("default", "calibrated", "true"), default="default",
+                        help="the build the tracker's body model assumes: its own (default), "
+                             "what calibration finds on a T-pose of the performer, or the "
+                             "rendered one (an oracle)")
     parser.add_argument("--random-builds", action="store_true",
                         help="render each performer with a random build (thin to heavy; seeded "
                              "by motion and noise seed) instead of the body model the tracker "
@@ -93,7 +99,7 @@ def run(args) -> int:
             if args.random_builds:  # the same build for a motion and seed in every condition
                 shape = BodyShape.random(np.random.default_rng([motions.index(rel), seed, 77]))
             result = run_motion(amc, asfs[0], condition, max_frames=args.frames, shape=shape,
-                                depth_term=not args.no_depth_term,
+                                depth_term=not args.no_depth_term, build=args.build,
                                 noise=args.noise, motion_name=name, seed=seed,
                                 treadmill=not args.travel, feed=args.feed,
                                 turn_deg_per_s=args.turn, start_heading_deg=args.start_heading,
