@@ -54,8 +54,9 @@ class _Failure:
 
 
 def map_ahead(fn: Callable, items: Iterable, name: str = "edgemocap-label") -> Iterator:
-    """fn(item) for each item, in order, computed one item ahead on a worker thread: while
-    the caller works on one result, the worker reads the next item and computes fn of it.
+    """fn(item) for each item, in order, computed ahead on a worker thread: while the caller
+    works on one result, the worker reads the next items and computes fn of them (one result
+    waits in a queue of one, the next is being computed: at most two ahead).
 
     An exception from fn or from the items is raised to the caller at its place in the
     stream. Closing the iterator early stops the worker after its current item."""

@@ -6,7 +6,10 @@
     the depth image, restarted when it disagrees] -> PoseResult (joints in the camera frame)
 
 Owns the per-stream state (previous segmentation, markers, pose history, buffers), so use one
-Tracker per camera stream, from one thread. Models are loaded once by `Tracker.load`.
+Tracker per camera stream. `process` is `track_labelled(label_pixels(frame))`: the first half
+(segmentation, forest) keeps its own state apart from the second's, so the two may run on
+two threads one frame apart (`edgemocap.pipeline`), each half from one thread. Models are
+loaded once by `Tracker.load`.
 """
 
 from __future__ import annotations
@@ -241,7 +244,8 @@ class Tracker:
     @property
     def frames_in_view(self) -> int:
         """Frames in a row, the last one included, with the person clear of the image's left
-        and right edges (by more than EDGE_MARGIN_PX)."""
+        and right edges (by more than EDGE_MARGIN_PX). Counted by `label_pixels`: in a
+        pipeline, up to the frame labelled last."""
         return self._frames_in_view
 
     def stream_stride(self, intrinsics) -> int:
@@ -277,8 +281,8 @@ class Tracker:
         which do not depend on the pose (`process` = `track_labelled(label_pixels(frame))`).
 
         Reads and updates only the segmentation's stream state (the previous mask, the floor,
-        the frames in view), so a `TrackingPipeline` runs it for the next frame on another
-        thread while `track_labelled` poses this one. own_buffers: copy the forest's output
+        the frames in view), so `edgemocap.pipeline.track_frames` runs it for the next frame
+        on another thread while `track_labelled` poses this one. own_buffers: copy the forest's output
         out of the workspace (which the next call overwrites)."""
         from edgemocap.segmentation import segment_person
 
