@@ -4,7 +4,9 @@ Threads: a capture thread reads the source into a small bounded queue; the calli
 (the worker) runs `tracker.process(frame)` and writes every sink. With `pipeline` (the
 default, where numba allows it) a third thread takes the queue's frames and labels their
 pixels (`Tracker.label_pixels`) one frame ahead of the worker, which poses them
-(`Tracker.track_labelled`; `edgemocap.pipeline`): the same results, more frames per second.
+(`Tracker.track_labelled`; `edgemocap.pipeline`): the same results, more frames per second;
+one labelled frame at most waits for the worker, so a live source still drops its stale
+frames at the queue.
 Policies:
 - Warm-up: `tracker.warmup()` (JIT compilation) runs before the camera opens.
 - Queue: for a live source (a camera, a real-time replay) a full queue drops its OLDEST frame

@@ -197,6 +197,12 @@ class Tracker:
             actor = load_actor(actor_path)
             skeleton = actor.skeleton(standard_skeleton())
             offsets = actor.marker_offsets
+            build = body_shape or actor.body_shape(skeleton)
+            if log:
+                log(f"actor {actor_path}: {actor.height_m:.2f} m, "
+                    + ("the body model's default build" if build is None else
+                       f"build girth {build.girth:.2f}, torso depth {build.torso_depth:.2f}, "
+                       f"limbs {build.limb_girth:.2f}"))
         elif skeleton is None:
             skeleton = standard_skeleton()
             if log:

@@ -54,7 +54,9 @@ def test_calibrate_a_performer(tmp_path, shape):
     # the tracker of this actor gives it to the depth term's and the depth check's body model
     from edgemocap.tracker import Tracker
 
-    tracker = Tracker.load(actor_path=out)
+    said = []
+    tracker = Tracker.load(actor_path=out, log=said.append)
+    assert f"build girth {build.girth:.2f}" in said[0]
     assert tracker.body_shape == build
     assert tracker.estimator.surface.body.shape == build
     assert tracker.depth_check_for(scene.camera.intrinsics)._body.shape == build

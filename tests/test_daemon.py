@@ -150,10 +150,24 @@ def test_daemon_processes_every_frame_of_an_on_demand_source(tmp_path, skeleton)
     assert bvh.motion[7, :3] == pytest.approx([157.0, 0.0, 7.0], abs=1e-3)
 
 
-def test_live_source_drops_stale_frames_but_queue_stays_bounded(tmp_path, skeleton):
+class TwoHalfTracker(FakeTracker):
+    """FakeTracker with the real tracker's two halves, so the daemon pipelines it: the delay
+    falls in the second half (the pose), labelling is instant."""
+
+    def label_pixels(self, frame, own_buffers=False):
+        return frame
+
+    def track_labelled(self, frame):
+        return self.process(frame)
+
+
+@pytest.mark.parametrize("tracker_kind", [FakeTracker, TwoHalfTracker],
+                         ids=["one thread", "pipelined"])
+def test_live_source_drops_stale_frames_but_queue_stays_bounded(tmp_path, skeleton,
+                                                                tracker_kind):
     frames = depth_frames(60)
     cfg = config(tmp_path, queue_size=2)
-    tracker = FakeTracker(skeleton, delay_s=0.01)
+    tracker = tracker_kind(skeleton, delay_s=0.01)
     daemon = Daemon(cfg, tracker_factory=lambda _cfg: tracker,
                     source_factory=lambda: ListSource(frames, live=True, delay_s=0.001))
     seen = []
