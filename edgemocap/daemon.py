@@ -35,6 +35,7 @@ import logging
 import signal
 import threading
 import time
+from contextlib import closing
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -404,12 +405,13 @@ class Daemon:
         def label(item):
             return None if item is None else (item, self._label(tracker, item[0]))
 
-        for entry in map_ahead(label, self._queued()):
-            if entry is None:
-                yield None
-                continue
-            (frame, captured_at), labelled = entry
-            yield captured_at, self._pose(tracker, frame, labelled)
+        with closing(map_ahead(label, self._queued())) as labelled_items:
+            for entry in labelled_items:
+                if entry is None:
+                    yield None
+                    continue
+                (frame, captured_at), labelled = entry
+                yield captured_at, self._pose(tracker, frame, labelled)
 
     def _write_sinks(self, result: PoseResult) -> None:
         for sink in self.sinks:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import queue
 import threading
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import closing
 
 import numpy as np
 
@@ -89,7 +90,12 @@ def map_ahead(fn: Callable, items: Iterable, name: str = "edgemocap-label") -> I
     worker.start()
     try:
         while True:
-            value = results.get()
+            try:
+                value = results.get(timeout=0.5)
+            except queue.Empty:  # the worker may only be slow; a dead one never answers
+                if worker.is_alive() or not results.empty():
+                    continue
+                raise RuntimeError(f"thread {name} stopped without a result") from None
             if value is _DONE:
                 return
             if isinstance(value, _Failure):
@@ -118,5 +124,6 @@ def track_frames(tracker, frames: Iterable, pipelined: bool | None = None) -> It
             numba.set_num_threads(threads)
         return tracker.label_pixels(frame, own_buffers=True)
 
-    for labelled in map_ahead(label, frames):
-        yield tracker.track_labelled(labelled)
+    with closing(map_ahead(label, frames)) as labelled_frames:
+        for labelled in labelled_frames:
+            yield tracker.track_labelled(labelled)

@@ -320,3 +320,18 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
     print(f"05_02 seed 0: {probed:.0f} mm with the leg-swap probe, {locked:.0f} mm without")
     assert locked > 60
     assert probed < 40
+
+
+def test_a_calibrated_build_tracks_a_heavy_performer_like_the_true_one():
+    """`--build calibrated`: the performer (girth 1.3, a deeper torso) calibrated on a rendered
+    T-pose first, the body model given the build from the radii. Measured: default build
+    30.4 mm, calibrated 17.1, true 16.3."""
+    from edgemocap.body.model import BodyShape
+
+    heavy = BodyShape(girth=1.3, torso_depth=1.1)
+    default, calibrated, true = (_walk(shape=heavy, build=b)
+                                 for b in ("default", "calibrated", "true"))
+    assert calibrated["condition"] == "all three terms, calibrated build"
+    assert "calibration failed" not in calibrated["motion"]
+    assert calibrated["mpjpe_mm"] < 0.7 * default["mpjpe_mm"]
+    assert calibrated["mpjpe_mm"] < true["mpjpe_mm"] + 3.0

@@ -38,6 +38,7 @@ def test_map_ahead_keeps_order_and_works_one_item_ahead_on_another_thread():
     assert computed == list(range(6))
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # dies()
 def test_map_ahead_raises_failures_in_place_and_stops_when_closed():
     def fn(x):
         if x == 2:
@@ -57,6 +58,12 @@ def test_map_ahead_raises_failures_in_place_and_stops_when_closed():
     assert list(zip(range(2), map_ahead(lambda x: x, items()))) == [(0, 0), (1, 1)]
     with pytest.raises(OSError, match="unplugged"):
         list(map_ahead(lambda x: x, items()))
+
+    def dies(_x):  # not an Exception: the thread ends without handing anything over
+        raise SystemExit
+
+    with pytest.raises(RuntimeError, match="stopped without a result"):
+        list(map_ahead(dies, range(3)))
 
     seen = []
     stream = map_ahead(seen.append, iter(range(1000)))
