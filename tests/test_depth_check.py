@@ -94,6 +94,13 @@ def _shift(dx):
     return t
 
 
+def _walk_tracker(walk_scene, **depth_check):
+    """A tracker of the walk's skeleton, the walk left out, with these `DepthCheckParams`."""
+    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
+                             depth_check=DepthCheckParams(**depth_check))
+    return Tracker.load(options=options, skeleton=walk_scene.skeleton)
+
+
 def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     """The estimator is put on a turned-round pose mid-stream (the failure of a walker who
     entered the view side-on): without the depth check the next frames stay turned round;
@@ -104,9 +111,7 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     intr = walk_scene.camera.intrinsics
 
     def run(check: bool):
-        options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
-                                 depth_check=DepthCheckParams(enabled=check))
-        tracker = Tracker.load(options=options, skeleton=walk_scene.skeleton)
+        tracker = _walk_tracker(walk_scene, enabled=check)
         errors = []
         for i, (depth, _labels, truth, t) in enumerate(frames):
             if i == 12:  # two turned-round poses as the history: tracking goes on from them
@@ -139,9 +144,7 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
     intr = walk_scene.camera.intrinsics
 
     def run(every: int):
-        options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
-                                 depth_check=DepthCheckParams(leg_swap_every=every))
-        tracker = Tracker.load(options=options, skeleton=walk_scene.skeleton)
+        tracker = _walk_tracker(walk_scene, leg_swap_every=every)
         restart = tracker.estimator.restart
         probes = []
 
