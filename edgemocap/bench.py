@@ -729,7 +729,7 @@ def pipeline_pass(tracker, scene, frames) -> dict:
     return {"times": times, "wall_s": wall, "tracked": ok}
 
 
-def throughput_pass(tracker, scene, frames, rounds: int = 2) -> dict:
+def throughput_pass(tracker, scene, frames, rounds: int = 3) -> dict:
     """Frames per second of wall time tracking the sequence on one thread (`Tracker.process`)
     and pipelined on two (`edgemocap.pipeline.track_frames`), the two alternated `rounds`
     times in the same run (each after the same untimed warm-up); the medians and their ratio.

@@ -32,7 +32,7 @@ def test_bench_cli_json_end_to_end(capsys):
     assert result["sequence"]["frames"] == 5
     assert _finite(result["fps"]["from_median_total"]) and _finite(result["fps"]["wall"])
     tp = result["throughput"]
-    assert tp["supported"] and len(tp["runs_fps"]["pipelined"]) == tp["rounds"] == 2
+    assert tp["supported"] and len(tp["runs_fps"]["pipelined"]) == tp["rounds"] == 3
     assert _finite(tp["one_thread_fps"]) and _finite(tp["pipelined_fps"]) and tp["ratio"] > 0
     assert result["memory"]["peak_rss_mb"] >= result["memory"]["rss_after_load_mb"] > 0
     assert result["numba"]["threads"] >= 1
