@@ -4,9 +4,12 @@
 Synthetic performers from 150 to 195 cm, thin to heavy (not in forest training: random shapes
 are drawn per training view, these are fixed new ones): a 12-frame T-pose, then a held-out
 motion. Calibrate on the T-pose, then track the motion with the true skeleton, the calibrated
-one and the standard one; print a Markdown table.
+one with the build from its radii (as `edgemocap track --actor`), the standard one, and the
+calibrated one with the body model's default build (`--true-build`: also with the true
+build); print a Markdown table.
 Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60] [--tuning]
-       [--camera kinect|xtion|oak-d|oak-d-lite] [--noise kinect|stereo|...]
+       [--random-builds N] [--true-build] [--camera kinect|xtion|oak-d|oak-d-lite]
+       [--noise kinect|stereo|...]
 """
 
 import argparse
@@ -121,9 +124,11 @@ def main(argv=None):
         build = fit.actor.body_shape(fit.skeleton)
         mp_build, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr, args.motion,
                             truths, build)
+        found = ("none (no torso radius: the default)" if build is None else
+                 f"girth {build.girth:.2f}, torso depth {build.torso_depth:.2f}, limb girth "
+                 f"{build.limb_girth:.2f}")
         print(f"  true build: girth {shape.girth:.2f}, torso depth {shape.torso_depth:.2f}, limb "
-              f"girth {shape.limb_girth:.2f}; from the radii: girth {build.girth:.2f}, torso "
-              f"depth {build.torso_depth:.2f}, limb girth {build.limb_girth:.2f}", flush=True)
+              f"girth {shape.limb_girth:.2f}; from the radii: {found}", flush=True)
         if args.true_build:
             true_build = replace(shape, height_scale=1.0)
             mp_oracle, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr,
