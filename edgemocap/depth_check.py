@@ -81,6 +81,16 @@ every 5th frame; with three starts, in
 `edgemocap bench --no-reference` alternating with the code before it (two pairs, a fast
 stretch of the box) "solve" 1.95 / 2.40 -> 3.13 / 3.56 ms mean (median 1.92 / 2.21 -> 2.05 /
 2.62, p95 2.1 / 3.1 -> 7.3 / 8.5), total 8.33 / 9.88 -> 9.88 / 11.05 ms mean.
+The probe's restart is first made without the depth rounds (`leg_swap_gate`): on the bench
+walk 3.83 against 5.48 ms median (its 34 probes, the two timed in turn), and only one that
+disagrees less than 1.25x the tracked pose is redone with them and judged on the gain. On the
+bench walk none of its 17 probes passes. Gate 1.0 / 1.25 / none on the tuning motions: the
+treadmill and the back start turning the same to the last digit, turning 27.21 / 27.16 /
+27.16 mm (1.0 lost one probe's swap on 16_14: 13.45 -> 14.09); 05_02 held out 24 mm with it.
+Held out, three seeds, gate 1.25 against none: treadmill 3.60 / 17.72 / 98.34 against 3.60 /
+17.71 / 98.34 (one run of 21 moved, 135_04 seed 2: 27.58 -> 27.71 mm), back start turning
+3.94 / 21.30 / 97.90 as before. `edgemocap bench --no-reference` alternating with the code
+before (two pairs): "solve" 3.49 / 4.88 -> 2.66 / 4.11 ms mean.
 
 Cost: a check renders the body model on the small image and compares (render.py's empty-room
 path skips the room's ray cast): in `edgemocap bench` (bundled walk, no restart tried) solve
@@ -121,7 +131,9 @@ class DepthCheckParams:
     cooldown_frames: after a restart that did not replace the pose, try none for this many;
     leg_swap_every: every this many checked frames, whatever the disagreement, a restart with
     the lower-leg markers swapped (`lower_legs_swapped`) replaces the pose on the same gain
-    (0: never)."""
+    (0: never); leg_swap_gate: that restart is first made without the depth rounds (1.65 ms
+    cheaper) and redone with them only when it disagrees less than leg_swap_gate times the
+    tracked pose's (0: always with them; module doc)."""
 
     enabled: bool = True
     downscale: int = 4
@@ -130,6 +142,7 @@ class DepthCheckParams:
     gain: float = 0.8
     cooldown_frames: int = 0
     leg_swap_every: int = 5
+    leg_swap_gate: float = 1.25
 
     def __post_init__(self):
         if not 1 <= self.downscale <= 16:
@@ -142,6 +155,8 @@ class DepthCheckParams:
             raise ConfigError("depth_check.cooldown_frames must be >= 0")
         if self.leg_swap_every < 0:
             raise ConfigError("depth_check.leg_swap_every must be >= 0")
+        if self.leg_swap_gate < 0:
+            raise ConfigError("depth_check.leg_swap_gate must be >= 0")
 
 
 @jit

@@ -445,6 +445,9 @@ class Tracker:
                 # doc). From the best database match only: on the tuning motions the same
                 # figures to the last digit as from three, two solves fewer per probe.
                 swapped = ((lower_legs_swapped(obs.markers_world), False),)
+                if params.leg_swap_gate and not self._promising(swapped, tracked, disagreement,
+                                                                params.leg_swap_gate):
+                    return estimate
                 restarted = self._restart(swapped, tracked, depth_points, disagreement, 1)
                 return estimate if restarted is None else restarted
             return estimate
@@ -454,6 +457,19 @@ class Tracker:
             self._restart_cooldown = params.cooldown_frames
             return estimate
         return restarted
+
+    def _promising(self, candidates, tracked: float, disagreement, gate: float) -> bool:
+        """Whether a restart from the best database match without the depth rounds disagrees
+        less than gate times `tracked` for any candidate; the estimator as it was after."""
+        state = self.estimator.save_state()
+        try:
+            for markers, swapped in candidates:
+                candidate = self.estimator.restart(markers, swapped, None, 1)
+                if candidate.ok and disagreement(candidate.pose) < gate * tracked:
+                    return True
+            return False
+        finally:
+            self.estimator.load_state(state)
 
     def _restart(self, candidates, tracked: float, depth_points, disagreement,
                  init_candidates: int | None = None):

@@ -57,6 +57,8 @@ def test_params_are_checked():
         DepthCheckParams(downscale=0)
     with pytest.raises(ConfigError, match="leg_swap_every"):
         DepthCheckParams(leg_swap_every=-1)
+    with pytest.raises(ConfigError, match="leg_swap_gate"):
+        DepthCheckParams(leg_swap_gate=-0.5)
 
 
 @pytest.fixture(scope="module")
@@ -139,18 +141,20 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
 def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_scene):
     """Every `leg_swap_every` checked frames the tracker restarts from the frame's markers with
     the lower legs exchanged; on a walk tracked right that candidate fits the depth worse, is
-    dropped, and the estimator goes on exactly as without the probe (its state restored)."""
+    dropped, and the estimator goes on exactly as without the probe (its state restored).
+    With the gate (`leg_swap_gate`) the candidate is made without the depth rounds and, not
+    promising here, never redone with them; without it, with them at once."""
     frames = list(render_scene(walk_scene, "kinect", seed=5))[:21]
     intr = walk_scene.camera.intrinsics
 
-    def run(every: int):
-        tracker = _walk_tracker(walk_scene, leg_swap_every=every)
+    def run(every: int, gate: float = DepthCheckParams().leg_swap_gate):
+        tracker = _walk_tracker(walk_scene, leg_swap_every=every, leg_swap_gate=gate)
         restart = tracker.estimator.restart
         probes = []
 
         def recorded(markers, swapped=False, depth_points=None, init_candidates=None):
             probes.append((frame_index, np.asarray(markers.positions).copy(), swapped,
-                           init_candidates))
+                           init_candidates, depth_points is not None))
             return restart(markers, swapped, depth_points, init_candidates)
 
         tracker.estimator.restart = recorded
@@ -167,11 +171,17 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
     # frame 0 initialises; checks 5, 10, 15, 20 fall on frames 4, 9, 14, 19
     assert [p[0] for p in probes] == [4, 9, 14, 19]
     left, right = PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]
-    for frame, positions, swapped, starts in probes:
+    for frame, positions, swapped, starts, with_depth in probes:
         assert not swapped and starts == 1  # from the best database match alone
+        assert not with_depth  # the gate's candidate, no depth rounds
         np.testing.assert_array_equal(positions[left], observed[frame][right])
         np.testing.assert_array_equal(positions[right], observed[frame][left])
         others = np.setdiff1d(np.arange(len(positions)), [left, right])
         np.testing.assert_array_equal(positions[others], observed[frame][others])
     assert kept == 0
     np.testing.assert_array_equal(probed, plain)
+    ungated, ungated_probes, _, ungated_kept = run(5, gate=0.0)
+    assert [(p[0], p[4]) for p in ungated_probes] == [(4, True), (9, True), (14, True),
+                                                      (19, True)]
+    assert ungated_kept == 0
+    np.testing.assert_array_equal(ungated, plain)
