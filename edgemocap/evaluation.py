@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -223,6 +224,15 @@ def tpose_facing_the_camera(scene: MotionScene) -> MotionScene:
     return replace(scene, poses=poses)
 
 
+@cache
+def _calibration_tracker() -> Tracker:
+    """The tracker `edgemocap calibrate` uses (standard skeleton, bundled models), loaded once
+    per process: `--build calibrated` calibrates every run's performer."""
+    tracker = Tracker.load()
+    tracker.warmup()
+    return tracker
+
+
 def calibrated_build(amc: Path, asf: Path, shape, noise: str = "kinect",
                      intrinsics: CameraIntrinsics | None = None, tracker: Tracker | None = None):
     """The build `edgemocap calibrate` finds for this performer (`shape` on the motion's
@@ -237,9 +247,8 @@ def calibrated_build(amc: Path, asf: Path, shape, noise: str = "kinect",
     intr = scene.camera.intrinsics
     frames = [DepthFrame(depth, intr, i, t)
               for i, (depth, _labels, _truth, t) in enumerate(render_scene(scene, noise, seed=11))]
-    if tracker is None:
-        tracker = Tracker.load()
-        tracker.warmup()
+    tracker = tracker or _calibration_tracker()
+    tracker.reset()  # a new performer's stream
     try:
         fit = calibrate(frames, tracker, log=lambda _msg: None)
     except CalibrationError:

@@ -197,19 +197,20 @@ class Tracker:
             actor = load_actor(actor_path)
             skeleton = actor.skeleton(standard_skeleton())
             offsets = actor.marker_offsets
-            build = body_shape or actor.body_shape(skeleton)
-            if log:
-                log(f"actor {actor_path}: {actor.height_m:.2f} m, "
-                    + ("the body model's default build" if build is None else
-                       f"build girth {build.girth:.2f}, torso depth {build.torso_depth:.2f}, "
-                       f"limbs {build.limb_girth:.2f}"))
         elif skeleton is None:
             skeleton = standard_skeleton()
             if log:
                 log("no actor file: tracking with the standard skeleton "
                     f"({skeleton_height(skeleton):.2f} m); run `edgemocap calibrate` for a "
                     "performer's own bone lengths")
-        return cls(skeleton, forest, database, offsets, options, actor, body_shape)
+        tracker = cls(skeleton, forest, database, offsets, options, actor, body_shape)
+        if actor is not None and log:
+            build = tracker.body_shape
+            log(f"actor {actor_path}: {actor.height_m:.2f} m, "
+                + ("the body model's default build" if build is None else
+                   f"build girth {build.girth:.2f}, torso depth {build.torso_depth:.2f}, "
+                   f"limbs {build.limb_girth:.2f}"))
+        return tracker
 
     def reset(self) -> None:
         """Forget the stream: the next frame initialises from the database."""
@@ -288,8 +289,8 @@ class Tracker:
 
         Reads and updates only the segmentation's stream state (the previous mask, the floor,
         the frames in view), so `edgemocap.pipeline.track_frames` runs it for the next frame
-        on another thread while `track_labelled` poses this one. own_buffers: copy the forest's output
-        out of the workspace (which the next call overwrites)."""
+        on another thread while `track_labelled` poses this one. own_buffers: copy the
+        forest's output out of the workspace (which the next call overwrites)."""
         from edgemocap.segmentation import segment_person
 
         t_start = time.perf_counter()
@@ -445,9 +446,10 @@ class Tracker:
                 # doc). From the best database match only: on the tuning motions the same
                 # figures to the last digit as from three, two solves fewer per probe.
                 swapped = ((lower_legs_swapped(obs.markers_world), False),)
-                if params.leg_swap_gate and not self._promising(swapped, tracked, disagreement,
-                                                                params.leg_swap_gate):
-                    return estimate
+                if params.leg_swap_gate:  # first without the depth rounds (cheaper): promising?
+                    score, _, _ = self._best_restart(swapped, None, disagreement, 1)
+                    if score is None or score >= params.leg_swap_gate * tracked:
+                        return estimate
                 restarted = self._restart(swapped, tracked, depth_points, disagreement, 1)
                 return estimate if restarted is None else restarted
             return estimate
@@ -458,39 +460,34 @@ class Tracker:
             return estimate
         return restarted
 
-    def _promising(self, candidates, tracked: float, disagreement, gate: float) -> bool:
-        """Whether a restart from the best database match without the depth rounds disagrees
-        less than gate times `tracked` for any candidate; the estimator as it was after."""
-        state = self.estimator.save_state()
-        try:
-            for markers, swapped in candidates:
-                candidate = self.estimator.restart(markers, swapped, None, 1)
-                if candidate.ok and disagreement(candidate.pose) < gate * tracked:
-                    return True
-            return False
-        finally:
-            self.estimator.load_state(state)
-
-    def _restart(self, candidates, tracked: float, depth_points, disagreement,
-                 init_candidates: int | None = None):
-        """The candidate restart ((markers, swapped) pairs for `PoseEstimator.restart`) that
-        disagrees least with the depth image, when below the check's gain times the tracked
-        pose's `tracked`: the estimator then tracks on from it. Else None, with the estimator
-        as it was."""
-        tracked_state = self.estimator.save_state()
-        best = None
+    def _best_restart(self, candidates, depth_points, disagreement,
+                      init_candidates: int | None = None):
+        """(score, estimate, estimator state to track on from) of the candidate restart
+        ((markers, swapped) pairs for `PoseEstimator.restart`) that disagrees least with the
+        depth image, (None, None, None) when none succeeds; the estimator is left as it was."""
+        before = self.estimator.save_state()
+        best = (None, None, None)
         for markers, swapped in candidates:
             candidate = self.estimator.restart(markers, swapped, depth_points, init_candidates)
             if candidate.ok:
                 score = disagreement(candidate.pose)
-                if best is None or score < best[0]:
+                if best[0] is None or score < best[0]:
                     best = (score, candidate, self.estimator.save_state())
-        if best is not None and best[0] < self.options.depth_check.gain * tracked:
-            self.estimator.load_state(best[2])
-            self.depth_restarts += 1
-            return best[1]
-        self.estimator.load_state(tracked_state)
-        return None
+        self.estimator.load_state(before)
+        return best
+
+    def _restart(self, candidates, tracked: float, depth_points, disagreement,
+                 init_candidates: int | None = None):
+        """The best candidate restart (`_best_restart`) when it disagrees less than the
+        check's gain times the tracked pose's `tracked`: the estimator then tracks on from it.
+        Else None, with the estimator as it was."""
+        score, candidate, state = self._best_restart(candidates, depth_points, disagreement,
+                                                     init_candidates)
+        if score is None or score >= self.options.depth_check.gain * tracked:
+            return None
+        self.estimator.load_state(state)
+        self.depth_restarts += 1
+        return candidate
 
     def process(self, frame: DepthFrame) -> PoseResult:
         """Track one frame. Returns ok=False (never raises) for frames without a person."""
