@@ -122,14 +122,25 @@ def anchor_points(skeleton: Skeleton, marker_offsets: np.ndarray | None = None,
     return PointSet(bones, offsets, blend)
 
 
-def default_marker_offsets(tpose: bool = False) -> np.ndarray:
+def default_marker_offsets(tpose: bool = False, girth: float | None = None) -> np.ndarray:
     """(15, 3) metres: where mean-shift markers land relative to the anchors on average.
 
     Measured on synthetic renders by tools/measure_marker_bias.py (data/marker_bias.json): the
     visible-surface mode, pushed back by the part radius, still sits off the anchor (e.g. the
     lower-leg mode is pulled towards the thicker calf). The tracker uses it when no actor file
-    is given; calibration pulls the actor's offsets towards the T-pose table (`tpose=True`,
-    data/marker_bias_tpose.json, measured on T-poses only).
+    is given, and calibration stores it in the actor; calibration's fit starts from the T-pose
+    table (`tpose=True`, data/marker_bias_tpose.json, measured on T-poses only).
+
+    girth: the performer's build (`BodyShape.girth`, e.g. from calibration), None when unknown.
+    On a heavier performer the torso and waist modes sit further forward and the leg modes
+    lower down the bone (per unit girth: torso +11 cm forward, legs 11-12 cm down, measured
+    while tracking, the file's girth_slope_m); for a girth above the table's population
+    (girth_reference) the offsets move by slope * (girth - reference). Below it the table is
+    kept: on the tuning motions with random builds (true build), the slope applied both ways
+    made the slighter performers (girth 0.81-1.01) 0.8-3.8 mm worse while the heavy ones gained
+    2-9 mm. MPJPE, table / slope both ways / above only: seed 0 24.22 / 21.87 / 21.54 mm (a
+    table per girth bin 22.43), seed 1 20.15 / 19.86 / 19.47; the calibrated build, table /
+    above only: 24.38 / 21.76, 20.90 / 19.75.
     """
     import json
     from importlib import resources
@@ -141,7 +152,13 @@ def default_marker_offsets(tpose: bool = False) -> np.ndarray:
     data = json.loads(path.read_text())
     if data.get("format") != "edgemocap-marker-bias" or data.get("version") != 1:
         raise BadFileError(f"{path}: not an edgemocap-marker-bias v1 file")
-    return np.array([data["offsets_m"][p] for p in BODY_PARTS], dtype=np.float64)
+    offsets = np.array([data["offsets_m"][p] for p in BODY_PARTS], dtype=np.float64)
+    if girth is not None and not tpose and "girth_slope_m" in data:
+        if not (np.isfinite(girth) and girth > 0):
+            raise ValueError(f"girth must be a positive number, got {girth!r}")
+        slope = np.array([data["girth_slope_m"][p] for p in BODY_PARTS], dtype=np.float64)
+        offsets += slope * max(float(girth) - float(data["girth_reference"]), 0.0)
+    return offsets
 
 
 SOLE_BONES = ("lfoot", "rfoot")

@@ -175,7 +175,9 @@ class Tracker:
 
         actor_path: an actor.json from `edgemocap calibrate`; without it the standard skeleton
         is used (and `log`, if given, is told so). skeleton: use this skeleton instead (tests).
-        body_shape: the performer's build (default: from the actor file, see `__init__`).
+        body_shape: the performer's build (default: from the actor file, see `__init__`);
+        without an actor file it also picks the marker offsets for that girth
+        (`markerset.default_marker_offsets`).
         """
         from edgemocap.forest.model import load_forest
         from edgemocap.posedb import load_pose_database
@@ -190,7 +192,8 @@ class Tracker:
         from edgemocap.markerset import default_marker_offsets
 
         actor = None
-        offsets = default_marker_offsets()
+        # the typical offsets for the build when one is given (calibration stores its own)
+        offsets = default_marker_offsets(girth=None if body_shape is None else body_shape.girth)
         if actor_path:
             from edgemocap.calibration.fit import load_actor
 

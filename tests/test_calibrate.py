@@ -7,6 +7,7 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from edgemocap.body.model import BodyShape
@@ -67,6 +68,13 @@ def test_calibrate_a_performer(tmp_path, shape):
     data = json.loads(out.read_text())
     assert data["format"] == "edgemocap-actor" and data["version"] == 1
     assert set(data["marker_offsets_m"]) >= {"head", "l_lower_leg"}
+    # ... and the motion table of marker offsets for that girth (as `Tracker.load` takes them)
+    from edgemocap.markerset import default_marker_offsets
+
+    np.testing.assert_allclose(actor.marker_offsets, default_marker_offsets(girth=build.girth),
+                               atol=1e-5)
+    assert data["info"]["marker_offsets"] == f"motion table for girth {build.girth:.2f}"
+    np.testing.assert_allclose(tracker.marker_offsets, actor.marker_offsets)
 
 
 def test_walking_is_not_a_tpose(tmp_path):

@@ -335,3 +335,19 @@ def test_a_calibrated_build_tracks_a_heavy_performer_like_the_true_one():
     assert "calibration failed" not in calibrated["motion"]
     assert calibrated["mpjpe_mm"] < 0.7 * default["mpjpe_mm"]
     assert calibrated["mpjpe_mm"] < true["mpjpe_mm"] + 3.0
+
+
+def test_a_heavy_performer_tracks_better_with_the_marker_offsets_of_the_build(monkeypatch):
+    """The build given (`--build true`), the marker offsets for its girth
+    (`markerset.default_marker_offsets`) against the plain table with the same build."""
+    from edgemocap import markerset
+    from edgemocap.body.model import BodyShape
+
+    heavy = BodyShape(girth=1.3, torso_depth=1.1)
+    table = markerset.default_marker_offsets
+    shipped, plain = _shipped_and_patched(
+        monkeypatch, markerset, "default_marker_offsets",
+        lambda tpose=False, girth=None: table(tpose), shape=heavy, build="true", max_frames=40)
+    print(f"heavy walk, true build: {shipped['mpjpe_mm']:.1f} mm with the build's offsets, "
+          f"{plain['mpjpe_mm']:.1f} with the table")
+    assert shipped["mpjpe_mm"] < plain["mpjpe_mm"] - 1.0

@@ -4,9 +4,10 @@
 Synthetic performers from 150 to 195 cm, thin to heavy (not in forest training: random shapes
 are drawn per training view, these are fixed new ones): a 12-frame T-pose, then a held-out
 motion. Calibrate on the T-pose, then track the motion with the true skeleton, the calibrated
-one with the build from its radii (as `edgemocap track --actor`), the standard one, and the
-calibrated one with the body model's default build (`--true-build`: also with the true
-build); print a Markdown table.
+one with the build from its radii and the marker offsets for its girth (as `edgemocap track
+--actor`), the standard one, and the calibrated one with the body model's default build and
+the plain offset table (`--true-build`: also with the true build and its offsets); print a
+Markdown table.
 Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60] [--tuning]
        [--random-builds N] [--true-build] [--camera kinect|xtion|oak-d|oak-d-lite]
        [--noise kinect|stereo|...]
@@ -117,7 +118,9 @@ def main(argv=None):
         motion = [(d, t) for d, _, _, t in rendered[12:]]
         truths = [tr for _, _, tr, _ in rendered[12:]]
         mp_true, _ = track(motion, truth, default_marker_offsets(), intr, args.motion, truths)
-        mp_cal, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr, args.motion,
+        # without the build: the default build and the plain table (the actor's offsets are
+        # the table for its girth)
+        mp_cal, _ = track(motion, fit.skeleton, default_marker_offsets(), intr, args.motion,
                           truths)
         mp_std, _ = track(motion, standard_skeleton(), default_marker_offsets(), intr,
                           args.motion, truths)
@@ -131,7 +134,8 @@ def main(argv=None):
               f"girth {shape.limb_girth:.2f}; from the radii: {found}", flush=True)
         if args.true_build:
             true_build = replace(shape, height_scale=1.0)
-            mp_oracle, _ = track(motion, fit.skeleton, fit.actor.marker_offsets, intr,
+            mp_oracle, _ = track(motion, fit.skeleton,
+                                 default_marker_offsets(girth=true_build.girth), intr,
                                  args.motion, truths, true_build)
             print(f"  calibrated skeleton with the true build: MPJPE {mp_oracle:.1f} mm")
         if args.default_offsets:

@@ -14,8 +14,16 @@ motions the upper-leg markers sat 2-3 cm higher and the lower-leg ones 3-4 cm lo
 vertical) than its table said, and the solver bent the legs to match (ankles 4-5 cm low).
 `--tpose`: T-poses labelled as calibration labels them, with the T-pose forest when it is
 installed (data/marker_bias_tpose.json and the label-boundary biases).
+
+The build moves the markers: on heavier performers the torso and waist modes sit further
+forward and the leg modes lower down the bone (`markerset.default_marker_offsets`). Tracking
+mode also fits, per part, a line through each motion's median offset against the performer's
+girth (girth_slope_m, metres per unit girth, about the motions' mean girth girth_reference).
+`--girth LO HI` sets the performers' girth range (default 0.85 1.3, as the table was measured);
+`--slopes-only` measures and writes the slopes into the existing file, keeping its table (the
+default tracker's, which every figure without a calibrated build was measured with).
 Usage: python tools/measure_marker_bias.py [--motions N] [--frames N] [--single --views N]
-       [--tpose] [-o FILE]
+       [--tpose] [--girth LO HI] [--slopes-only] [-o FILE]
 """
 
 import argparse
@@ -49,6 +57,11 @@ def main(argv=None):
                     help="single random views (--views) instead of tracked sequences")
     ap.add_argument("--tpose", action="store_true",
                     help="T-poses only (for calibration: data/marker_bias_tpose.json)")
+    ap.add_argument("--girth", nargs=2, type=float, default=(0.85, 1.3), metavar=("LO", "HI"),
+                    help="range of the random performers' girth")
+    ap.add_argument("--slopes-only", action="store_true",
+                    help="tracking mode: write the girth slopes into the existing file, keeping "
+                         "its offsets")
     ap.add_argument("-o", "--output",
                     default=str(Path(str(resources.files("edgemocap") / "data")) /
                                 "marker_bias.json"))
@@ -67,11 +80,15 @@ def main(argv=None):
     offsets = [[] for _ in BODY_PARTS]
     boundary_errors: dict[str, list[float]] = {}  # --tpose: label boundary - true joint
     renderer = None
+    slopes = None
+    if args.slopes_only and (args.tpose or args.single):
+        ap.error("--slopes-only measures tracked sequences (without --tpose and --single)")
     if not (args.tpose or args.single):
-        offsets = _tracked_offsets(args, rng, db, tracker, intr, sensor, base)
+        offsets, girths = _tracked_offsets(args, rng, db, tracker, intr, sensor, base)
+        slopes = girth_slopes(offsets, girths)
     for view in range(args.views if (args.tpose or args.single) else 0):
         skel = random_performer(base, rng, ViewRanges())
-        body = BodyModel(skel, BodyShape(girth=float(rng.uniform(0.85, 1.3))))
+        body = BodyModel(skel, BodyShape(girth=float(rng.uniform(*args.girth))))
         if args.tpose:  # calibration: facing the camera, as the instructions ask
             q = apply_heading(tpose(rng), rng.uniform(-0.3, 0.3), np.zeros(2))[0]
         else:
@@ -100,8 +117,9 @@ def main(argv=None):
             _boundary_errors(obs, frame, skel, fk, cam, boundary_errors)
         _add_offsets(obs.markers_camera, PointKinematics(skel, anchor_points(skel)), q, fk, cam,
                      offsets)
+    offsets = [np.asarray(o).reshape(-1, 3) for o in offsets]
     bias = np.array([np.median(o, axis=0) if len(o) else np.zeros(3) for o in offsets])
-    spread = np.array([np.median(np.abs(np.asarray(o) - b), axis=0) if len(o) else np.zeros(3)
+    spread = np.array([np.median(np.abs(o - b), axis=0) if len(o) else np.zeros(3)
                        for o, b in zip(offsets, bias)])
     for name, b, s, o in zip(BODY_PARTS, bias, spread, offsets):
         print(f"{name:12s} bias {100 * b.round(3)} cm  (median abs deviation "
@@ -110,8 +128,24 @@ def main(argv=None):
            else {"tracked_motions": args.motions, "frames_per_motion": args.frames})
     out = {"format": "edgemocap-marker-bias", "version": 1,
            "note": "median marker - anchor in the anchor bone's rest frame, metres",
-           **how, "seed": args.seed,
+           **how, "seed": args.seed, "girth_range": list(args.girth),
            "offsets_m": {n: [round(float(v), 4) for v in b] for n, b in zip(BODY_PARTS, bias)}}
+    if slopes is not None:
+        slope, reference, stderr = slopes
+        for name, b, e in zip(BODY_PARTS, slope, stderr):
+            print(f"{name:12s} girth slope {100 * b.round(3)} cm per unit girth "
+                  f"(standard error {100 * e.round(3)})")
+        fitted = {"girth_reference": round(reference, 4),
+                  "girth_slope_note": "per part, a line through each motion's median offset "
+                                      "against girth: metres per unit girth",
+                  "girth_slope_m": {n: [round(float(v), 4) for v in b]
+                                    for n, b in zip(BODY_PARTS, slope)}}
+        if args.slopes_only:
+            kept = json.loads(Path(args.output).read_text())
+            out = {**kept, **fitted, "girth_slope_measured": {**how, "seed": args.seed,
+                                                              "girth_range": list(args.girth)}}
+        else:
+            out.update(fitted)
     if args.tpose:
         out["boundary_note"] = ("median label boundary - true joint (bone end), metres: heights "
                                 "up, arm-line positions outwards (calibration.capture.BOUNDARIES); "
@@ -139,20 +173,24 @@ def _add_offsets(markers, kin, q, fk, cam, offsets) -> None:
 
 
 def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
-    """Offsets from tracked sequences: random training motions (neither held out nor tuning),
+    """Offsets from tracked sequences: random training motions (neither held out nor tuning;
+    the second tuning set has been kept out since the girth slopes were measured),
     random performer, heading and camera per sequence, tracked frame after frame by
     `Tracker.process` (standard skeleton), markers as it found them (the database poses are
     canonical: facing one way, on a treadmill)."""
-    from edgemocap.heldout import TUNING_MOTIONS
+    from edgemocap.heldout import TUNING_MOTIONS, TUNING_MOTIONS_2
 
     names = np.asarray(db.motions)
-    usable = [m for m in range(len(names)) if names[m] not in HELD_OUT_MOTIONS + TUNING_MOTIONS]
+    kept_out = HELD_OUT_MOTIONS + TUNING_MOTIONS + TUNING_MOTIONS_2
+    usable = [m for m in range(len(names)) if names[m] not in kept_out]
     offsets = [[] for _ in BODY_PARTS]
+    girths = [[] for _ in BODY_PARTS]  # per sample: (the sequence, its performer's girth)
     renderer = None
     for n, m in enumerate(rng.choice(usable, min(args.motions, len(usable)), replace=False)):
         rows = np.flatnonzero(db.motion_id == m)[:args.frames]
         skel = random_performer(base, rng, ViewRanges())
-        body = BodyModel(skel, BodyShape(girth=float(rng.uniform(0.85, 1.3))))
+        girth = float(rng.uniform(*args.girth))
+        body = BodyModel(skel, BodyShape(girth=girth))
         kin = PointKinematics(skel, anchor_points(skel))
         heading = rng.uniform(-1.0, 1.0)
         cam = Camera.looking_at(rng.uniform(2.4, 3.4), rng.uniform(0.8, 1.3), 0.0,
@@ -174,9 +212,35 @@ def _tracked_offsets(args, rng, db, tracker, intr, sensor, base):
             if obs.markers_camera is not None:
                 _add_offsets(obs.markers_camera, kin, q, forward_kinematics(skel, q), cam,
                              offsets)
+                for k in np.flatnonzero(obs.markers_camera.present):
+                    girths[k].append((n, girth))
         sys.stderr.write(f"\rtracked {n + 1}/{args.motions} motions")
     sys.stderr.write("\n")
-    return offsets
+    return offsets, girths
+
+
+def girth_slopes(offsets, girths):
+    """Per part, the least-squares line through each sequence's median offset against its
+    performer's girth (sequences weigh alike: a long one is not many performers): the slopes
+    (15, 3) m per unit girth, the sequences' mean girth, and the slopes' standard errors."""
+    slope = np.zeros((len(BODY_PARTS), 3))
+    stderr = np.zeros((len(BODY_PARTS), 3))
+    every = np.array([g for part in girths for _n, g in part])
+    reference = float(np.mean(np.unique(every))) if every.size else 1.0
+    for k, (o, tags) in enumerate(zip(offsets, girths)):
+        o, tags = np.asarray(o).reshape(-1, 3), np.asarray(tags).reshape(-1, 2)
+        seqs = np.unique(tags[:, 0])
+        if seqs.size < 3:
+            continue
+        g = np.array([tags[tags[:, 0] == n, 1][0] for n in seqs]) - reference
+        med = np.array([np.median(o[tags[:, 0] == n], axis=0) for n in seqs])
+        design = np.stack([np.ones_like(g), g], axis=1)
+        coef, *_ = np.linalg.lstsq(design, med, rcond=None)
+        resid = med - design @ coef
+        slope[k] = coef[1]
+        stderr[k] = np.sqrt((resid ** 2).sum(axis=0) / (seqs.size - 2)
+                            / max(float(((g - g.mean()) ** 2).sum()), 1e-12))
+    return slope, reference, stderr
 
 
 def _boundary_errors(obs, frame, skel, fk, cam, errors) -> None:

@@ -269,7 +269,12 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     # on the limbs (other views, other bends), and tracking with v was 3-9% worse in MPJPE
     # than with the typical motion offsets (tools/eval_calibration.py --tuning
     # --default-offsets: 84/108/113/107 mm vs 77/105/108/107, true skeleton 75/106/115/106).
-    # The actor file therefore stores the motion table; v only serves the fit.
-    fit = replace(fit, actor=replace(fit.actor, marker_offsets=default_marker_offsets(),
-                                     info={**fit.actor.info, "marker_offsets": "motion table"}))
+    # The actor file therefore stores the motion table (for the build the radii give: the
+    # modes sit elsewhere on a heavy body); v only serves the fit.
+    build = fit.actor.body_shape(fit.skeleton)
+    girth = None if build is None else build.girth
+    fit = replace(fit, actor=replace(
+        fit.actor, marker_offsets=default_marker_offsets(girth=girth),
+        info={**fit.actor.info, "marker_offsets": "motion table" + (
+            "" if girth is None else f" for girth {girth:.2f}")}))
     return fit
