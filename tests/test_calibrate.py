@@ -52,6 +52,7 @@ def test_calibrate_a_performer(tmp_path, shape):
     assert abs(build.torso_depth - shape.torso_depth) < 0.12
     assert abs(build.limb_girth - shape.limb_girth) < 0.12
     assert f"girth {build.girth:.2f}" in run.stdout
+    assert f"marker offsets: motion table for girth {build.girth:.2f}" in run.stdout
     # the tracker of this actor gives it to the depth term's and the depth check's body model
     from edgemocap.tracker import Tracker
 

@@ -39,7 +39,8 @@ def run(args) -> int:
           f"humerus {lengths['lhumerus'] * 100:.1f} cm; marker fit rms "
           f"{fit.marker_rms_m * 100:.1f} cm; {time.perf_counter() - t0:.1f} s")
     build = fit.actor.body_shape(fit.skeleton)
-    if build is not None:  # what the tracker's depth term and depth check will assume
+    if build is not None:  # what the tracker's depth term, depth check and markers assume
         print(f"build (body model, 1 = its default): girth {build.girth:.2f}, torso depth "
-              f"{build.torso_depth:.2f}, limbs {build.limb_girth:.2f}")
+              f"{build.torso_depth:.2f}, limbs {build.limb_girth:.2f}; marker offsets: "
+              f"{fit.actor.info.get('marker_offsets', 'motion table')}")
     return 0
