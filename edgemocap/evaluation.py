@@ -208,7 +208,7 @@ def wrap_deg(delta: np.ndarray) -> np.ndarray:
     return (delta + 180.0) % 360.0 - 180.0
 
 
-BUILDS = ("default", "calibrated", "true")
+BUILDS = ("default", "fixed", "calibrated", "true")
 
 
 def tpose_facing_the_camera(scene: MotionScene) -> MotionScene:
@@ -275,7 +275,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     shape: the rendered performer's build (`BodyShape`; default: the body model's own, the
     one the tracker's depth term and depth check assume). depth_term: False tracks without
     the depth term (`edgemocap.depth_term`; the condition is then named so). build: the build
-    the tracker's body model assumes (a new tracker): "default" its own, "calibrated" what
+    the tracker's body model assumes (a new tracker): "default" its own, estimated while
+    tracking as the product does (`edgemocap.build_estimate`), "fixed" its own kept (no
+    estimate), "calibrated" what
     calibration finds on a T-pose of the performer (`calibrated_build`), "true" the rendered
     one."""
     if feed not in FEEDS:
@@ -299,6 +301,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
                                  limb_sides=feed == "forest", **ABLATIONS[condition])
         options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
+        if build == "fixed":
+            options = replace(options, build_estimate=replace(options.build_estimate,
+                                                              enabled=False))
         skeleton = scene.skeleton if skeleton_mode == "true" else None
         tracker = (Tracker if feed == "forest" else TruthFedTracker).load(
             options=options, skeleton=skeleton, body_shape=body_shape)

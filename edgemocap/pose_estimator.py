@@ -351,6 +351,15 @@ class PoseEstimator:
             raise ValueError(f"database_poses must be (N >= {max(self.params.k_grid)}, {N_DOF})")
         self.skeleton = skeleton
         self.db_poses = np.ascontiguousarray(poses, dtype=np.float64)
+        self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
+        self._build_models(marker_offsets, body_shape)
+        self.k_search = min(max(self.params.k_grid), self.db.n_poses)
+        self.reset()
+
+    def _build_models(self, marker_offsets, body_shape) -> None:
+        """What the marker offsets and the build decide: the database's markers, the solver's
+        anchors, the depth term's surface and the last pose's predicted points."""
+        skeleton = self.skeleton
         kin = PointKinematics(skeleton, anchor_points(skeleton, marker_offsets))
         markers = kin.positions(self.db_poses)
         self.db = knn_mod.prepare_database(markers, self.db_poses)
@@ -358,7 +367,6 @@ class PoseEstimator:
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
         self.surface = SurfaceMatcher(skeleton, self.params.depth_term, body_shape)
-        self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
         # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
         anchors, soles = anchor_points(skeleton, marker_offsets), sole_points(skeleton)
@@ -367,8 +375,12 @@ class PoseEstimator:
         hand_ends = skeleton.lengths[hands, None] * skeleton.directions[hands]
         self._prediction_kinematics = PointKinematics(skeleton, PointSet.join(
             anchors, soles, PointSet(hands, hand_ends)))
-        self.k_search = min(max(self.params.k_grid), self.db.n_poses)
-        self.reset()
+        self._predicted = None
+
+    def set_build(self, marker_offsets, body_shape) -> None:
+        """Another performer's build mid-stream (`edgemocap.build_estimate`): the models
+        rebuilt for its marker offsets and body shape, the tracked history kept."""
+        self._build_models(marker_offsets, body_shape)
 
     def reset(self) -> None:
         """Forget the history: the next frame initialises from the database."""

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from edgemocap.build_estimate import BuildEstimateParams, GirthEstimator
 from edgemocap.contacts import low_points
 from edgemocap.depth_check import DepthCheckParams, lower_legs_swapped, restart_markers
 from edgemocap.depth_term import DepthTermParams, person_points
@@ -65,7 +66,9 @@ class TrackerOptions:
     pixels (and every left/right part's, when the performer is turned away from the camera)
     to the side the previous pose puts them on (`edgemocap.limb_sides`). depth_check: check
     each tracked pose against the depth image (`edgemocap.depth_check`). depth_term: fit the
-    person's depth points to the body surface in the solve (`edgemocap.depth_term`)."""
+    person's depth points to the body surface in the solve (`edgemocap.depth_term`).
+    build_estimate: a tracker given no build estimates the performer's girth from the first
+    second or so of frames facing the camera and takes it (`edgemocap.build_estimate`)."""
 
     stride: int = 4
     exclude_motions: tuple[str, ...] = ()
@@ -79,6 +82,8 @@ class TrackerOptions:
     depth_check: DepthCheckParams = DepthCheckParams()
     # the person's depth points fitted to the body surface after the markers (`depth_term`)
     depth_term: DepthTermParams = DepthTermParams()
+    # without a build (calibration's or given), the girth measured while tracking
+    build_estimate: BuildEstimateParams = BuildEstimateParams()
 
 
 @dataclass(frozen=True)
@@ -155,6 +160,12 @@ class Tracker:
         self._tpose_forest = None
         self._depth_check = None  # built for the first frame's camera (`_check_against_depth`)
         self.depth_restarts = 0  # poses the depth check replaced, since the tracker was built
+        # no build known: the girth is estimated while tracking, per stream (`build_estimate`)
+        self._given_build = (marker_offsets, body_shape)
+        self._girth_estimator = (GirthEstimator(skeleton, options.build_estimate)
+                                 if options.build_estimate.enabled and body_shape is None
+                                 else None)
+        self.log = None  # told when the build is estimated (`Tracker.load`'s log)
         self.reset()
 
     @property
@@ -207,6 +218,7 @@ class Tracker:
                     f"({skeleton_height(skeleton):.2f} m); run `edgemocap calibrate` for a "
                     "performer's own bone lengths")
         tracker = cls(skeleton, forest, database, offsets, options, actor, body_shape)
+        tracker.log = log
         if actor is not None and log:
             build = tracker.body_shape
             log(f"actor {actor_path}: {actor.height_m:.2f} m, "
@@ -229,6 +241,34 @@ class Tracker:
         self._checks_since_init = 0
         self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
+        if self._girth_estimator is not None:  # a new stream may be a new performer
+            if self._girth_estimator.done and self.body_shape is not None:
+                self._set_build(*self._given_build)
+            self._girth_estimator.reset()
+
+    def _set_build(self, marker_offsets, body_shape) -> None:
+        self.marker_offsets, self.body_shape = marker_offsets, body_shape
+        self.estimator.set_build(marker_offsets, body_shape)
+        self._depth_check = None  # rendered with the build: made again for the next frame
+
+    def _estimate_build(self, obs: Observation, intrinsics, pose) -> None:
+        """Offer a tracked frame to the girth estimate; take the build once it is made."""
+        from edgemocap.body.model import BodyShape
+        from edgemocap.markerset import default_marker_offsets
+
+        heading = self.estimator.predicted_heading()
+        girth = self._girth_estimator.offer(obs, intrinsics, pose, heading)
+        if girth is None or abs(girth - 1.0) < self.options.build_estimate.min_change:
+            return
+        given = self._given_build[0]
+        # the girth's shift of the typical offsets, on whatever offsets the tracker was given
+        shift = default_marker_offsets(girth=girth) - default_marker_offsets()
+        offsets = shift if given is None else np.asarray(given, dtype=np.float64) + shift
+        self._set_build(offsets, BodyShape(girth=girth))
+        if self.log:
+            self.log(f"build estimated while tracking: girth {girth:.2f} (the torso's width on "
+                     f"{len(self._girth_estimator.half_widths)} frames facing the camera); "
+                     "`edgemocap calibrate` measures it on a T-pose")
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
@@ -533,6 +573,10 @@ class Tracker:
             estimate = self._check_against_depth(frame, obs, estimate, depth_points)
             # the check (and any restart's KNN, prior and solves) is counted as solve time
             timings["solve"] += (time.perf_counter() - t_check) * 1e3
+        if estimate.ok and self._girth_estimator is not None and not self._girth_estimator.done:
+            t_build = time.perf_counter()  # counted as solve time too (a few fits per stream)
+            self._estimate_build(obs, frame.intrinsics, estimate.pose)
+            timings["solve"] += (time.perf_counter() - t_build) * 1e3
         timings["total"] = labelled.ms + (time.perf_counter() - t_start) * 1e3
         if not estimate.ok:
             return PoseResult(frame.index, frame.timestamp_s, False, markers=obs.markers_camera,

@@ -180,3 +180,24 @@ def test_cylinder_fits_on_the_visible_half():
     assert torso.centre[2] == pytest.approx(-2.5, abs=0.03) and torso.length == pytest.approx(0.5, abs=0.04)
     assert fit_cylinder(np.zeros((5, 3)), rng) is None
     assert fit_elliptic_cylinder(np.zeros((5, 3)), np.array([0, 0, -1.0])) is None
+
+
+def test_the_fast_torso_fit_finds_the_scipy_fit():
+    """`fit_elliptic_cylinder(fast=True)` (the tracker's girth estimate) against scipy's
+    least_squares on the visible front of an elliptic torso with noise and stray points."""
+    from edgemocap.calibration.cylinders import fit_elliptic_cylinder
+
+    rng = np.random.default_rng(5)
+    for half_width, half_depth in ((0.14, 0.10), (0.19, 0.13)):
+        angle = rng.uniform(-1.3, 1.3, 300)
+        height = rng.uniform(-0.35, 0.35, 300)  # taller than wide: the axis is the long one
+        points = np.stack([half_width * np.sin(angle), height,
+                           3.0 - half_depth * np.cos(angle)], axis=1)
+        points += rng.normal(0.0, 0.004, points.shape)
+        points[:10] += rng.normal(0.0, 0.05, (10, 3))
+        view = np.array([0.0, 0.0, 1.0])
+        slow = fit_elliptic_cylinder(points, view)
+        fast = fit_elliptic_cylinder(points, view, fast=True)
+        assert abs(fast.half_width - slow.half_width) < 0.01 * slow.half_width
+        assert abs(fast.half_width - half_width) < 0.01
+        assert abs(fast.half_depth - slow.half_depth) < 0.05 * slow.half_depth

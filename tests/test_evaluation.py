@@ -324,13 +324,14 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
 
 def test_a_calibrated_build_tracks_a_heavy_performer_like_the_true_one():
     """`--build calibrated`: the performer (girth 1.3, a deeper torso) calibrated on a rendered
-    T-pose first, the body model given the build from the radii. Measured: default build
-    30.4 mm, calibrated 17.1, true 16.3."""
+    T-pose first, the body model given the build from the radii. Measured: the default build
+    kept (`fixed`) 30.4 mm, calibrated 17.1, true 16.3 (before the marker offsets for the
+    build; with them 15.6 true)."""
     from edgemocap.body.model import BodyShape
 
     heavy = BodyShape(girth=1.3, torso_depth=1.1)
     default, calibrated, true = (_walk(shape=heavy, build=b)
-                                 for b in ("default", "calibrated", "true"))
+                                 for b in ("fixed", "calibrated", "true"))
     assert calibrated["condition"] == "all three terms, calibrated build"
     assert "calibration failed" not in calibrated["motion"]
     assert calibrated["mpjpe_mm"] < 0.7 * default["mpjpe_mm"]
@@ -351,3 +352,16 @@ def test_a_heavy_performer_tracks_better_with_the_marker_offsets_of_the_build(mo
     print(f"heavy walk, true build: {shipped['mpjpe_mm']:.1f} mm with the build's offsets, "
           f"{plain['mpjpe_mm']:.1f} with the table")
     assert shipped["mpjpe_mm"] < plain["mpjpe_mm"] - 1.0
+
+
+def test_a_heavy_performer_tracks_better_with_the_build_estimated_while_tracking():
+    """No calibration: the girth measured on the first frames facing the camera
+    (`edgemocap.build_estimate`, the default) against the body model's build kept."""
+    from edgemocap.body.model import BodyShape
+
+    heavy = BodyShape(girth=1.3, torso_depth=1.1)
+    estimated, fixed = (_walk(shape=heavy, build=b, max_frames=86) for b in ("default", "fixed"))
+    assert fixed["condition"] == "all three terms, fixed build"
+    print(f"heavy walk: {estimated['mpjpe_mm']:.1f} mm with the build estimated, "
+          f"{fixed['mpjpe_mm']:.1f} with the default kept")
+    assert estimated["mpjpe_mm"] < fixed["mpjpe_mm"] - 2.0

@@ -7,7 +7,7 @@ motion. Calibrate on the T-pose, then track the motion with the true skeleton, t
 one with the build from its radii and the marker offsets for its girth (as `edgemocap track
 --actor`), the standard one, and the calibrated one with the body model's default build and
 the plain offset table (`--true-build`: also with the true build and its offsets); print a
-Markdown table.
+Markdown table. No run estimates the build while tracking (`edgemocap.build_estimate`).
 Usage: python tools/eval_calibration.py [--motion cmu/135/135_04.amc] [--frames 60] [--tuning]
        [--random-builds N] [--true-build] [--camera kinect|xtion|oak-d|oak-d-lite]
        [--noise kinect|stereo|...]
@@ -22,6 +22,7 @@ import numpy as np
 
 from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.build_estimate import BuildEstimateParams
 from edgemocap.calibration.capture import calibrate
 from edgemocap.calibration.fit import standing_height
 from edgemocap.cli.options import add_render_camera_arguments
@@ -47,8 +48,12 @@ def track(frames, skeleton, offsets, intrinsics, motion, truth_frames, body_shap
     from edgemocap.posedb import load_pose_database
     from edgemocap.tracker import default_forest_path
 
+    # the build as given: not estimated while tracking (`edgemocap.build_estimate`), so the
+    # columns without a build keep the body model's default
+    options = TrackerOptions(exclude_motions=(motion,),
+                             build_estimate=BuildEstimateParams(enabled=False))
     tracker = Tracker(skeleton, load_forest(default_forest_path()), load_pose_database(),
-                      offsets, TrackerOptions(exclude_motions=(motion,)), body_shape=body_shape)
+                      offsets, options, body_shape=body_shape)
     errors = []
     for i, (depth, t) in enumerate(frames):
         r = tracker.process(DepthFrame(depth, intrinsics, i, t))

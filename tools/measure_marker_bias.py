@@ -37,6 +37,7 @@ import numpy as np
 from edgemocap.body.model import BodyModel, BodyShape
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.sensor import SensorModel
+from edgemocap.build_estimate import BuildEstimateParams
 from edgemocap.forest.views import ViewRanges, random_performer, tpose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS
@@ -44,7 +45,7 @@ from edgemocap.markerset import anchor_points
 from edgemocap.posedb import apply_heading, load_pose_database
 from edgemocap.skeleton.kinematics import PointKinematics, forward_kinematics
 from edgemocap.skeleton.standard import standard_skeleton
-from edgemocap.tracker import Tracker
+from edgemocap.tracker import Tracker, TrackerOptions
 
 
 def main(argv=None):
@@ -72,7 +73,9 @@ def main(argv=None):
     db = load_pose_database()
     names = np.asarray(db.motions)[db.motion_id]
     allowed = np.flatnonzero(~np.isin(names, HELD_OUT_MOTIONS))
-    tracker = Tracker.load()
+    # the table is of the default build's tracking: no build estimated mid-sequence
+    tracker = Tracker.load(options=TrackerOptions(
+        build_estimate=BuildEstimateParams(enabled=False)))
     tracker.warmup()
     intr = CameraIntrinsics.kinect_default()
     sensor = SensorModel.kinect(seed=args.seed)

@@ -51,10 +51,12 @@ def add_arguments(parser) -> None:
                              "over all runs: single runs of a performer crossing the room or "
                              "turning swing by tens of mm with the noise alone")
     add_render_camera_arguments(parser)
-    parser.add_argument("--build", choices=("default", "calibrated", "true"), default="default",
-                        help="the build the tracker's body model assumes: its own (default), "
-                             "what calibration finds on a T-pose of the performer, or the "
-                             "rendered one (an oracle)")
+    parser.add_argument("--build", choices=("default", "fixed", "calibrated", "true"),
+                        default="default",
+                        help="the build the tracker's body model assumes: its own, estimated "
+                             "while tracking (default), its own kept (fixed), what calibration "
+                             "finds on a T-pose of the performer, or the rendered one (an "
+                             "oracle)")
     parser.add_argument("--random-builds", action="store_true",
                         help="render each performer with a random build (thin to heavy; seeded "
                              "by motion and noise seed) instead of the body model the tracker "

@@ -1,0 +1,115 @@
+"""The girth estimated while tracking (`edgemocap.build_estimate`), on rendered walks."""
+
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from edgemocap.body.model import BodyShape
+from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.build_estimate import BuildEstimateParams
+from edgemocap.errors import ConfigError
+from edgemocap.evaluation import frame_camera, on_treadmill
+from edgemocap.frames import DepthFrame
+from edgemocap.markerset import default_marker_offsets
+from edgemocap.tracker import Tracker, TrackerOptions
+
+DATA = resources.files("edgemocap") / "data"
+
+
+def _walk_frames(shape, n=60):
+    from dataclasses import replace
+
+    scene = on_treadmill(prepare_motion(DATA / "demo_walk.amc", DATA / "demo_subject.asf",
+                                        fps=30.0, max_frames=n, shape=shape))
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+    frames = [DepthFrame(d, scene.camera.intrinsics, i, t)
+              for i, (d, _l, _t, t) in enumerate(render_scene(scene, "kinect", seed=4))]
+    return scene, frames
+
+
+@pytest.fixture(scope="module")
+def heavy_walk():
+    return _walk_frames(BodyShape(girth=1.3))
+
+
+def _tracker(scene, **options):
+    told = []
+    tracker = Tracker.load(skeleton=scene.skeleton, log=told.append,
+                           options=TrackerOptions(exclude_motions=("cmu/02/02_01.amc",),
+                                                  **options))
+    return tracker, told
+
+
+def test_a_heavy_performer_s_girth_is_estimated_and_taken(heavy_walk):
+    scene, frames = heavy_walk
+    tracker, told = _tracker(scene)
+    table = tracker.marker_offsets.copy()
+    assert tracker.body_shape is None
+    for frame in frames:
+        tracker.process(frame)
+    girth = tracker._girth_estimator.girth
+    assert girth is not None and abs(girth - 1.3) < 0.12
+    # the build reaches the depth term, the depth check and the markers' offsets
+    assert tracker.body_shape == BodyShape(girth=girth)
+    assert tracker.estimator.surface.body.shape == tracker.body_shape
+    assert tracker.depth_check_for(scene.camera.intrinsics)._body.shape == tracker.body_shape
+    np.testing.assert_allclose(tracker.marker_offsets,
+                               table + default_marker_offsets(girth=girth)
+                               - default_marker_offsets())
+    assert any(f"girth {girth:.2f}" in line for line in told)
+    # a new stream starts from the default build again
+    tracker.reset()
+    assert tracker.body_shape is None and tracker._girth_estimator.girth is None
+    np.testing.assert_array_equal(tracker.marker_offsets, table)
+    assert tracker.estimator.surface.body.shape == BodyShape()
+
+
+def test_the_default_build_is_kept_for_a_performer_of_that_build():
+    scene, frames = _walk_frames(None, 60)
+    tracker, told = _tracker(scene)
+    for frame in frames:
+        tracker.process(frame)
+    girth = tracker._girth_estimator.girth
+    assert girth is not None and abs(girth - 1.0) < 0.1
+    assert abs(girth - 1.0) < BuildEstimateParams().min_change  # within the estimate's scatter
+    assert tracker.body_shape is None and not told
+
+
+def test_a_given_build_is_not_estimated(heavy_walk):
+    scene, _frames = heavy_walk
+    tracker = Tracker.load(skeleton=scene.skeleton, body_shape=BodyShape(girth=1.2))
+    assert tracker._girth_estimator is None
+    off, _ = _tracker(scene, build_estimate=BuildEstimateParams(enabled=False))
+    assert off._girth_estimator is None
+
+
+def test_side_on_frames_are_not_measured(heavy_walk):
+    from edgemocap.build_estimate import GirthEstimator
+
+    scene, _frames = heavy_walk
+    estimator = GirthEstimator(scene.skeleton)
+    pose = np.zeros(3)
+    pose[2] = 3.0  # 3 m in front of the camera (world +Z is the camera's side)
+    # facing away along +Z: the camera is behind; turned 90 deg: side-on
+    assert estimator.offer(_NoParts(), None, np.array([0.0, 0.0, -3.0]), 0.0) is None
+    assert estimator.facing_frames == 0  # no parts: not counted
+    for heading in (np.pi, np.pi / 2):
+        estimator.offer(_Parts(), None, np.array([0.0, 0.0, -3.0]), heading)
+    assert estimator.facing_frames == 0
+
+
+class _NoParts:
+    parts = None
+
+
+class _Parts:
+    parts = object()  # never read: the frame is turned away before the torso is fitted
+
+
+@pytest.mark.parametrize("bad", [dict(every=0), dict(samples=0), dict(facing_deg=0.0),
+                                 dict(min_change=1.5), dict(min_points=10),
+                                 dict(max_points=60)])
+def test_bad_parameters_are_config_errors(bad):
+    with pytest.raises(ConfigError, match="build_estimate"):
+        BuildEstimateParams(**bad)
