@@ -18,7 +18,8 @@ is calibration's constant times 1.03. Two runs of the fourteen read 0.3 high (a 
 run the tracker lost). With each run's estimate given from the first frame (girth only),
 tuning MPJPE 30.47 -> 23.34 mm, against 21.76 with the calibrated build (girth, torso depth,
 limb girth); estimated while tracking (decided after ~34 facing frames), two seeds 27.63 ->
-24.28 mm; held out (3 seeds) 27.0 -> 25.4 mm.
+24.28 mm (with scipy's fit; the fast solver's half-widths are the same within 0.01%); held out
+(3 seeds) 27.0 -> 25.5 mm.
 """
 
 from __future__ import annotations
