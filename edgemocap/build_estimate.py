@@ -128,3 +128,15 @@ def torso_fit(obs, intrinsics, min_points: int = 80, max_points: int = 200):
     world = obs.segmentation.world_from_camera
     points = cam @ world[:3, :3].T + world[:3, 3]
     return fit_elliptic_cylinder(points, points.mean(axis=0) - world[:3, 3], fast=True)
+
+
+def warmup() -> None:
+    """Import the fit's modules (scipy.optimize: ~0.3 s) and run it once on a synthetic torso,
+    so the stream's first fits cost only their own time."""
+    from edgemocap.calibration.cylinders import fit_elliptic_cylinder
+
+    angle = np.linspace(-1.2, 1.2, 12)
+    height = np.linspace(-0.3, 0.3, 10)
+    a, h = np.meshgrid(angle, height)
+    points = np.stack([0.15 * np.sin(a).ravel(), h.ravel(), 3.0 - 0.1 * np.cos(a).ravel()], 1)
+    fit_elliptic_cylinder(points, np.array([0.0, 0.0, 1.0]), fast=True)

@@ -290,6 +290,10 @@ class Tracker:
         _ = self.forest.compact  # the kernel's layout, else built on the first frame (0.6 s here)
         markers.warmup()
         self.estimator.warmup()
+        if self._girth_estimator is not None:
+            from edgemocap import build_estimate
+
+            build_estimate.warmup()
 
     @property
     def frames_in_view(self) -> int:

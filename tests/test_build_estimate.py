@@ -113,3 +113,18 @@ class _Parts:
 def test_bad_parameters_are_config_errors(bad):
     with pytest.raises(ConfigError, match="build_estimate"):
         BuildEstimateParams(**bad)
+
+
+def test_warmup_leaves_the_fit_s_imports_to_no_frame():
+    """The torso fit's first call imported scipy.optimize (~0.3 s) inside a stream's first
+    second; `Tracker.warmup` does it before the camera opens (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    script = ("import sys\nfrom edgemocap.tracker import Tracker\nt = Tracker.load()\n"
+              "assert 'scipy.optimize' not in sys.modules, 'imported at load'\n"
+              "t.warmup()\nprint('scipy.optimize' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "True"
