@@ -153,9 +153,9 @@ def default_marker_offsets(tpose: bool = False, girth: float | None = None) -> n
     if data.get("format") != "edgemocap-marker-bias" or data.get("version") != 1:
         raise BadFileError(f"{path}: not an edgemocap-marker-bias v1 file")
     offsets = np.array([data["offsets_m"][p] for p in BODY_PARTS], dtype=np.float64)
+    if girth is not None and not (np.isfinite(girth) and girth > 0):
+        raise ValueError(f"girth must be a positive number, got {girth!r}")
     if girth is not None and not tpose and "girth_slope_m" in data:
-        if not (np.isfinite(girth) and girth > 0):
-            raise ValueError(f"girth must be a positive number, got {girth!r}")
         slope = np.array([data["girth_slope_m"][p] for p in BODY_PARTS], dtype=np.float64)
         offsets += slope * max(float(girth) - float(data["girth_reference"]), 0.0)
     return offsets

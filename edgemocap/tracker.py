@@ -257,6 +257,8 @@ class Tracker:
         from edgemocap.markerset import default_marker_offsets
 
         heading = self.estimator.predicted_heading()
+        if heading is None:  # not tracking (the pose came from no history)
+            return
         girth = self._girth_estimator.offer(obs, intrinsics, pose, heading)
         if girth is None or abs(girth - 1.0) < self.options.build_estimate.min_change:
             return

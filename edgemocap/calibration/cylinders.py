@@ -81,8 +81,9 @@ class EllipticCylinder:
 def _robust_gauss_newton(residual, x0, lower, upper, f_scale: float, iterations: int = 12):
     """`least_squares(residual, x0, loss="soft_l1", f_scale, bounds)` for a few parameters,
     as iteratively reweighted Gauss-Newton with a forward-difference Jacobian and the step
-    clipped to the bounds: ~0.3 ms against scipy's ~4 ms of call overhead (the tracker's
-    girth estimate fits a torso a dozen times per stream, `edgemocap.build_estimate`)."""
+    clipped to the bounds: 1.8-2.7 ms per torso against scipy's ~6 ms, most of which is its
+    call overhead (the tracker's girth estimate fits a torso a dozen times per stream,
+    `edgemocap.build_estimate`)."""
     x = np.asarray(x0, dtype=np.float64).copy()
     lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
     eps = 1e-6
@@ -110,7 +111,8 @@ def fit_elliptic_cylinder(points: np.ndarray, view: np.ndarray, tolerance: float
     in the cross-section plane (x across, z along the view) the ellipse (centre, a, b) is a
     robust least-squares fit of the points' normalised radius to 1. Only the front half is
     seen, so the depth semi-axis is the weaker estimate (prior: 0.7 of the width). fast: the
-    fit by `_robust_gauss_newton` instead of scipy's least_squares (half-widths within ~1%)."""
+    fit by `_robust_gauss_newton` instead of scipy's least_squares (half-widths the same
+    within 0.01% on 240 tracked torsos, within 1% on synthetic ones with stray points)."""
     points = np.asarray(points, dtype=np.float64)
     if points.shape[0] < 50:
         return None
