@@ -50,7 +50,7 @@ class BuildEstimateParams:
     # the estimate's own scatter (mean absolute error 0.086 on tuning): a smaller change is
     # not trusted. Tuning, MPJPE, renders of the default build (14 runs) / random builds (28,
     # two seeds): kept 17.72 / 27.63 mm; 0.04: 18.36 / 24.33; 0.08: 18.22 / 24.20; 0.12:
-    # 17.72 / 24.28
+    # 17.72 / 24.28 (the first from the same runs: every estimate read within 0.11 of 1)
     min_change: float = 0.12
     min_points: int = 80  # torso points a fit needs (stride-4 grid: ~400 at 3 m)
     max_points: int = 200  # every n-th point beyond (the fit's time goes with the points)
