@@ -31,7 +31,6 @@ import numpy as np
 from edgemocap.body.model import REFERENCE_HEIGHT_M
 from edgemocap.calibration.build import GIRTH_RANGE, TORSO_HALF_WIDTH_PER_SIZE
 from edgemocap.errors import ConfigError
-from edgemocap.frames import PART_INDEX
 
 TORSO_HALF_WIDTH_IN_MOTION = 1.03 * TORSO_HALF_WIDTH_PER_SIZE  # m at girth 1, size 1
 
@@ -81,8 +80,8 @@ class GirthEstimator:
     def done(self) -> bool:
         return self.girth is not None
 
-    def offer(self, obs, intrinsics, pose: np.ndarray, heading: float) -> float | None:
-        """One tracked frame: its observation (`Tracker.last_observation`), camera, the world
+    def offer(self, obs, frame, pose: np.ndarray, heading: float) -> float | None:
+        """One tracked frame: its observation (`Tracker.last_observation`), the frame, the world
         pose and its heading (radians about +Y, 0 facing +Z, the camera's side). Returns the
         girth on the frame that decides it, else None."""
         if self.done or obs.parts is None:
@@ -96,7 +95,7 @@ class GirthEstimator:
         self.facing_frames += 1
         if (self.facing_frames - 1) % self.params.every:
             return None
-        fit = torso_fit(obs, intrinsics, self.params.min_points, self.params.max_points)
+        fit = torso_fit(obs, frame, self.params.min_points, self.params.max_points)
         if fit is None:
             return None
         self.half_widths.append(fit.half_width)
@@ -107,26 +106,18 @@ class GirthEstimator:
         return self.girth
 
 
-def torso_fit(obs, intrinsics, min_points: int = 80, max_points: int = 200):
-    """The elliptic cylinder through the torso's points of one observation (world frame;
-    pixels whose most probable part is the torso at over 0.5; every n-th of them beyond
-    max_points), or None with too few."""
+def torso_fit(obs, frame, min_points: int = 80, max_points: int = 200):
+    """The elliptic cylinder through the torso's points of one observation (world frame, as
+    calibration takes them: `capture.part_points`; every n-th of them beyond max_points), or
+    None with too few."""
+    from edgemocap.calibration.capture import part_points
     from edgemocap.calibration.cylinders import fit_elliptic_cylinder
 
-    parts = obs.parts
-    probs = parts.probs
-    sure = (np.argmax(probs, axis=1) == PART_INDEX["torso"]) & (probs.max(axis=1) > 0.5)
-    rows, cols = parts.rows[sure], parts.cols[sure]
-    z = obs.depth[rows, cols].astype(np.float64)
-    ok = z > 0
-    if np.count_nonzero(ok) < min_points:
-        return None
-    step = max(1, -(-int(np.count_nonzero(ok)) // max_points))
-    rows, cols, z = rows[ok][::step], cols[ok][::step], z[ok][::step]
-    cam = np.stack([(cols - intrinsics.cx) / intrinsics.fx * z,
-                    (rows - intrinsics.cy) / intrinsics.fy * z, z], axis=1)
     world = obs.segmentation.world_from_camera
-    points = cam @ world[:3, :3].T + world[:3, 3]
+    points = part_points(obs, frame, world)["torso"]
+    if points.shape[0] < min_points:
+        return None
+    points = points[::max(1, -(-points.shape[0] // max_points))]
     return fit_elliptic_cylinder(points, points.mean(axis=0) - world[:3, 3], fast=True)
 
 

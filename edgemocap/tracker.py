@@ -251,7 +251,7 @@ class Tracker:
         self.estimator.set_build(marker_offsets, body_shape)
         self._depth_check = None  # rendered with the build: made again for the next frame
 
-    def _estimate_build(self, obs: Observation, intrinsics, pose) -> None:
+    def _estimate_build(self, obs: Observation, frame: DepthFrame, pose) -> None:
         """Offer a tracked frame to the girth estimate; take the build once it is made."""
         from edgemocap.body.model import BodyShape
         from edgemocap.markerset import default_marker_offsets
@@ -259,7 +259,7 @@ class Tracker:
         heading = self.estimator.predicted_heading()
         if heading is None:  # not tracking (the pose came from no history)
             return
-        girth = self._girth_estimator.offer(obs, intrinsics, pose, heading)
+        girth = self._girth_estimator.offer(obs, frame, pose, heading)
         if girth is None or abs(girth - 1.0) < self.options.build_estimate.min_change:
             return
         given = self._given_build[0]
@@ -581,7 +581,7 @@ class Tracker:
             timings["solve"] += (time.perf_counter() - t_check) * 1e3
         if estimate.ok and self._girth_estimator is not None and not self._girth_estimator.done:
             t_build = time.perf_counter()  # counted as solve time too (a few fits per stream)
-            self._estimate_build(obs, frame.intrinsics, estimate.pose)
+            self._estimate_build(obs, frame, estimate.pose)
             timings["solve"] += (time.perf_counter() - t_build) * 1e3
         timings["total"] = labelled.ms + (time.perf_counter() - t_start) * 1e3
         if not estimate.ok:

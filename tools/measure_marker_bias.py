@@ -228,8 +228,8 @@ def girth_slopes(offsets, girths):
     (15, 3) m per unit girth, the sequences' mean girth, and the slopes' standard errors."""
     slope = np.zeros((len(BODY_PARTS), 3))
     stderr = np.zeros((len(BODY_PARTS), 3))
-    every = np.array([g for part in girths for _n, g in part])
-    reference = float(np.mean(np.unique(every))) if every.size else 1.0
+    by_sequence = {n: g for part in girths for n, g in part}  # each sequence's performer
+    reference = float(np.mean(list(by_sequence.values()))) if by_sequence else 1.0
     for k, (o, tags) in enumerate(zip(offsets, girths)):
         o, tags = np.asarray(o).reshape(-1, 3), np.asarray(tags).reshape(-1, 2)
         seqs = np.unique(tags[:, 0])
@@ -252,15 +252,15 @@ def _boundary_errors(obs, frame, skel, fk, cam, errors) -> None:
     from edgemocap.calibration.capture import (
         BOUNDARY_KINDS,
         _arm_axis,
-        _part_points,
         head_top,
         joint_boundaries,
+        part_points,
         side_free,
     )
     from edgemocap.calibration.fit import SCALP_M
 
     world = obs.segmentation.world_from_camera
-    pts = _part_points(obs, frame, world)
+    pts = part_points(obs, frame, world)
     measured = joint_boundaries(pts)
     axis = _arm_axis(pts)
     cw = cam.camera_from_world

@@ -49,7 +49,7 @@ def _cut_off(obs) -> str | None:
     return None
 
 
-def _part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
+def part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
     """World points of each part (argmax label with probability > 0.5)."""
     parts = obs.parts
     intr = frame.intrinsics
@@ -120,7 +120,7 @@ def _arm_axis(points: dict):
 
 
 def joint_boundaries(points: dict) -> dict:
-    """{bone: value} for one frame's part points (`_part_points`): heights (m above the floor)
+    """{bone: value} for one frame's part points (`part_points`): heights (m above the floor)
     for "height" rows; for "span" rows the position along the arm line (`_arm_axis`, world
     origin) counted outwards: + towards the left for l bones, towards the right for r bones."""
     out = {}
@@ -227,7 +227,7 @@ def calibrate(frames: Iterable[DepthFrame], tracker, timeout_s: float = 60.0,
     present = np.stack([o.markers_world.present for _, o in window])
     first_frame, first = window[0]
     world_from_camera = first.segmentation.world_from_camera
-    frame_points = [_part_points(o, f, o.segmentation.world_from_camera) for f, o in window]
+    frame_points = [part_points(o, f, o.segmentation.world_from_camera) for f, o in window]
     points = frame_points[0]  # the cylinders and the arm line come from the first frame
     per_frame = [joint_boundaries(p) for p in frame_points]
     axis = _arm_axis(points)
