@@ -51,7 +51,7 @@ sinks also want.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -118,26 +118,49 @@ class KnnResult:
 def prepare_database(db_markers, db_angles) -> KnnDatabase:
     """db_markers (N, 15, 3) metres of the canonical poses; db_angles (N, 30) body angles or
     (N, 36) full poses (the body angles are taken)."""
-    markers = np.asarray(db_markers, dtype=np.float64)
-    if markers.ndim != 3 or markers.shape[1:] != (N_PARTS, 3):
-        raise ValueError(f"db_markers must be (N, {N_PARTS}, 3), got {markers.shape}")
+    markers = _checked_markers(db_markers)
     angles = np.asarray(db_angles)
     if angles.ndim == 2 and angles.shape[1] == N_DOF:
         angles = angles[:, BODY_ANGLES]
     if angles.shape != (markers.shape[0], N_BODY):
         raise ValueError(f"db_angles must be (N, {N_BODY}) or (N, {N_DOF}), got {angles.shape}")
-    if not np.isfinite(markers).all() or not np.isfinite(angles).all():
-        raise ValueError("db_markers and db_angles must be finite")
-    centroids = markers.mean(axis=1)
-    aos = np.ascontiguousarray(markers - centroids[:, None, :], dtype=np.float32)
-    soa = np.ascontiguousarray(aos.transpose(1, 2, 0))
+    if not np.isfinite(angles).all():
+        raise ValueError("db_angles must be finite")
     angles32 = np.ascontiguousarray(angles, dtype=np.float32)
     a64 = angles32.astype(np.float64)
     centred = a64 - a64.mean(axis=0)
     _, vecs = np.linalg.eigh(centred.T @ centred)
     basis = np.ascontiguousarray(vecs[:, ::-1][:, :N_ANGLE_PROJ])
     proj = np.ascontiguousarray((a64 @ basis).T, dtype=np.float32)
-    return KnnDatabase(soa, aos, np.ascontiguousarray(centroids), angles32, basis, proj)
+    return KnnDatabase(*_marker_layouts(markers), angles32, basis, proj)
+
+
+def with_markers(db: KnnDatabase, db_markers) -> KnnDatabase:
+    """`db` with the same poses' markers placed anew (another build's marker offsets): the
+    angle layouts are kept (`prepare_database` again would redo them, ~10 ms)."""
+    markers = _checked_markers(db_markers)
+    if markers.shape[0] != db.n_poses:
+        raise ValueError(f"db_markers must have the database's {db.n_poses} poses, "
+                         f"got {markers.shape[0]}")
+    soa, aos, centroids = _marker_layouts(markers)
+    return replace(db, markers_soa=soa, markers_aos=aos, centroids=centroids)
+
+
+def _checked_markers(db_markers) -> np.ndarray:
+    markers = np.asarray(db_markers, dtype=np.float64)
+    if markers.ndim != 3 or markers.shape[1:] != (N_PARTS, 3):
+        raise ValueError(f"db_markers must be (N, {N_PARTS}, 3), got {markers.shape}")
+    if not np.isfinite(markers).all():
+        raise ValueError("db_markers must be finite")
+    return markers
+
+
+def _marker_layouts(markers: np.ndarray):
+    """markers_soa, markers_aos, centroids of (N, 15, 3) float64 markers."""
+    centroids = markers.mean(axis=1)
+    aos = np.ascontiguousarray(markers - centroids[:, None, :], dtype=np.float32)
+    soa = np.ascontiguousarray(aos.transpose(1, 2, 0))
+    return soa, aos, np.ascontiguousarray(centroids)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -352,6 +352,7 @@ class PoseEstimator:
         self.skeleton = skeleton
         self.db_poses = np.ascontiguousarray(poses, dtype=np.float64)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
+        self.db: knn_mod.KnnDatabase | None = None
         self._build_models(marker_offsets, body_shape)
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
@@ -361,8 +362,11 @@ class PoseEstimator:
         anchors, the depth term's surface and the last pose's predicted points."""
         skeleton = self.skeleton
         kin = PointKinematics(skeleton, anchor_points(skeleton, marker_offsets))
-        markers = kin.positions(self.db_poses)
-        self.db = knn_mod.prepare_database(markers, self.db_poses)
+        markers = kin.positions(self.db_poses)  # ~45 ms for the 39,322 poses shipped
+        if self.db is None:
+            self.db = knn_mod.prepare_database(markers, self.db_poses)
+        else:  # another build (`set_build`): the same poses, their angle layouts kept
+            self.db = knn_mod.with_markers(self.db, markers)
         self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
                                  sole_points(skeleton) if self.params.floor_contacts else None,
                                  self.params.contacts.axes)
@@ -379,7 +383,8 @@ class PoseEstimator:
 
     def set_build(self, marker_offsets, body_shape) -> None:
         """Another performer's build mid-stream (`edgemocap.build_estimate`): the models
-        rebuilt for its marker offsets and body shape, the tracked history kept."""
+        rebuilt for its marker offsets and body shape, the tracked history kept (~80 ms here:
+        the database's markers posed again)."""
         self._build_models(marker_offsets, body_shape)
 
     def reset(self) -> None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from reference_knn import knn_reference
 
-from edgemocap.knn import knn_search, prepare_database
+from edgemocap.knn import knn_search, prepare_database, with_markers
 from edgemocap.markerset import anchor_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import N_DOF
@@ -79,6 +79,26 @@ def test_heading_term_prefers_matches_turned_like_the_last_poses(database):
         ref = knn_reference(db_markers, db_angles[:, 6:], obs, present, *prev, k=2,
                             heading=heading)
         np.testing.assert_array_equal(got.indices, ref[0])
+
+
+def test_markers_placed_anew_give_the_database_built_from_them(database):
+    """A build switch mid-stream (`PoseEstimator.set_build`) keeps the angle layouts and
+    replaces the markers: the result must be the database `prepare_database` builds."""
+    markers, poses = database
+    db = prepare_database(markers, poses)
+    moved = markers + np.random.default_rng(5).normal(scale=0.03, size=markers.shape)
+    switched, fresh = with_markers(db, moved), prepare_database(moved, poses)
+    for name in ("markers_soa", "markers_aos", "centroids", "angles", "angle_basis",
+                 "angle_proj"):
+        np.testing.assert_array_equal(getattr(switched, name), getattr(fresh, name), name)
+    obs = _observe(moved, 42, np.random.default_rng(1))
+    present = np.ones(15, dtype=bool)
+    np.testing.assert_array_equal(knn_search(switched, None, obs, present, k=10).indices,
+                                  knn_search(fresh, None, obs, present, k=10).indices)
+    with pytest.raises(ValueError, match="1500 poses"):
+        with_markers(db, moved[:100])
+    with pytest.raises(ValueError, match="finite"):
+        with_markers(db, np.where(np.arange(15)[None, :, None] == 3, np.nan, moved))
 
 
 def test_seed_and_blocks_do_not_change_result(database):

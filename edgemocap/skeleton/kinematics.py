@@ -49,17 +49,24 @@ class FKResult:
 
 
 @jit
-def _rot(axis, angle):
+def _turn_columns(acc, axis, angle):
+    """acc <- acc @ R_axis(angle) in place (R_x, R_y, R_z right-handed): the turn mixes only
+    the two columns other than `axis`. Written out because numba's 3x3 `@` allocates and calls
+    BLAS: with it the FK of the pose database took ~0.5 s (12 us a pose)."""
     c = np.cos(angle)
     s = np.sin(angle)
-    r = np.eye(3)
+    # columns (i, j) with R[i, i] = R[j, j] = c, R[j, i] = s, R[i, j] = -s
     if axis == 0:
-        r[1, 1] = c; r[1, 2] = -s; r[2, 1] = s; r[2, 2] = c  # noqa: E702
+        i, j = 1, 2
     elif axis == 1:
-        r[0, 0] = c; r[0, 2] = s; r[2, 0] = -s; r[2, 2] = c  # noqa: E702
+        i, j = 2, 0
     else:
-        r[0, 0] = c; r[0, 1] = -s; r[1, 0] = s; r[1, 1] = c  # noqa: E702
-    return r
+        i, j = 0, 1
+    for k in range(3):
+        a_i = acc[k, i]
+        a_j = acc[k, j]
+        acc[k, i] = a_i * c + a_j * s
+        acc[k, j] = a_j * c - a_i * s
 
 
 @jit
@@ -67,35 +74,40 @@ def _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world)
     """FK of one pose. Fills rot (B,3,3), start/end (B,3), and axis_world (B,3,3): row k is the
     world direction of bone b's rotation axis k (only meaningful where dof_index >= 0)."""
     n_bones = parents.shape[0]
+    acc = np.empty((3, 3))
     for b in range(n_bones):
         p = parents[b]
-        if p < 0:
-            parent_rot = np.eye(3)
-            for k in range(3):
-                start[b, k] = q[k]
-        else:
-            parent_rot = rot[p]
-            for k in range(3):
-                start[b, k] = end[p, k]
         c = axes[b]
         # Build W_par C Rz Ry Rx step by step, recording the axis directions on the way.
-        acc = parent_rot @ c
+        if p < 0:
+            for k in range(3):
+                start[b, k] = q[k]
+                for j in range(3):
+                    acc[k, j] = c[k, j]
+        else:
+            for k in range(3):
+                start[b, k] = end[p, k]
+                for j in range(3):
+                    acc[k, j] = (rot[p, k, 0] * c[0, j] + rot[p, k, 1] * c[1, j]
+                                 + rot[p, k, 2] * c[2, j])
         for k in range(3):
             axis_world[b, 2, k] = acc[k, 2]
         i = dof_index[b, 2]
         if i >= 0:
-            acc = acc @ _rot(2, q[i])
+            _turn_columns(acc, 2, q[i])
         for k in range(3):
             axis_world[b, 1, k] = acc[k, 1]
         i = dof_index[b, 1]
         if i >= 0:
-            acc = acc @ _rot(1, q[i])
+            _turn_columns(acc, 1, q[i])
         for k in range(3):
             axis_world[b, 0, k] = acc[k, 0]
         i = dof_index[b, 0]
         if i >= 0:
-            acc = acc @ _rot(0, q[i])
-        rot[b] = acc @ c.T
+            _turn_columns(acc, 0, q[i])
+        for k in range(3):  # rot[b] = acc C^T
+            for j in range(3):
+                rot[b, k, j] = acc[k, 0] * c[j, 0] + acc[k, 1] * c[j, 1] + acc[k, 2] * c[j, 2]
         for k in range(3):
             end[b, k] = start[b, k] + (
                 rot[b, k, 0] * offsets[b, 0] + rot[b, k, 1] * offsets[b, 1]
