@@ -8,7 +8,8 @@ does: on frames whose tracked pose faces the camera (within `facing_deg`), every
 one, an elliptic cylinder is fitted to the torso's points (`fit_elliptic_cylinder`, its fast
 solver: ~2.7 ms against scipy's ~6, half-widths the same within 0.01% on 240 tuning frames);
 after `samples` fits the median half-width over the size of the tracker's skeleton gives the
-girth, once per stream.
+girth, once per stream, and again for a person who comes back after `new_performer_after_s`
+out of view (performers taking turns while the camera streams).
 
 Measured on the tuning motions with random builds (treadmill, tracked with the default build,
 the true skeleton; 14 runs): the estimate follows the rendered girth (correlation 0.88, mean
@@ -40,7 +41,9 @@ class BuildEstimateParams:
     """enabled: estimate the girth when the tracker has no build (no calibrated actor, no
     `body_shape`). every / samples: fit the torso on every n-th facing frame, decide after
     this many fits. facing_deg: the tracked pose's heading within this of the direction to the
-    camera. min_change: an estimate closer than this to the default build (1) keeps it."""
+    camera. min_change: an estimate closer than this to the default build (1) keeps it.
+    new_performer_after_s: a person who comes back after this long out of view (no person in
+    the frames) may be another performer: the build is estimated again (0: only per stream)."""
 
     enabled: bool = True
     every: int = 3
@@ -53,6 +56,8 @@ class BuildEstimateParams:
     min_change: float = 0.12
     min_points: int = 80  # torso points a fit needs (stride-4 grid: ~400 at 3 m)
     max_points: int = 200  # every n-th point beyond (the fit's time goes with the points)
+    # performers taking turns in front of a camera that keeps streaming (a booth, a stage)
+    new_performer_after_s: float = 2.0
 
     def __post_init__(self):
         if (int(self.every) < 1 or int(self.samples) < 1 or int(self.min_points) < 50
@@ -61,6 +66,8 @@ class BuildEstimateParams:
                               "min_points >= 50, max_points >= min_points")
         if not (0.0 < self.facing_deg <= 90.0) or not (0.0 <= self.min_change < 1.0):
             raise ConfigError("build_estimate: facing_deg in (0, 90], min_change in [0, 1)")
+        if not (self.new_performer_after_s >= 0.0):
+            raise ConfigError("build_estimate: new_performer_after_s must be >= 0 seconds")
 
 
 class GirthEstimator:

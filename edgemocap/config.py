@@ -97,6 +97,10 @@ class TrackerConfig:
     actor: Path | None = field(default=None, metadata=_limits())
     forest: Path | None = field(default=None, metadata=_limits())
     database: Path | None = field(default=None, metadata=_limits())
+    # without an actor's build: estimate the performer's girth while tracking
+    # (`edgemocap.build_estimate`), and again for a person back after this long out of view
+    estimate_build: bool = field(default=True, metadata=_limits())
+    new_performer_after_s: float = field(default=2.0, metadata=_limits(lo=0.0, hi=3600.0))
 
 
 @dataclass(frozen=True)

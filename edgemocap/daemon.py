@@ -151,9 +151,13 @@ def check_frame(frame: DepthFrame) -> tuple[DepthFrame | None, str | None, bool]
 
 def load_tracker(config: TrackerConfig):
     """The real tracker. `edgemocap.tracker.Tracker` is the lead's module."""
-    from edgemocap.tracker import Tracker
+    from edgemocap.build_estimate import BuildEstimateParams
+    from edgemocap.tracker import Tracker, TrackerOptions
 
-    kwargs = {"actor_path": config.actor, "log": log.info}
+    build_estimate = BuildEstimateParams(enabled=config.estimate_build,
+                                         new_performer_after_s=config.new_performer_after_s)
+    kwargs = {"actor_path": config.actor, "log": log.info,
+              "options": TrackerOptions(build_estimate=build_estimate)}
     if config.forest is not None:
         kwargs["forest_path"] = config.forest
     if config.database is not None:

@@ -241,10 +241,30 @@ class Tracker:
         self._checks_since_init = 0
         self.last_observation: Observation | None = None  # of the last `process`
         self.estimator.reset()
-        if self._girth_estimator is not None:  # a new stream may be a new performer
-            if self._girth_estimator.done and self.body_shape is not None:
-                self._set_build(*self._given_build)
-            self._girth_estimator.reset()
+        self._person_seen_s: float | None = None  # the last frame's time with a person in it
+        self._restart_build_estimate()  # a new stream may be a new performer
+
+    def _restart_build_estimate(self) -> None:
+        """Estimate the build anew (a new stream, or a person back after an absence): the
+        given build restored if an estimate had replaced it."""
+        if self._girth_estimator is None:
+            return
+        if self._girth_estimator.done and self.body_shape is not None:
+            self._set_build(*self._given_build)
+        self._girth_estimator.reset()
+
+    def _note_person(self, timestamp_s: float) -> None:
+        """A frame with a person: after `new_performer_after_s` without one, they may be
+        another performer than the one whose build was estimated."""
+        wait = self.options.build_estimate.new_performer_after_s
+        seen, self._person_seen_s = self._person_seen_s, float(timestamp_s)
+        if (self._girth_estimator is None or seen is None or not wait
+                or timestamp_s - seen < wait):
+            return
+        if self.log and self._girth_estimator.done and self.body_shape is not None:
+            self.log(f"a person again after {timestamp_s - seen:.1f} s out of view: the "
+                     "estimated build is dropped and estimated anew")
+        self._restart_build_estimate()
 
     def _set_build(self, marker_offsets, body_shape) -> None:
         self.marker_offsets, self.body_shape = marker_offsets, body_shape
@@ -557,6 +577,7 @@ class Tracker:
             return PoseResult(frame.index, frame.timestamp_s, False,
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state="no_person")
+        self._note_person(frame.timestamp_s)
         floor_points = None
         if self.estimator.params.floor_contacts:
             floor_points = low_points(obs.depth, obs.segmentation, frame.intrinsics,

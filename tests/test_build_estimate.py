@@ -76,6 +76,40 @@ def test_the_default_build_is_kept_for_a_performer_of_that_build():
     assert tracker.body_shape is None and not told
 
 
+def _later(frames, start_s, first_index):
+    return [DepthFrame(f.depth, f.intrinsics, first_index + i, start_s + f.timestamp_s)
+            for i, f in enumerate(frames)]
+
+
+def test_a_person_back_after_an_absence_is_estimated_anew(heavy_walk):
+    """Performers taking turns while the camera streams: the heavy performer leaves, the
+    room is empty for 2.5 s, a performer of the default build walks in."""
+    scene, frames = heavy_walk
+    _, slight = _walk_frames(None, 60)
+    end = frames[-1].timestamp_s
+    empty = [DepthFrame(np.zeros_like(frames[0].depth), frames[0].intrinsics, len(frames) + i,
+                        end + (i + 1) / 30.0) for i in range(75)]
+    tracker, told = _tracker(scene)
+    for frame in frames + empty:
+        tracker.process(frame)
+    assert tracker.body_shape is not None  # the heavy performer's, kept while nobody is there
+    back = _later(slight, empty[-1].timestamp_s + 1 / 30.0, empty[-1].index + 1)
+    tracker.process(back[0])
+    assert tracker.body_shape is None and tracker._girth_estimator.girth is None
+    assert any("out of view" in line for line in told)
+    for frame in back[1:]:
+        tracker.process(frame)
+    girth = tracker._girth_estimator.girth
+    assert girth is not None and abs(girth - 1.0) < 0.1 and tracker.body_shape is None
+    # the same performer without the wait (a short gap), or with the rule off: kept
+    for options in ({}, dict(build_estimate=BuildEstimateParams(new_performer_after_s=0.0))):
+        tracker, _ = _tracker(scene, **options)
+        gap = 0.5 if not options else 60.0
+        for frame in frames + _later(slight, end + gap, len(frames)):
+            tracker.process(frame)
+        assert tracker.body_shape is not None and abs(tracker.body_shape.girth - 1.3) < 0.12
+
+
 def test_a_given_build_is_not_estimated(heavy_walk):
     scene, _frames = heavy_walk
     tracker = Tracker.load(skeleton=scene.skeleton, body_shape=BodyShape(girth=1.2))
@@ -109,7 +143,7 @@ class _Parts:
 
 @pytest.mark.parametrize("bad", [dict(every=0), dict(samples=0), dict(facing_deg=0.0),
                                  dict(min_change=1.5), dict(min_points=10),
-                                 dict(max_points=60)])
+                                 dict(max_points=60), dict(new_performer_after_s=-1.0)])
 def test_bad_parameters_are_config_errors(bad):
     with pytest.raises(ConfigError, match="build_estimate"):
         BuildEstimateParams(**bad)

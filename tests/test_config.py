@@ -83,6 +83,7 @@ def test_daemon_config_values_and_relative_paths(tmp_path):
     assert cfg.sinks.bvh is None and cfg.sinks.bvh_stream is None
     assert cfg.daemon.queue_size == 3 and cfg.daemon.status_interval_s == 5.0
     assert cfg.tracker.actor is None
+    assert cfg.tracker.estimate_build and cfg.tracker.new_performer_after_s == 2.0
     with pytest.raises(AttributeError):
         cfg.daemon.queue_size = 4  # frozen
 
@@ -104,12 +105,24 @@ def test_daemon_config_values_and_relative_paths(tmp_path):
     (GOOD.replace("queue_size = 3", "reconnect_initial_s = 5.0\nreconnect_max_s = 1.0"),
      r"reconnect_max_s: 1.0 is below reconnect_initial_s"),
     ("[source\nspec = 1", r"daemon.toml: invalid TOML"),
+    (GOOD + "\n[tracker]\nnew_performer_after_s = -1.0\n",
+     r"\[tracker\] new_performer_after_s: -1.0 is out of range"),
 ])
 def test_config_errors_name_file_key_and_line(tmp_path, text, pattern):
     path = write(tmp_path, text)
     with pytest.raises(ConfigError, match=pattern) as info:
         load_daemon_config(path)
     assert str(path) in str(info.value)
+
+
+def test_the_tracker_section_reaches_the_tracker(tmp_path):
+    from edgemocap.daemon import load_tracker
+
+    cfg = load_daemon_config(write(tmp_path, GOOD + "\n[tracker]\nestimate_build = false\n"
+                                   "new_performer_after_s = 5.0\n"))
+    assert not cfg.tracker.estimate_build and cfg.tracker.new_performer_after_s == 5.0
+    params = load_tracker(cfg.tracker).options.build_estimate
+    assert (params.enabled, params.new_performer_after_s) == (False, 5.0)
 
 
 def test_missing_config_file(tmp_path):
