@@ -615,6 +615,24 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     return KnnResult(idx, dist, yaw, translation)
 
 
+def marker_distances(db: KnnDatabase, observed, present, indices, *, alpha: float = ALPHA,
+                     sigma: float = SIGMA_M) -> np.ndarray:
+    """The markers' term of the KNN distance (alpha x Lorentzian after the rigid alignment,
+    no smoothness) of the given database rows, e.g. a search's neighbours: (len(indices),)."""
+    present = np.asarray(present, dtype=np.bool_).ravel()
+    observed = np.asarray(observed, dtype=np.float64)
+    present = present & np.isfinite(observed).all(axis=1)
+    if present.sum() < 2:
+        raise ValueError("marker_distances needs at least 2 present markers")
+    indices = np.asarray(indices, dtype=np.int64).ravel()
+    obs_c = np.where(present[:, None], observed - observed[present].mean(axis=0), 0.0)
+    out = np.empty(indices.shape[0])
+    _exact_many(db.markers_aos, db.angles, indices, obs_c, present, np.zeros(N_BODY), False,
+                np.zeros(2), False, alpha, 0.0, 2.0 * sigma * sigma, out,
+                np.empty((indices.shape[0], 6)), np.empty(0))
+    return out
+
+
 def warmup(threaded: bool = True) -> None:
     """Compile the kernels on a tiny database; threaded=False leaves out the threaded scan,
     which `knn_search` uses only for databases of `PARALLEL_MIN_POSES` or more (4 s of the
@@ -626,6 +644,7 @@ def warmup(threaded: bool = True) -> None:
     present = np.ones(N_PARTS, dtype=bool)
     present[0] = False
     knn_search(db, None, markers[0], present, k=2)
+    marker_distances(db, markers[0], present, np.arange(3))
     for parallel in (False, True) if threaded else (False,):
         knn_search(db, None, markers[0], present, k=2, parallel=parallel)
         knn_search(db, None, markers[0], present, angles[0], angles[1], k=2, seed=np.arange(4),

@@ -77,6 +77,29 @@ too, and taken when its best database match is clearly nearer (`init_mirror_rati
 seen from behind as if from the front bends its knees and elbows the wrong way, which no
 database pose does.
 
+Lower legs exchanged: seen side-on or from behind the two lower legs look alike; where they
+pass each other in a stride their labels can flip, the tracked pose follows (the far-marker
+gate does not see a change of 10-15 cm), and the limb sides (`edgemocap.limb_sides`) then
+label the pixels by that pose, so the flip stays as the legs part: held out, a walk crossing
+the room (16_16, noise seed 0) was tracked with its shins crossed for 15 frames, up to 17 cm
+off, its markers fitted within 5 cm. No database pose crosses its shins behind its thighs: on
+frames whose last pose is turned `leg_swap_turned_deg` or more from the camera, the markers
+with the two lower legs exchanged are searched (markers' term only, best pose) and taken when
+that beats the best of this frame's neighbours for the markers as labelled by
+`leg_swap_ratio` (there, with both sets' global best, 0.43-0.80 at the onsets against 0.89 and
+up on the frames tracked right).
+Chosen on the tuning motions (one seed, MPJPE mean of 14, crossing the room / turning /
+starting back to the camera / treadmill): off 31.63 / 26.98 / 30.44 / 17.72 mm; ratio 0.75
+31.63 / 27.00 / 29.45 / 17.72; 0.85 31.45 / 27.01 / 29.26 / 17.72 (the labelled set's global
+best instead of its neighbours' best: the same to the digit, one search more); searched only
+where the exchanged set already beats the labelled one among the neighbours (no search on
+most frames) 31.45 / 27.20 / 29.78; on every second turned frame 31.63 / 26.94 / 29.36. The
+45 deg gate changes none of the tuning figures (every exchange came at 78-177 deg from the
+camera) and leaves frames facing the camera without the search, which costs as much as the
+frame's own KNN search (both read the whole database): held-out walk 02_01 turning in place,
+64 of 86 frames searched, 1.7-1.9 ms each; the bench walk turning, one thread 59.3-61.9 ->
+55.3-57.5 fps (a third round 43.4, the box), pipelined 76-98 -> 53-91 (noisy).
+
 States: "init" on the first frame and after a loss (start from the best aligned database match,
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
 "lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
@@ -156,6 +179,11 @@ class EstimatorParams:
     # back start 74.8 -> 73.7 mm, turning 64.7 -> 64.8, travel and treadmill the same to the
     # last digit; the bundled walk from behind sits at 0.92 (244 mm at 0.9, tracked at 1.0).
     init_mirror_ratio: float = 1.0
+    # while tracking, the two lower-leg markers exchanged when that matches the database
+    # better (`_lower_legs_fit_better_exchanged`), on frames the last pose is turned at least
+    # leg_swap_turned_deg from the camera; 0 = never (module doc, "Lower legs exchanged")
+    leg_swap_ratio: float = 0.85
+    leg_swap_turned_deg: float = 45.0
     floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
@@ -190,7 +218,8 @@ class EstimateResult:
     neighbours: (K,) database rows found by the KNN search. side_fixes: lateral markers
     `drop_duplicate_sides` dropped this frame. far_markers: markers `drop_far_markers` left out
     this frame. mirrored: the left/right markers were swapped (`labels_mirrored`; on
-    initialisation `EstimatorParams.init_mirror_ratio`)."""
+    initialisation `EstimatorParams.init_mirror_ratio`). legs_exchanged: the two lower-leg
+    markers were exchanged (`EstimatorParams.leg_swap_ratio`)."""
 
     pose: np.ndarray
     ok: bool
@@ -204,6 +233,7 @@ class EstimateResult:
     side_fixes: int = 0
     mirrored: bool = False
     far_markers: int = 0
+    legs_exchanged: bool = False
 
 
 class EstimatorState(NamedTuple):
@@ -227,6 +257,8 @@ def _turned(points: np.ndarray, c: float, s: float) -> np.ndarray:
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
+_LOWER_LEGS_EXCHANGED = np.arange(len(BODY_PARTS))
+_LOWER_LEGS_EXCHANGED[_LOWER_LEGS] = _LOWER_LEGS[::-1]
 # rows of `PoseEstimator._prediction`: the 15 marker anchors, then the soles, then the hands
 _SOLES = [N_PARTS, N_PARTS + 1]
 _HANDS = {"l": N_PARTS + 2, "r": N_PARTS + 3}
@@ -503,11 +535,21 @@ class PoseEstimator:
             h2, h1 = self._headings
             predicted_heading = float(h1 + np.angle(np.exp(1j * (h1 - h2))))
 
+        def search(markers, seed_rows):
+            return knn_mod.knn_search(self.db, None, markers, present, prev1, prev2,
+                                      self.k_search, seed=seed_rows, heading=predicted_heading,
+                                      alpha=p.alpha, beta=p.beta if smooth else 0.0,
+                                      sigma=p.sigma_m)
+
         t0 = time.perf_counter()
-        found = knn_mod.knn_search(self.db, None, positions, present, prev1, prev2,
-                                   self.k_search, seed=seed, heading=predicted_heading,
-                                   alpha=p.alpha, beta=p.beta if smooth else 0.0,
-                                   sigma=p.sigma_m)
+        found = search(positions, seed)
+        legs_exchanged = False
+        if (tracking and p.leg_swap_ratio > 0 and present[_LOWER_LEGS].all()
+                and np.cos(self._headings[-1]) <= np.cos(np.radians(p.leg_swap_turned_deg))):
+            legs_exchanged = self._lower_legs_fit_better_exchanged(positions, present, found)
+            if legs_exchanged:  # searched again: the neighbours of the exchanged set
+                positions = positions[_LOWER_LEGS_EXCHANGED]
+                found = search(positions, found.indices)
         if not tracking and choose_mirror and p.init_mirror_ratio > 0:  # ask the database
             swapped = knn_mod.knn_search(self.db, None, positions[MIRRORED], present[MIRRORED],
                                          None, None, self.k_search, alpha=p.alpha, beta=0.0,
@@ -584,7 +626,19 @@ class PoseEstimator:
         self._last_pose = pose
         return EstimateResult(pose.copy(), True, residual, timings, n_iter,
                               "ok" if tracking else "init", model.k, model.b, found.indices,
-                              n_side_fixes, mirrored, n_far)
+                              n_side_fixes, mirrored, n_far, legs_exchanged)
+
+    def _lower_legs_fit_better_exchanged(self, positions, present, found) -> bool:
+        """Do the markers with the two lower legs exchanged match the database better (the
+        markers' term alone, best pose) than as labelled match this frame's neighbours, by
+        `leg_swap_ratio`?"""
+        p = self.params
+        labelled = knn_mod.marker_distances(self.db, positions, present, found.indices,
+                                            alpha=p.alpha, sigma=p.sigma_m).min()
+        exchanged = knn_mod.knn_search(self.db, None, positions[_LOWER_LEGS_EXCHANGED], present,
+                                       k=1, seed=found.indices, alpha=p.alpha, beta=0.0,
+                                       sigma=p.sigma_m).distances[0]
+        return exchanged < p.leg_swap_ratio * labelled
 
     def _lost(self, residual, timings, n_iter, model=None, neighbours=None) -> EstimateResult:
         self._stop_tracking()

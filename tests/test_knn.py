@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from reference_knn import knn_reference
 
-from edgemocap.knn import knn_search, prepare_database, with_markers
+from edgemocap.knn import knn_search, marker_distances, prepare_database, with_markers
 from edgemocap.markerset import anchor_points
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.skeleton.pose import N_DOF
@@ -99,6 +99,24 @@ def test_markers_placed_anew_give_the_database_built_from_them(database):
         with_markers(db, moved[:100])
     with pytest.raises(ValueError, match="finite"):
         with_markers(db, np.where(np.arange(15)[None, :, None] == 3, np.nan, moved))
+
+
+def test_marker_distances_are_the_search_s_markers_term(database):
+    markers, poses = database
+    db = prepare_database(markers, poses)
+    obs = _observe(markers, 300, np.random.default_rng(2))
+    present = np.ones(15, dtype=bool)
+    present[[2, 9]] = False
+    found = knn_search(db, None, obs, present, k=12, beta=0.0)
+    rows = found.indices[::-1]
+    np.testing.assert_allclose(marker_distances(db, obs, present, rows), found.distances[::-1],
+                               rtol=1e-9)
+    # the smoothness term is left out: the search with it ranks by more than the markers
+    smooth = knn_search(db, None, obs, present, poses[10], poses[11], k=12)
+    assert np.all(marker_distances(db, obs, present, smooth.indices)
+                  <= smooth.distances + 1e-12)
+    with pytest.raises(ValueError, match="2 present"):
+        marker_distances(db, obs, np.eye(15, dtype=bool)[0], rows)
 
 
 def test_seed_and_blocks_do_not_change_result(database):

@@ -294,3 +294,57 @@ def test_far_leg_markers_are_left_out_once_the_performer_is_in_view(setup):
     print(f"anchor error over the 8 frames: gated {1000 * gated:.0f} mm, used {1000 * used:.0f} mm")
     assert far == [2] * 8 and none == [0] * 8
     assert gated < 0.02 and gated < 0.4 * used
+
+
+def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
+    """Seen side-on the two lower legs look alike: where they pass each other their labels can
+    flip, the tracked pose follows, and the limb sides (`edgemocap.limb_sides`) then label the
+    pixels by that pose, so the flip stays as the legs part (a held-out walk crossing the
+    room: 15 frames up to 17 cm off). The bundled walk turned side-on: its lower-leg markers
+    flipped on the frame the legs pass, then given the sides the last pose predicts."""
+    from importlib import resources
+
+    from edgemocap.body.scene import prepare_motion
+    from edgemocap.frames import PART_INDEX
+    from edgemocap.posedb import load_pose_database
+
+    data = resources.files("edgemocap") / "data"
+    scene = prepare_motion(data / "demo_walk.amc", data / "demo_subject.asf", fps=30.0,
+                           max_frames=60)
+    sk, walk = scene.skeleton, scene.poses[~scene.tpose]
+    db = load_pose_database()
+    db_poses = db.poses[np.asarray(db.motions)[db.motion_id] != "cmu/02/02_01.amc"]
+    side_on = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # 90 deg about y
+    kin = PointKinematics(sk, anchor_points(sk))
+    anchors = kin.positions(walk) @ side_on.T
+    legs = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
+    apart = np.linalg.norm(anchors[:, legs[0]] - anchors[:, legs[1]], axis=1)
+    cross = 12 + int(np.argmin(apart[12:40]))  # the legs pass each other
+    assert apart[cross] < 0.15 and apart[cross + 6] > 0.3
+
+    def track(ratio):
+        est = PoseEstimator(sk, db_poses, params=EstimatorParams(leg_swap_ratio=ratio))
+        rng = np.random.default_rng(3)
+        errors, exchanged, pose = [], [], None
+        for f in range(cross + 14):
+            pos = anchors[f] + rng.normal(scale=0.01, size=(15, 3))
+            if f == cross:
+                pos[legs] = pos[legs[::-1]]
+            elif f > cross:  # the sides the last pose predicts
+                predicted = kin.positions(pose)[legs]
+                if (np.linalg.norm(pos[legs[::-1]] - predicted, axis=1).sum()
+                        < np.linalg.norm(pos[legs] - predicted, axis=1).sum()):
+                    pos[legs] = pos[legs[::-1]]
+            r = est.estimate(Markers(pos, np.ones(15, bool), np.ones(15)), frames_in_view=f + 1)
+            assert r.ok
+            pose = r.pose
+            exchanged.append(r.legs_exchanged)
+            errors.append(np.linalg.norm(kin.positions(pose)[legs] - anchors[f, legs],
+                                         axis=1).mean())
+        return np.array(errors), np.array(exchanged)
+
+    off_errors, off_exchanged = track(0.0)
+    assert not off_exchanged.any() and off_errors[cross:cross + 5].min() > 0.08  # followed
+    errors, exchanged = track(EstimatorParams().leg_swap_ratio)
+    assert exchanged[cross] and exchanged.sum() <= 2
+    assert errors.max() < 0.05, errors.round(3)
