@@ -115,6 +115,7 @@ from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.errors import ConfigError
 from edgemocap.frames import N_PARTS, PART_INDEX, Markers
+from edgemocap.markerset import LOWER_LEGS_EXCHANGED
 
 # left out of the third restart: the forest's least reliable markers (module doc)
 LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
@@ -202,14 +203,9 @@ def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
     return (markers, False), (markers, True), (without_legs, False)
 
 
-_LOWER_LEGS_SWAPPED = np.arange(N_PARTS)
-_LOWER_LEGS_SWAPPED[[PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]] = [
-    PART_INDEX["r_lower_leg"], PART_INDEX["l_lower_leg"]]
-
-
 def lower_legs_swapped(markers: Markers) -> Markers:
     """The markers with the two lower-leg markers exchanged (the leg-swap probe, module doc)."""
-    return markers.reordered(_LOWER_LEGS_SWAPPED)
+    return markers.reordered(LOWER_LEGS_EXCHANGED)
 
 
 class DepthCheck:

@@ -83,6 +83,9 @@ def mirrored_part(part: str) -> str:
 
 # per part (BODY_PARTS order), the index of its mirror (itself for head, neck and torso)
 MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
+# per part, the part whose marker it takes with the two lower legs exchanged (the others kept)
+LOWER_LEGS_EXCHANGED = np.array([BODY_PARTS.index(mirrored_part(p)) if p.endswith("lower_leg")
+                                 else i for i, p in enumerate(BODY_PARTS)])
 
 
 def anchor_terms(part: str, blended: bool = True) -> tuple[tuple[str, float, float], ...]:

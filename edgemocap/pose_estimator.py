@@ -119,7 +119,7 @@ from edgemocap import prior as prior_mod
 from edgemocap.contacts import ContactParams, foot_contacts
 from edgemocap.depth_term import DepthTermParams, SurfaceMatcher
 from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
-from edgemocap.markerset import MIRRORED, anchor_points, sole_points
+from edgemocap.markerset import LOWER_LEGS_EXCHANGED, MIRRORED, anchor_points, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
@@ -257,8 +257,6 @@ def _turned(points: np.ndarray, c: float, s: float) -> np.ndarray:
 
 
 _LOWER_LEGS = [PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]]
-_LOWER_LEGS_EXCHANGED = np.arange(len(BODY_PARTS))
-_LOWER_LEGS_EXCHANGED[_LOWER_LEGS] = _LOWER_LEGS[::-1]
 # rows of `PoseEstimator._prediction`: the 15 marker anchors, then the soles, then the hands
 _SOLES = [N_PARTS, N_PARTS + 1]
 _HANDS = {"l": N_PARTS + 2, "r": N_PARTS + 3}
@@ -548,7 +546,7 @@ class PoseEstimator:
                 and np.cos(self._headings[-1]) <= np.cos(np.radians(p.leg_swap_turned_deg))):
             legs_exchanged = self._lower_legs_fit_better_exchanged(positions, present, found)
             if legs_exchanged:  # searched again: the neighbours of the exchanged set
-                positions = positions[_LOWER_LEGS_EXCHANGED]
+                positions = positions[LOWER_LEGS_EXCHANGED]
                 found = search(positions, found.indices)
         if not tracking and choose_mirror and p.init_mirror_ratio > 0:  # ask the database
             swapped = knn_mod.knn_search(self.db, None, positions[MIRRORED], present[MIRRORED],
@@ -635,7 +633,7 @@ class PoseEstimator:
         p = self.params
         labelled = knn_mod.marker_distances(self.db, positions, present, found.indices,
                                             alpha=p.alpha, sigma=p.sigma_m).min()
-        exchanged = knn_mod.knn_search(self.db, None, positions[_LOWER_LEGS_EXCHANGED], present,
+        exchanged = knn_mod.knn_search(self.db, None, positions[LOWER_LEGS_EXCHANGED], present,
                                        k=1, seed=found.indices, alpha=p.alpha, beta=0.0,
                                        sigma=p.sigma_m).distances[0]
         return exchanged < p.leg_swap_ratio * labelled
