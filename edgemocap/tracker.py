@@ -259,7 +259,7 @@ class Tracker:
         wait = self.options.build_estimate.new_performer_after_s
         seen, self._person_seen_s = self._person_seen_s, float(timestamp_s)
         if (self._girth_estimator is None or seen is None or not wait
-                or timestamp_s - seen < wait):
+                or not timestamp_s - seen >= wait):  # NaN times (no clock): never
             return
         if self.log and self._girth_estimator.done and self.body_shape is not None:
             self.log(f"a person again after {timestamp_s - seen:.1f} s out of view: the "

@@ -101,7 +101,7 @@ def test_a_person_back_after_an_absence_is_estimated_anew(heavy_walk):
         tracker.process(frame)
     girth = tracker._girth_estimator.girth
     assert girth is not None and abs(girth - 1.0) < 0.1 and tracker.body_shape is None
-    # the same performer without the wait (a short gap), or with the rule off: kept
+    # a gap shorter than the wait, or the rule off: the first performer's build is kept
     for options in ({}, dict(build_estimate=BuildEstimateParams(new_performer_after_s=0.0))):
         tracker, _ = _tracker(scene, **options)
         gap = 0.5 if not options else 60.0
