@@ -513,6 +513,21 @@ def _body(pose) -> np.ndarray:
     raise ValueError(f"previous poses must have {N_DOF} or {N_BODY} values, got {pose.shape}")
 
 
+def _centred_observation(observed, present, caller: str):
+    """observed (15, 3) and present (15,) checked (NaN rows not present, at least 2 present):
+    observed, present, the present markers' centroid and the markers about it (0 where
+    missing), as the distance kernels take them."""
+    present = np.asarray(present, dtype=np.bool_).ravel()
+    observed = np.asarray(observed, dtype=np.float64)
+    if observed.shape != (N_PARTS, 3) or present.shape != (N_PARTS,):
+        raise ValueError(f"observed must be ({N_PARTS}, 3) and present ({N_PARTS},)")
+    present = present & np.isfinite(observed).all(axis=1)
+    if present.sum() < 2:
+        raise ValueError(f"{caller} needs at least 2 present markers")
+    centroid = observed[present].mean(axis=0)
+    return observed, present, centroid, np.where(present[:, None], observed - centroid, 0.0)
+
+
 def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None, k: int = 50,
                *, seed=None, heading: float | None = None, alpha: float = ALPHA,
                beta: float = BETA, sigma: float = SIGMA_M,
@@ -537,13 +552,8 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
     db = db_markers if isinstance(db_markers, KnnDatabase) else prepare_database(db_markers,
                                                                                db_angles)
     n = db.n_poses
-    present = np.asarray(present, dtype=np.bool_).ravel()
-    observed = np.asarray(observed, dtype=np.float64)
-    if observed.shape != (N_PARTS, 3) or present.shape != (N_PARTS,):
-        raise ValueError(f"observed must be ({N_PARTS}, 3) and present ({N_PARTS},)")
-    present = present & np.isfinite(observed).all(axis=1)
-    if present.sum() < 2:
-        raise ValueError("knn_search needs at least 2 present markers")
+    observed, present, obs_centroid, obs_c = _centred_observation(observed, present,
+                                                                   "knn_search")
     if not alpha > 0.0 or beta < 0.0 or not sigma > 0.0:
         raise ValueError("knn_search needs alpha > 0, beta >= 0 and sigma > 0")
     k = int(k)
@@ -556,8 +566,6 @@ def knn_search(db_markers, db_angles, observed, present, prev1=None, prev2=None,
         raise ValueError("knn_search: heading must be finite")
     heading_cs = (np.array([np.cos(heading), np.sin(heading)]) if use_heading
                   else np.zeros(2))
-    obs_centroid = observed[present].mean(axis=0)
-    obs_c = np.where(present[:, None], observed - obs_centroid, 0.0)
     two_sigma2 = 2.0 * sigma * sigma
 
     threshold0 = np.inf
@@ -619,13 +627,8 @@ def marker_distances(db: KnnDatabase, observed, present, indices, *, alpha: floa
                      sigma: float = SIGMA_M) -> np.ndarray:
     """The markers' term of the KNN distance (alpha x Lorentzian after the rigid alignment,
     no smoothness) of the given database rows, e.g. a search's neighbours: (len(indices),)."""
-    present = np.asarray(present, dtype=np.bool_).ravel()
-    observed = np.asarray(observed, dtype=np.float64)
-    present = present & np.isfinite(observed).all(axis=1)
-    if present.sum() < 2:
-        raise ValueError("marker_distances needs at least 2 present markers")
+    _, present, _, obs_c = _centred_observation(observed, present, "marker_distances")
     indices = np.asarray(indices, dtype=np.int64).ravel()
-    obs_c = np.where(present[:, None], observed - observed[present].mean(axis=0), 0.0)
     out = np.empty(indices.shape[0])
     _exact_many(db.markers_aos, db.angles, indices, obs_c, present, np.zeros(N_BODY), False,
                 np.zeros(2), False, alpha, 0.0, 2.0 * sigma * sigma, out,

@@ -41,13 +41,13 @@ tracks at 70 mm against 161 with the lower legs only (tests; 86 frames, solver s
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from edgemocap._numba import jit
 from edgemocap.frames import PART_INDEX
+from edgemocap.prior import turned_more_than
 
 # the left/right parts, lower legs first (the ones relabelled on every tracked frame)
 LIMBS = ("lower_leg", "shoulder", "upper_arm", "lower_arm", "waist", "upper_leg")
@@ -116,8 +116,7 @@ def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, r
 def turned_away(heading_rad: float, params: LimbSideParams | None = None) -> bool:
     """True when a pose's heading (0 = facing the camera, `PoseEstimator.predicted_heading`)
     is more than `turned_away_deg` from the camera."""
-    params = params or LimbSideParams()
-    return math.cos(heading_rad) < math.cos(math.radians(params.turned_away_deg))
+    return turned_more_than(heading_rad, (params or LimbSideParams()).turned_away_deg)
 
 
 def assign_limb_sides(parts, depth: np.ndarray, intrinsics, limbs_camera: np.ndarray,

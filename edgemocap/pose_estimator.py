@@ -543,7 +543,7 @@ class PoseEstimator:
         found = search(positions, seed)
         legs_exchanged = False
         if (tracking and p.leg_swap_ratio > 0 and present[_LOWER_LEGS].all()
-                and np.cos(self._headings[-1]) <= np.cos(np.radians(p.leg_swap_turned_deg))):
+                and prior_mod.turned_more_than(self._headings[-1], p.leg_swap_turned_deg)):
             legs_exchanged = self._lower_legs_fit_better_exchanged(positions, present, found)
             if legs_exchanged:  # searched again: the neighbours of the exchanged set
                 positions = positions[LOWER_LEGS_EXCHANGED]

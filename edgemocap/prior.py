@@ -188,6 +188,12 @@ def heading(poses, root_axis=None) -> np.ndarray:
     return out
 
 
+def turned_more_than(heading_rad: float, degrees: float) -> bool:
+    """True when a heading (0 = facing the camera, whose side of the world is +Z) is more than
+    `degrees` from the camera: seen side-on or from behind."""
+    return float(np.cos(heading_rad)) < float(np.cos(np.radians(degrees)))
+
+
 # ---------------------------------------------------------------------------------------------
 # local linear model
 
