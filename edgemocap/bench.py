@@ -72,6 +72,7 @@ STAGE_NAMES = {"segment": "segmentation", "forest": "forest", "markers": "marker
 PIPELINE_STAGES = tuple(STAGE_NAMES)
 SCALING_SIZES = (10_000, 50_000, 200_000, 1_000_000)
 WARMUP_FRAMES = 3
+MAX_TURN_DEG_PER_S = 720.0  # two turns a second: beyond any performer
 INTERLEAVE_NOTE = ("ratios are ours / reference medians measured in the same run on the same "
                    "recorded inputs, interleaved frame by frame (alternating order); read the "
                    "ratios, absolute ms depend on the load of the shared cores")
@@ -84,7 +85,7 @@ class BenchOptions:
     forest is fitted on. reference_frames: frames (evenly spaced, the first included) the
     reference stages are timed on (the stock mean-shift and solver take ~1 s a frame).
     scaling: run the database-size / thread scaling table on `scaling_frames` frames for each
-    of `scaling_sizes`."""
+    of `scaling_sizes`. turn_deg_per_s: the walk also turns in place at this rate."""
 
     frames: int = 120
     threads: int | None = None
@@ -96,6 +97,7 @@ class BenchOptions:
     scaling_frames: int = 30
     noise: str = "kinect"
     seed: int = 1
+    turn_deg_per_s: float = 0.0
 
     def __post_init__(self):
         if self.frames < 1:
@@ -106,6 +108,9 @@ class BenchOptions:
             raise ConfigError("--reference-views must be >= 2 and --reference-frames >= 1")
         if self.scaling_frames < 2 or not self.scaling_sizes or min(self.scaling_sizes) < 100:
             raise ConfigError("--scaling-frames must be >= 2 and database sizes >= 100")
+        if not math.isfinite(self.turn_deg_per_s) or abs(self.turn_deg_per_s) > MAX_TURN_DEG_PER_S:
+            raise ConfigError(f"--turn must be within +-{MAX_TURN_DEG_PER_S:g} deg/s, "
+                              f"got {self.turn_deg_per_s}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,15 +206,20 @@ def _ratio(ours, ref) -> float:
 # the sequence
 
 
-def bench_sequence(n_frames: int, noise: str = "kinect", seed: int = 1):
-    """The bundled walk rendered in memory: (scene, [(depth, truth, t)])."""
+def bench_sequence(n_frames: int, noise: str = "kinect", seed: int = 1,
+                   turn_deg_per_s: float = 0.0):
+    """The bundled walk rendered in memory: (scene, [(depth, truth, t)]); with
+    `turn_deg_per_s` the performer also turns in place (side-on and back views cost more:
+    the lower-leg exchange's search and the depth check run on turned frames)."""
     from edgemocap.body.scene import prepare_motion, render_scene
-    from edgemocap.evaluation import frame_camera, on_treadmill
+    from edgemocap.evaluation import frame_camera, on_treadmill, turning
 
     data = resources.files("edgemocap") / "data"
     amc, asf = Path(str(data / "demo_walk.amc")), Path(str(data / "demo_subject.asf"))
     scene = on_treadmill(prepare_motion(amc, asf, fps=30.0, max_frames=n_frames))
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+    if turn_deg_per_s:
+        scene = turning(scene, turn_deg_per_s)
     frames = [(depth, truth, t) for depth, _labels, truth, t in render_scene(scene, noise, seed=seed)]
     return scene, frames
 
@@ -1057,7 +1067,8 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
     log = log or (lambda _msg: None)
     set_threads(options.threads)
     t0 = time.perf_counter()
-    scene, frames = bench_sequence(options.frames, options.noise, options.seed)
+    scene, frames = bench_sequence(options.frames, options.noise, options.seed,
+                                   options.turn_deg_per_s)
     render_s = time.perf_counter() - t0
     log(f"rendered {len(frames)} frames of the bundled walk in {render_s:.1f} s")
     renderer = renderer_speed(scene)
@@ -1080,7 +1091,10 @@ def run_bench(options: BenchOptions = BenchOptions(), log=None) -> dict:
     total_med = stages["total"]["median_ms"]
     result = {
         "benchmark": "edgemocap bench",
-        "sequence": {"motion": "CMU 02_01 walk (bundled, on a treadmill), left out of the database",
+        "sequence": {"motion": "CMU 02_01 walk (bundled, on a treadmill"
+                     + (f", turning in place at {options.turn_deg_per_s:g} deg/s"
+                        if options.turn_deg_per_s else "") + "), left out of the database",
+                     "turn_deg_per_s": options.turn_deg_per_s,
                      "frames": len(frames), "tracked": pipe["tracked"], "noise": options.noise,
                      "resolution": [scene.camera.intrinsics.width, scene.camera.intrinsics.height],
                      "stride": tracker.options.stride, "warmup_frames": WARMUP_FRAMES},

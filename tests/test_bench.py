@@ -122,3 +122,23 @@ def test_knn_agreement_allows_only_near_ties_to_swap():
     assert _same_ranking(np.array([4, 2, 9, 7]), idx, d)  # 1e-7 apart: either order
     assert not _same_ranking(np.array([9, 4, 2, 7]), idx, d)  # 1.0 against 2.0: wrong order
     assert not _same_ranking(np.array([4, 9, 2, 5]), idx, d)  # another pose
+
+
+def test_bench_turn_turns_the_walk_in_place_and_checks_its_rate():
+    from edgemocap.bench import BenchOptions, bench_sequence
+    from edgemocap.errors import ConfigError
+    from edgemocap.posedb import canonicalise
+
+    facing, facing_frames = bench_sequence(4, noise="none")
+    turned, turned_frames = bench_sequence(4, noise="none", turn_deg_per_s=90.0)
+    _, h_facing, xz_facing = canonicalise(facing.poses)
+    _, h_turned, xz_turned = canonicalise(turned.poses)
+    turn = np.degrees(np.angle(np.exp(1j * (h_turned - h_facing))))
+    np.testing.assert_allclose(turn, 90.0 * np.arange(4) / 30.0, atol=1e-6)
+    np.testing.assert_allclose(xz_turned, xz_facing)  # in place, under the same camera
+    assert np.array_equal(turned.camera.camera_from_world, facing.camera.camera_from_world)
+    assert np.array_equal(turned_frames[0][0], facing_frames[0][0])
+    assert not np.array_equal(turned_frames[3][0], facing_frames[3][0])
+    for bad in (float("nan"), 721.0, -1000.0):
+        with pytest.raises(ConfigError, match="--turn"):
+            BenchOptions(turn_deg_per_s=bad)

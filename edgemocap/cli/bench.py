@@ -1,4 +1,4 @@
-"""`edgemocap bench [--frames N] [--json] [--threads 1|2] [--scaling] [--no-reference]`.
+"""`edgemocap bench [--frames N] [--json] [--threads 1|2] [--scaling] [--no-reference] [--turn D]`.
 
 Tracks the bundled walk (rendered in memory with Kinect-like noise) after warm-up and prints
 per-stage median / 95th-percentile milliseconds, fps, memory, threads and the machine; beside
@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference-frames", type=int, default=30,
                         help="frames the reference stages are timed on, evenly spaced (default 30)")
     parser.add_argument("--noise", choices=("kinect", "none"), default="kinect")
+    parser.add_argument("--turn", type=float, default=0.0, metavar="DEG_PER_S",
+                        help="the performer also turns in place at this rate (side-on and back "
+                             "views cost more than the default facing walk); e.g. 90")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
                            reference_views=args.reference_views,
                            reference_frames=args.reference_frames, scaling=args.scaling,
                            scaling_sizes=args.scaling_sizes or SCALING_SIZES,
-                           scaling_frames=args.scaling_frames, noise=args.noise)
+                           scaling_frames=args.scaling_frames, noise=args.noise,
+                           turn_deg_per_s=args.turn)
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
