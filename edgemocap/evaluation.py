@@ -169,10 +169,14 @@ class RunResult:
     angle_err_deg: np.ndarray  # (F, 30) abs error per body DoF, NaN when not tracked
     joint_err_m: np.ndarray  # (F, 23) 3D error, NaN when not tracked
     timings_ms: dict  # stage -> list of ms
+    in_view: np.ndarray | None = None  # (F,) the true body wholly in the image (`wholly_in_view`)
 
     def summary(self) -> dict:
         ok = np.isfinite(self.joint_err_m[:, 0])
         per_joint = self.per_joint_angle_error()
+        hits = np.nan_to_num(self.joint_err_m, nan=1.0) < 0.10  # untracked frames count as misses
+        in_view = (np.ones(len(hits), bool) if self.in_view is None
+                   else np.asarray(self.in_view, bool))
         return {
             "motion": self.motion, "condition": self.condition, "frames": self.frames,
             "tracked_pct": 100.0 * self.tracked / max(1, self.frames),
@@ -180,8 +184,11 @@ class RunResult:
             "worst_joint": max(per_joint, key=per_joint.get) if per_joint else "",
             "worst_joint_deg": max(per_joint.values()) if per_joint else float("nan"),
             "mpjpe_mm": 1000 * float(np.nanmean(self.joint_err_m)) if ok.any() else float("nan"),
-            # untracked frames count as misses
-            "map10_pct": 100.0 * float(np.mean(np.nan_to_num(self.joint_err_m, nan=1.0) < 0.10)),
+            "map10_pct": 100.0 * float(np.mean(hits)),
+            # the frames where no joint of the performer is outside the image, misses included
+            "in_view_pct": 100.0 * float(np.mean(in_view)) if len(in_view) else float("nan"),
+            "map10_in_view_pct": 100.0 * float(np.mean(hits[in_view])) if in_view.any()
+            else float("nan"),
             "total_ms": float(np.median(self.timings_ms["total"])) if self.timings_ms["total"]
             else float("nan"),
             "joint_mpjpe_mm": self.per_joint_mpjpe_mm(),
@@ -202,6 +209,20 @@ class RunResult:
         if not np.isfinite(self.angle_err_deg).any():
             return {}
         return {b: float(np.nanmean(self.angle_err_deg[:, idx])) for b, idx in bones.items()}
+
+
+def wholly_in_view(joints: dict, intrinsics: CameraIntrinsics) -> bool:
+    """Do all the true joints (camera frame) lie in front of the camera and project inside the
+    image? Frames where part of the performer is outside (walking in at the edge) are scored
+    with the rest, and also apart (`RunResult.summary`'s map10_in_view_pct)."""
+    xyz = np.array([joints[n] for n in JOINT_NAMES], dtype=np.float64)
+    z = xyz[:, 2]
+    if not np.all(z > 0):
+        return False
+    u = intrinsics.fx * xyz[:, 0] / z + intrinsics.cx
+    v = intrinsics.fy * xyz[:, 1] / z + intrinsics.cy
+    return bool(np.all((u >= 0) & (u <= intrinsics.width - 1) & (v >= 0)
+                       & (v <= intrinsics.height - 1)))
 
 
 def wrap_deg(delta: np.ndarray) -> np.ndarray:
@@ -315,7 +336,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                        anchor_points(scene.skeleton, tracker.marker_offsets))
     camera_from_world = scene.camera.camera_from_world
     intrinsics = scene.camera.intrinsics
-    angle_err, joint_err = [], []
+    angle_err, joint_err, in_view = [], [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
     for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, room_around(scene),
@@ -324,6 +345,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
             anchors = true_anchors.positions(np.asarray(truth["pose"]))
             tracker.show(labels, transform_points(camera_from_world, anchors))
         result = tracker.process(DepthFrame(depth, intrinsics, index, t))
+        in_view.append(wholly_in_view(truth["joints"], intrinsics))
         for k in timings:
             timings[k].append(result.timings_ms.get(k, 0.0))
         if not result.ok:
@@ -344,7 +366,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if build == "calibrated" and body_shape is None:
         motion_name += " (calibration failed: default build)"
     return RunResult(motion_name, condition + suffix, len(scene), tracked,
-                     np.array(angle_err), np.array(joint_err), timings)
+                     np.array(angle_err), np.array(joint_err), timings, np.array(in_view, bool))
 
 
 def mean_rows(rows: list[dict]) -> list[dict]:
@@ -355,8 +377,9 @@ def mean_rows(rows: list[dict]) -> list[dict]:
     for condition in dict.fromkeys(r["condition"] for r in rows):
         mine = [r for r in rows if r["condition"] == condition]
         mean = {}
-        for k in ("tracked_pct", "angle_err_deg", "mpjpe_mm", "map10_pct", "total_ms"):
-            values = np.array([r[k] for r in mine], dtype=float)
+        for k in ("tracked_pct", "angle_err_deg", "mpjpe_mm", "map10_pct", "total_ms",
+                  "in_view_pct", "map10_in_view_pct"):
+            values = np.array([r.get(k, np.nan) for r in mine], dtype=float)
             mean[k] = float(np.mean(values[np.isfinite(values)])) if np.isfinite(values).any() \
                 else float("nan")
         out.append({"motion": f"mean of {len(mine)}", "condition": condition, "runs": len(mine),
@@ -365,7 +388,9 @@ def mean_rows(rows: list[dict]) -> list[dict]:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """The runs, then each condition's mean over them (`mean_rows`)."""
+    """The runs, then each condition's mean over them (`mean_rows`); where some frames showed
+    only part of the performer (`wholly_in_view`), a line per condition under the table gives
+    the mAP over the other frames too."""
     head = ("| motion | condition | frames | tracked % | angle err (deg) | worst joint (deg) "
             "| MPJPE (mm) | mAP@10cm % | ms/frame |")
     lines = [head, "|" + "---|" * 9]
@@ -379,6 +404,12 @@ def markdown_table(rows: list[dict]) -> str:
                      f"{m['tracked_pct']:.0f} | **{m['angle_err_deg']:.2f}** | | "
                      f"**{m['mpjpe_mm']:.1f}** | **{m['map10_pct']:.1f}** | "
                      f"{m['total_ms']:.1f} |")
+    for m in mean_rows(rows):
+        if m["in_view_pct"] < 100.0:
+            lines.append(f"\n{m['condition']}: the performer wholly in the image on "
+                         f"{m['in_view_pct']:.1f}% of the frames (runs' mean); mAP@10cm over "
+                         f"those frames {m['map10_in_view_pct']:.1f}%, over all frames "
+                         f"{m['map10_pct']:.1f}% (the table's)")
     return "\n".join(lines)
 
 

@@ -365,3 +365,32 @@ def test_a_heavy_performer_tracks_better_with_the_build_estimated_while_tracking
     print(f"heavy walk: {estimated['mpjpe_mm']:.1f} mm with the build estimated, "
           f"{fixed['mpjpe_mm']:.1f} with the default kept")
     assert estimated["mpjpe_mm"] < fixed["mpjpe_mm"] - 2.0
+
+
+def test_frames_with_part_of_the_performer_outside_the_image_are_also_scored_apart():
+    """mAP@10cm counts every frame (an untracked one is a miss); the frames where the whole
+    true body is in the image are scored apart too (walking in at the edge)."""
+    from edgemocap.evaluation import RunResult, markdown_table, wholly_in_view
+    from edgemocap.frames import CameraIntrinsics
+    from edgemocap.skeleton.joints import JOINT_NAMES
+
+    intr = CameraIntrinsics.kinect_default()
+    joints = {n: np.array([0.1 * (i % 5 - 2), 0.05 * i - 0.5, 2.5])
+              for i, n in enumerate(JOINT_NAMES)}
+    assert wholly_in_view(joints, intr)
+    off_side = dict(joints, lhand=np.array([2.0, 0.0, 2.5]))  # u = 420 px right of the centre
+    behind = dict(joints, head=np.array([0.0, 0.0, -0.1]))
+    assert not wholly_in_view(off_side, intr) and not wholly_in_view(behind, intr)
+
+    joint_err = np.full((4, 23), 0.03)
+    joint_err[0] = np.nan  # frame 0 untracked, frame 1 off by 20 cm: both outside the image
+    joint_err[1] = 0.20
+    result = RunResult("m", "all three terms", 4, 3, np.full((4, 30), 1.0), joint_err,
+                       {"total": [5.0] * 4}, np.array([False, False, True, True]))
+    s = result.summary()
+    assert s["map10_pct"] == 50.0 and s["map10_in_view_pct"] == 100.0 and s["in_view_pct"] == 50.0
+    assert "wholly in the image on 50.0% of the frames" in markdown_table([s])
+    whole = RunResult("m", "all three terms", 4, 3, np.full((4, 30), 1.0), joint_err,
+                      {"total": [5.0] * 4}).summary()  # no view flags: every frame in view
+    assert whole["map10_in_view_pct"] == whole["map10_pct"] == 50.0
+    assert "wholly in the image" not in markdown_table([whole])
