@@ -371,8 +371,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
 
 def mean_rows(rows: list[dict]) -> list[dict]:
     """One row per condition (in order of first appearance): the runs' means of tracked %,
-    angle error, MPJPE, mAP and ms/frame (errors over the runs that tracked a frame: mAP
-    counts the others as misses); frames summed; `runs` counts them."""
+    angle error, MPJPE, mAP, ms/frame and the in-view share and mAP (errors over the runs that
+    tracked a frame: mAP counts the others as misses); frames summed; `runs` counts them."""
     out = []
     for condition in dict.fromkeys(r["condition"] for r in rows):
         mine = [r for r in rows if r["condition"] == condition]
