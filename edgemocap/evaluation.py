@@ -170,6 +170,7 @@ class RunResult:
     joint_err_m: np.ndarray  # (F, 23) 3D error, NaN when not tracked
     timings_ms: dict  # stage -> list of ms
     in_view: np.ndarray | None = None  # (F,) the true body wholly in the image (`wholly_in_view`)
+    states: list | None = None  # (F,) the tracker's state per frame (`PoseResult.state`)
 
     def summary(self) -> dict:
         ok = np.isfinite(self.joint_err_m[:, 0])
@@ -192,7 +193,35 @@ class RunResult:
             "total_ms": float(np.median(self.timings_ms["total"])) if self.timings_ms["total"]
             else float("nan"),
             "joint_mpjpe_mm": self.per_joint_mpjpe_mm(),
+            "dof_angle_err_deg": self.per_dof_angle_error(),
         }
+
+    def per_dof_angle_error(self) -> dict:
+        """Mean degrees per body DoF ("bone.rx", ...; tracked frames)."""
+        if not np.isfinite(self.angle_err_deg).any():
+            return {}
+        means = np.nanmean(self.angle_err_deg, axis=0)
+        return {f"{bone}.{dof}": round(float(m), 3)
+                for (bone, dof), m in zip(POSE_DOFS[BODY_ANGLES], means)}
+
+    def frame_records(self) -> list[dict]:
+        """One dict per frame (`edgemocap eval --per-frame`): state, whole performer in view,
+        MPJPE and the worst joint (mm), mean angle error (deg); errors None when not tracked."""
+        out = []
+        for i in range(len(self.joint_err_m)):
+            err = self.joint_err_m[i]
+            tracked = bool(np.isfinite(err).all())
+            worst = int(np.argmax(err)) if tracked else None
+            out.append({
+                "motion": self.motion, "condition": self.condition, "frame": i,
+                "state": self.states[i] if self.states is not None else None,
+                "in_view": bool(self.in_view[i]) if self.in_view is not None else None,
+                "mpjpe_mm": round(1000 * float(err.mean()), 1) if tracked else None,
+                "worst_joint": JOINT_NAMES[worst] if tracked else None,
+                "worst_joint_mm": round(1000 * float(err[worst]), 1) if tracked else None,
+                "angle_err_deg": round(float(np.mean(self.angle_err_deg[i])), 2)
+                if tracked else None})
+        return out
 
     def per_joint_mpjpe_mm(self) -> dict:
         """Mean 3D error per joint (mm, tracked frames)."""
@@ -336,7 +365,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                        anchor_points(scene.skeleton, tracker.marker_offsets))
     camera_from_world = scene.camera.camera_from_world
     intrinsics = scene.camera.intrinsics
-    angle_err, joint_err, in_view = [], [], []
+    angle_err, joint_err, in_view, states = [], [], [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
     for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, room_around(scene),
@@ -346,6 +375,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
             tracker.show(labels, transform_points(camera_from_world, anchors))
         result = tracker.process(DepthFrame(depth, intrinsics, index, t))
         in_view.append(wholly_in_view(truth["joints"], intrinsics))
+        states.append(result.state)
         for k in timings:
             timings[k].append(result.timings_ms.get(k, 0.0))
         if not result.ok:
@@ -366,7 +396,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     if build == "calibrated" and body_shape is None:
         motion_name += " (calibration failed: default build)"
     return RunResult(motion_name, condition + suffix, len(scene), tracked,
-                     np.array(angle_err), np.array(joint_err), timings, np.array(in_view, bool))
+                     np.array(angle_err), np.array(joint_err), timings, np.array(in_view, bool),
+                     states)
 
 
 def mean_rows(rows: list[dict]) -> list[dict]:

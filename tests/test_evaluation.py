@@ -394,3 +394,27 @@ def test_frames_with_part_of_the_performer_outside_the_image_are_also_scored_apa
                       {"total": [5.0] * 4}).summary()  # no view flags: every frame in view
     assert whole["map10_in_view_pct"] == whole["map10_pct"] == 50.0
     assert "wholly in the image" not in markdown_table([whole])
+
+
+def test_eval_per_frame_records_and_per_dof_errors_add_up_to_the_run(tmp_path):
+    """`edgemocap eval --per-frame` writes one line per frame, whose MPJPE values average to
+    the run's; results.json's per-DoF angle errors average to its angle error."""
+    import json
+
+    from edgemocap.cli import main
+
+    out = tmp_path / "eval"
+    assert main(["eval", "--mocap", str(DATA), "--motions", "demo_walk.amc", "--frames", "5",
+                 "--experiment", "crossval", "--per-frame", "-o", str(out)]) == 0
+    (row,) = json.loads((out / "results.json").read_text())
+    frames = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert [f["frame"] for f in frames] == list(range(5))
+    assert {f["state"] for f in frames} <= {"init", "ok", "lost", "no_person"}
+    tracked = [f for f in frames if f["mpjpe_mm"] is not None]
+    assert len(tracked) == round(row["tracked_pct"] * 5 / 100) >= 4
+    assert all(f["state"] in ("init", "ok") and f["in_view"] for f in tracked)
+    assert np.mean([f["mpjpe_mm"] for f in tracked]) == pytest.approx(row["mpjpe_mm"], abs=0.1)
+    assert all(f["worst_joint_mm"] >= f["mpjpe_mm"] for f in tracked)
+    dofs = row["dof_angle_err_deg"]
+    assert len(dofs) == 30 and "lfemur.rx" in dofs
+    assert np.mean(list(dofs.values())) == pytest.approx(row["angle_err_deg"], abs=1e-3)

@@ -63,6 +63,9 @@ def add_arguments(parser) -> None:
                              "assumes")
     parser.add_argument("--no-depth-term", action="store_true",
                         help="track without fitting the depth points to the body surface")
+    parser.add_argument("--per-frame", action="store_true",
+                        help="also write OUTPUT/frames.jsonl: each frame's state, whether the "
+                             "whole performer is in the image, MPJPE, worst joint, angle error")
     parser.add_argument("--start-heading", type=float, default=0.0, metavar="DEG",
                         help="turn each performer by this much at the first frame (180: their "
                              "back to the camera), the camera framed as without it")
@@ -119,6 +122,12 @@ def run(args) -> int:
     print(table)
     (out / "results.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
+    if args.per_frame:
+        with open(out / "frames.jsonl", "w") as f:
+            for result in results:
+                for record in result.frame_records():
+                    f.write(json.dumps(record) + "\n")
+        print(f"wrote {out / 'frames.jsonl'}")
     for path in save_plots(results, out):
         print(f"wrote {path}")
     return 0
