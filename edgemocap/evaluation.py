@@ -245,11 +245,9 @@ def wholly_in_view(joints: dict, intrinsics: CameraIntrinsics) -> bool:
     image? Frames where part of the performer is outside (walking in at the edge) are scored
     with the rest, and also apart (`RunResult.summary`'s map10_in_view_pct)."""
     xyz = np.array([joints[n] for n in JOINT_NAMES], dtype=np.float64)
-    z = xyz[:, 2]
-    if not np.all(z > 0):
+    if not np.all(xyz[:, 2] > 0):
         return False
-    u = intrinsics.fx * xyz[:, 0] / z + intrinsics.cx
-    v = intrinsics.fy * xyz[:, 1] / z + intrinsics.cy
+    u, v = intrinsics.project(xyz).T
     return bool(np.all((u >= 0) & (u <= intrinsics.width - 1) & (v >= 0)
                        & (v <= intrinsics.height - 1)))
 
@@ -425,17 +423,18 @@ def markdown_table(rows: list[dict]) -> str:
     head = ("| motion | condition | frames | tracked % | angle err (deg) | worst joint (deg) "
             "| MPJPE (mm) | mAP@10cm % | ms/frame |")
     lines = [head, "|" + "---|" * 9]
+    means = mean_rows(rows)
     for r in rows:
         lines.append(f"| {r['motion']} | {r['condition']} | {r['frames']} | "
                      f"{r['tracked_pct']:.0f} | {r['angle_err_deg']:.2f} | "
                      f"{r['worst_joint']} {r['worst_joint_deg']:.1f} | {r['mpjpe_mm']:.0f} | "
                      f"{r['map10_pct']:.1f} | {r['total_ms']:.1f} |")
-    for m in mean_rows(rows):
+    for m in means:
         lines.append(f"| **{m['motion']}** | {m['condition']} | {m['frames']} | "
                      f"{m['tracked_pct']:.0f} | **{m['angle_err_deg']:.2f}** | | "
                      f"**{m['mpjpe_mm']:.1f}** | **{m['map10_pct']:.1f}** | "
                      f"{m['total_ms']:.1f} |")
-    for m in mean_rows(rows):
+    for m in means:
         if m["in_view_pct"] < 100.0:
             lines.append(f"\n{m['condition']}: the performer wholly in the image on "
                          f"{m['in_view_pct']:.1f}% of the frames (runs' mean); mAP@10cm over "

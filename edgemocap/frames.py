@@ -60,6 +60,12 @@ class CameraIntrinsics:
         width, height, focal = CAMERA_PRESETS[name]
         return CameraIntrinsics(width, height, focal, focal, (width - 1) / 2, (height - 1) / 2)
 
+    def project(self, points_camera) -> np.ndarray:
+        """Pixel coordinates (N, 2) (u, v) of camera-frame points (N, 3), z > 0."""
+        p = np.asarray(points_camera, float)
+        return np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx,
+                         self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1)
+
     def as_array(self) -> np.ndarray:
         """(fx, fy, cx, cy) as float64, the form kernels take."""
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)

@@ -79,10 +79,7 @@ class Camera:
         """Pixel coordinates (N, 2) (u, v) and depths (N,) of world points (N, 3)."""
         cam = np.asarray(points_world, float) @ self.camera_from_world[:3, :3].T
         cam = cam + self.camera_from_world[:3, 3]
-        i = self.intrinsics
-        uv = np.stack([i.fx * cam[:, 0] / cam[:, 2] + i.cx, i.fy * cam[:, 1] / cam[:, 2] + i.cy],
-                      axis=1)
-        return uv, cam[:, 2]
+        return self.intrinsics.project(cam), cam[:, 2]
 
 
 @dataclass(frozen=True)
