@@ -15,14 +15,14 @@ silhouettes, |z_observed - z_model| clipped at `clip_m`, and `clip_m` where only
 has the person; the mean is the pose's disagreement (metres). A well tracked pose scores
 3-5 cm (the body model is not the performer's shape, and its edges never match), a pose
 tracked turned round or lost 7-9 cm, the true pose 1.3-2.5 cm (tuning motions, rendered).
-Above `threshold_m` the tracker restarts the pose from the same markers three times: as
-labelled, with every left/right pair swapped (`PoseEstimator.restart`), and as labelled
+Above `threshold_m` the tracker restarts the pose from the same markers four times: as
+labelled, with every left/right pair swapped (`PoseEstimator.restart`), as labelled
 without the four leg markers (`LEG_PARTS`: the lower legs' pixels are the forest's most mixed,
 between the two legs and the thighs, and a walk towards the camera can have both lower-leg
-markers on the thighs, which folds the legs; without them the prior places the legs). It
-keeps the candidate that scores lowest if it scores below `gain` times the tracked pose's;
-else the tracked pose stays (and, with `cooldown_frames`, no restart is tried for that many
-frames).
+markers on the thighs, which folds the legs; without them the prior places the legs), and
+with the two legs exchanged, upper and lower (`LEGS_EXCHANGED`, below). It keeps the candidate
+that scores lowest if it scores below `gain` times the tracked pose's; else the tracked pose
+stays (and, with `cooldown_frames`, no restart is tried for that many frames).
 
 Chosen on the tuning motions (heldout.TUNING_MOTIONS + TUNING_MOTIONS_2, 14 x 120 frames, one
 noise seed unless said, MPJPE mm; a scratch prototype first, reproduced by this code to the last
@@ -47,6 +47,18 @@ Held out, three seeds per motion (`edgemocap eval --experiment crossval --frames
 round, 274 / 264 / 261 -> 55 / 63 / 55 mm; 16_16's turned-round seed 215 -> 71); back start
 7.09 / 60.9 / 87.7 -> 7.05 / 60.2 / 87.9. (With two restarts: the same on a treadmill and
 crossing the room, turning and back start unchanged from without.)
+
+The fourth restart, the legs exchanged: a performer entering the view side-on can have the
+near leg labelled with the far leg's side and the far leg with the near one's, thighs and
+shins alike (held-out walk 02_01 crossing the room, noise seed 0: frames 0-6 tracked with the
+feet 50-60 cm off, each on the other's place, the markers fitted; swapping every pair turns
+the arms round too, and a pose with its legs alone the wrong way round is a fine stride to the
+database). The case came from that held-out run; on the tuning motions it changes nothing
+(one seed, all four scenes the same to the last digit; three seeds, crossing the room 5.08 /
+30.9 / 88.4 -> 5.05 / 30.3 / 88.4, turning 27.2 mm both). Held out, three seeds: crossing the
+room 4.71 / 30.3 / 94.3 -> 4.56 / 28.0 / 94.9 (deg / mm / %), turning 3.99 -> 3.98 deg, the
+treadmill and the back start the same. `edgemocap bench --no-reference --turn 90`, alternated
+with three restarts (two pairs): "solve" mean 1.49 / 1.39 -> 1.43 / 1.43 ms, within the noise.
 
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
@@ -95,13 +107,14 @@ before (two pairs): "solve" 3.49 / 4.88 -> 2.66 / 4.11 ms mean.
 Cost: a check renders the body model on the small image and compares (render.py's empty-room
 path skips the room's ray cast): in `edgemocap bench` (bundled walk, no restart tried) solve
 2.01 / 2.10 against 2.08 / 2.02 ms median for the code before it, alternating runs on a slow
-stretch of the box (total 12.53 / 12.90 against 12.56 / 12.72 ms): within the noise. A
-restart is three initialisations (KNN over the whole database, local model, three solves
-each). Turning in place, restarts are tried on a quarter of the frames: tuning 03_01 at 90
-deg/s, two runs each, mean frame 18.9 / 18.6 -> 27.5 / 27.4 ms (median 12.4 / 12.0 -> 13.7 /
-14.7, 95th percentile 15.5 / 16.7 -> 36.5 / 38.5), 49_19 18.1 / 19.0 -> 23.4 / 22.5 ms (means
-include a first frame of 0.6-0.8 s); a 30 fps camera keeps up on average, and `cooldown_frames`
-trades the accuracy above for less. All of it is counted in the tracker's "solve" time.
+stretch of the box (total 12.53 / 12.90 against 12.56 / 12.72 ms): within the noise. A restart
+is four initialisations (KNN over the whole database, local model, three solves each; the costs
+below were measured with three). Turning in place, restarts are tried on a quarter of the
+frames: tuning 03_01 at 90 deg/s, two runs each, mean frame 18.9 / 18.6 -> 27.5 / 27.4 ms
+(median 12.4 / 12.0 -> 13.7 / 14.7, 95th percentile 15.5 / 16.7 -> 36.5 / 38.5), 49_19 18.1 /
+19.0 -> 23.4 / 22.5 ms (means include a first frame of 0.6-0.8 s); a 30 fps camera keeps up on
+average, and `cooldown_frames` trades the accuracy above for less. All of it is counted in the
+tracker's "solve" time.
 """
 
 from __future__ import annotations
@@ -115,7 +128,7 @@ from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.errors import ConfigError
 from edgemocap.frames import N_PARTS, PART_INDEX, Markers
-from edgemocap.markerset import LOWER_LEGS_EXCHANGED
+from edgemocap.markerset import LEGS_EXCHANGED, LOWER_LEGS_EXCHANGED
 
 # left out of the third restart: the forest's least reliable markers (module doc)
 LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
@@ -197,10 +210,12 @@ def disagreement(depth: np.ndarray, mask: np.ndarray, model_depth: np.ndarray, s
 
 def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
     """The restarts to try from a frame's markers, as (markers, swapped) for
-    `PoseEstimator.restart`: as labelled, every left/right pair swapped, and as labelled
-    without the leg markers (`LEG_PARTS`, module doc)."""
+    `PoseEstimator.restart`: as labelled, every left/right pair swapped, as labelled without
+    the leg markers (`LEG_PARTS`) and with the two legs exchanged (`LEGS_EXCHANGED`; module
+    doc)."""
     without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS, markers.confidence)
-    return (markers, False), (markers, True), (without_legs, False)
+    return ((markers, False), (markers, True), (without_legs, False),
+            (markers.reordered(LEGS_EXCHANGED), False))
 
 
 def lower_legs_swapped(markers: Markers) -> Markers:

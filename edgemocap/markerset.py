@@ -86,6 +86,9 @@ MIRRORED = np.array([BODY_PARTS.index(mirrored_part(p)) for p in BODY_PARTS])
 # per part, the part whose marker it takes with the two lower legs exchanged (the others kept)
 LOWER_LEGS_EXCHANGED = np.array([BODY_PARTS.index(mirrored_part(p)) if p.endswith("lower_leg")
                                  else i for i, p in enumerate(BODY_PARTS)])
+# the same with both legs exchanged, upper and lower (the arms and the trunk kept)
+LEGS_EXCHANGED = np.array([BODY_PARTS.index(mirrored_part(p)) if p.endswith("_leg") else i
+                           for i, p in enumerate(BODY_PARTS)])
 
 
 def anchor_terms(part: str, blended: bool = True) -> tuple[tuple[str, float, float], ...]:

@@ -8,13 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import edgemocap.tracker as tracker_module
 from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.scene import prepare_motion, render_scene
-from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement
+from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement, restart_markers
 from edgemocap.errors import ConfigError
-from edgemocap.evaluation import frame_camera
+from edgemocap.evaluation import frame_camera, turning
 from edgemocap.frames import PART_INDEX, DepthFrame
+from edgemocap.markerset import LEGS_EXCHANGED
 from edgemocap.prior import transform_root
 from edgemocap.skeleton.joints import JOINT_NAMES
 from edgemocap.tracker import Tracker, TrackerOptions
@@ -136,6 +138,51 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     assert restarts_off == 0 and restarts_on >= 1
     assert np.nanmedian(unchecked) > 0.15  # metres: turned round for good (tracked: 0.03)
     assert np.nanmedian(checked) < 0.08
+
+
+class _LegsLabelledSwapped(Tracker):
+    """A tracker whose markers have the two legs exchanged on the first `frames` frames: a
+    forest giving a side-on performer's near leg the far leg's side, as on entering the view
+    (held-out walk 02_01 crossing the room)."""
+
+    frames = 12
+
+    def _markers_of(self, labelled, timings):
+        obs = super()._markers_of(labelled, timings)
+        if labelled.frame.index < self.frames and obs.markers_world is not None:
+            obs = replace(obs, markers_world=obs.markers_world.reordered(LEGS_EXCHANGED),
+                          markers_camera=obs.markers_camera.reordered(LEGS_EXCHANGED))
+        return obs
+
+
+def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, monkeypatch):
+    """Side-on (the walk turned 90 deg to the camera's left), the legs' markers exchanged for
+    12 frames: the depth check's fourth restart, the legs exchanged back, follows the walk;
+    with only the first three restarts the pose goes wrong for most of them (measured, frames
+    1-11: 30 mm mean with it, 89 mm without)."""
+    scene = turning(walk_scene, 0.0, -90.0)
+    frames = list(render_scene(scene, "kinect", seed=5))[:12]
+    intr = scene.camera.intrinsics
+    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",))
+
+    def run():
+        tracker = _LegsLabelledSwapped.load(options=options, skeleton=scene.skeleton)
+        errors = []
+        for i, (depth, _labels, truth, t) in enumerate(frames):
+            result = tracker.process(DepthFrame(depth, intr, i, t))
+            errors.append(np.mean([np.linalg.norm(np.subtract(result.joints[n],
+                                                              truth["joints"][n]))
+                                   for n in JOINT_NAMES]) if result.ok else np.nan)
+        return np.array(errors[1:]), tracker.depth_restarts
+
+    restarted, kept = run()
+    monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:3])
+    three_only, _ = run()
+    print(f"legs exchanged: {1000 * np.nanmean(restarted):.0f} mm with the fourth restart "
+          f"({kept} kept), {1000 * np.nanmean(three_only):.0f} mm without")
+    assert kept >= 1
+    assert np.nanmean(restarted) < 0.05
+    assert np.nanmean(three_only) > 2 * np.nanmean(restarted)
 
 
 def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_scene):
