@@ -30,6 +30,7 @@ from edgemocap.body.model import BodyShape
 from edgemocap.body.render import Camera, Room, room_from_camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene, tpose_pose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
+from edgemocap.heldout import BUILDS, FEEDS
 from edgemocap.markerset import anchor_points
 from edgemocap.posedb import apply_heading, canonicalise
 from edgemocap.skeleton.joints import JOINT_NAMES, transform_points
@@ -43,7 +44,8 @@ ABLATIONS = {
     "all three terms": dict(use_prior=True, use_smoothness=True),
 }
 
-FEEDS = {"forest": "", "labels": ", true labels", "anchors": ", true markers"}
+# each feed's words in the condition's name
+FEED_SUFFIXES = {"forest": "", "labels": ", true labels", "anchors": ", true markers"}
 
 
 class TruthFedTracker(Tracker):
@@ -256,9 +258,6 @@ def wrap_deg(delta: np.ndarray) -> np.ndarray:
     return (delta + 180.0) % 360.0 - 180.0
 
 
-BUILDS = ("default", "fixed", "calibrated", "true")
-
-
 def tpose_facing_the_camera(scene: MotionScene) -> MotionScene:
     """The scene with its T-pose frames turned to face the camera, as a performer is asked to.
     The camera is placed for the motion: for the tuning kick 135_07 it stands 54 deg off the
@@ -350,8 +349,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                  limb_sides=feed == "forest", **ABLATIONS[condition])
         options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
         if build == "fixed":
-            options = replace(options, build_estimate=replace(options.build_estimate,
-                                                              enabled=False))
+            options = options.with_build_kept()
         skeleton = scene.skeleton if skeleton_mode == "true" else None
         tracker = (Tracker if feed == "forest" else TruthFedTracker).load(
             options=options, skeleton=skeleton, body_shape=body_shape)
@@ -389,7 +387,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                    for n in JOINT_NAMES]))
         if progress:
             progress(index, len(scene))
-    suffix = FEEDS[feed] + ("" if depth_term else ", no depth term")
+    suffix = FEED_SUFFIXES[feed] + ("" if depth_term else ", no depth term")
     suffix += "" if build == "default" else f", {build} build"
     if build == "calibrated" and body_shape is None:
         motion_name += " (calibration failed: default build)"

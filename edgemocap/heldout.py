@@ -1,8 +1,16 @@
-"""CMU motions held out of forest training, so accuracy figures come from unseen motions.
+"""CMU motions held out of forest training, so accuracy figures come from unseen motions, and
+the names of the evaluation's other choices (light to import: the command line lists them).
 
 The pose database keeps them (the product should know every motion); evaluations drop the
 motion under test from the database at run time (leave-one-out, as in the paper's Fig. 8).
 """
+
+# what the tracker is fed (`edgemocap.evaluation.run_motion`): the forest's output, the true
+# part labels (a perfect forest) or the true marker points (perfect markers)
+FEEDS = ("forest", "labels", "anchors")
+# the build the tracker's body model assumes: its own estimated while tracking, its own kept,
+# what calibration measures on a T-pose of the performer, the rendered one
+BUILDS = ("default", "fixed", "calibrated", "true")
 
 HELD_OUT_MOTIONS = (
     "cmu/02/02_01.amc",  # walk (also the bundled demo motion)

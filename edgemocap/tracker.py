@@ -85,6 +85,11 @@ class TrackerOptions:
     # without a build (calibration's or given), the girth measured while tracking
     build_estimate: BuildEstimateParams = BuildEstimateParams()
 
+    def with_build_kept(self) -> TrackerOptions:
+        """These options with no build estimated while tracking: the body model keeps the
+        build it is given, or its default (tools measuring the default build's tracking)."""
+        return replace(self, build_estimate=replace(self.build_estimate, enabled=False))
+
 
 @dataclass(frozen=True)
 class Observation:

@@ -116,6 +116,10 @@ def test_a_given_build_is_not_estimated(heavy_walk):
     assert tracker._girth_estimator is None
     off, _ = _tracker(scene, build_estimate=BuildEstimateParams(enabled=False))
     assert off._girth_estimator is None
+    # the tools' shorthand for it, the other options as they were
+    kept = TrackerOptions(stride=3).with_build_kept()
+    assert not kept.build_estimate.enabled and kept.stride == 3
+    assert Tracker.load(skeleton=scene.skeleton, options=kept)._girth_estimator is None
 
 
 def test_side_on_frames_are_not_measured(heavy_walk):

@@ -22,7 +22,6 @@ import numpy as np
 
 from edgemocap.body.model import BodyShape
 from edgemocap.body.scene import prepare_motion, render_scene
-from edgemocap.build_estimate import BuildEstimateParams
 from edgemocap.calibration.capture import calibrate
 from edgemocap.calibration.fit import standing_height
 from edgemocap.cli.options import add_render_camera_arguments
@@ -50,8 +49,7 @@ def track(frames, skeleton, offsets, intrinsics, motion, truth_frames, body_shap
 
     # the build as given: not estimated while tracking (`edgemocap.build_estimate`), so the
     # columns without a build keep the body model's default
-    options = TrackerOptions(exclude_motions=(motion,),
-                             build_estimate=BuildEstimateParams(enabled=False))
+    options = TrackerOptions(exclude_motions=(motion,)).with_build_kept()
     tracker = Tracker(skeleton, load_forest(default_forest_path()), load_pose_database(),
                       offsets, options, body_shape=body_shape)
     errors = []

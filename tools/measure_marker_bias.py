@@ -37,7 +37,6 @@ import numpy as np
 from edgemocap.body.model import BodyModel, BodyShape
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.sensor import SensorModel
-from edgemocap.build_estimate import BuildEstimateParams
 from edgemocap.forest.views import ViewRanges, random_performer, tpose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS
@@ -74,8 +73,7 @@ def main(argv=None):
     names = np.asarray(db.motions)[db.motion_id]
     allowed = np.flatnonzero(~np.isin(names, HELD_OUT_MOTIONS))
     # the table is of the default build's tracking: no build estimated mid-sequence
-    tracker = Tracker.load(options=TrackerOptions(
-        build_estimate=BuildEstimateParams(enabled=False)))
+    tracker = Tracker.load(options=TrackerOptions().with_build_kept())
     tracker.warmup()
     intr = CameraIntrinsics.kinect_default()
     sensor = SensorModel.kinect(seed=args.seed)

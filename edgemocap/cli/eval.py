@@ -24,6 +24,7 @@ from pathlib import Path
 
 from edgemocap.cli.options import add_render_camera_arguments
 from edgemocap.errors import BadFileError
+from edgemocap.heldout import BUILDS, FEEDS
 
 DEFAULT_MOCAP = Path(__file__).resolve().parents[3] / "shared" / "mocap"
 
@@ -36,7 +37,7 @@ def add_arguments(parser) -> None:
                         help="motions relative to the data folder (default: the held-out set)")
     parser.add_argument("--frames", type=int, default=150, help="frames per motion (30 fps)")
     parser.add_argument("-o", "--output", default="eval-results")
-    parser.add_argument("--feed", choices=("forest", "labels", "anchors"), default="forest",
+    parser.add_argument("--feed", choices=FEEDS, default="forest",
                         help="split the error between the stages: feed the tracker the true part "
                              "labels (a perfect forest) or the true marker points (perfect "
                              "markers) instead of the forest's output")
@@ -51,7 +52,7 @@ def add_arguments(parser) -> None:
                              "over all runs: single runs of a performer crossing the room or "
                              "turning swing by tens of mm with the noise alone")
     add_render_camera_arguments(parser)
-    parser.add_argument("--build", choices=("default", "fixed", "calibrated", "true"),
+    parser.add_argument("--build", choices=BUILDS,
                         default="default",
                         help="the build the tracker's body model assumes: its own, estimated "
                              "while tracking (default), its own kept (fixed), what calibration "
