@@ -156,7 +156,7 @@ class _LegsLabelledSwapped(Tracker):
 
 
 def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, monkeypatch):
-    """Side-on (the walk turned 90 deg to the camera's left), the legs' markers exchanged for
+    """Side-on (the walk turned by -90 deg, `evaluation.turning`), the legs' markers exchanged for
     12 frames: the depth check's fourth restart, the legs exchanged back, follows the walk;
     with only the first three restarts the pose goes wrong for most of them (measured, frames
     1-11: 30 mm mean with it, 89 mm without)."""
