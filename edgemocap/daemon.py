@@ -54,8 +54,18 @@ from edgemocap.frames import DepthFrame, PoseResult
 log = logging.getLogger("edgemocap.daemon")
 
 _END = object()  # end of stream marker in the frame queue
-LOG_FIRST_FAULTS = 5  # per kind: log the first few in full, then every LOG_EVERY-th
-LOG_EVERY = 100
+LOG_FIRST_FAULTS = 5  # per kind: log the first few in full, then only the 10th, 100th, ...
+
+
+def fault_is_logged(n: int) -> bool:
+    """Is the n-th fault of a kind logged? The first `LOG_FIRST_FAULTS`, then every power of
+    ten: a fault on every frame (a VMC receiver not started yet, at 130 fps) would otherwise
+    fill the log for as long as it lasts; the status line carries the running counts."""
+    if n <= LOG_FIRST_FAULTS:
+        return True
+    while n % 10 == 0:
+        n //= 10
+    return n == 1
 
 
 class FrameQueue:
@@ -255,7 +265,7 @@ class Daemon:
         with self._lock:  # the worker and the labelling thread both report
             self._fault_counts[kind] += 1
             n = self._fault_counts[kind]
-        if n <= LOG_FIRST_FAULTS or n % LOG_EVERY == 0:
+        if fault_is_logged(n):
             suffix = f" ({n} so far)" if n > 1 else ""
             log.warning(f"{kind}: {message}{suffix}", *args)
 

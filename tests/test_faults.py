@@ -268,8 +268,10 @@ def test_bvh_stream_port_taken_and_client_gone(tmp_path, skeleton, caplog):
     assert "sink bvh_stream disabled" in caplog.text
 
 
-def test_a_sink_that_always_fails(tmp_path, skeleton):
-    from edgemocap.daemon import build_sinks
+def test_a_sink_that_always_fails(tmp_path, skeleton, caplog):
+    """Every frame still reaches the other sinks; the failures are counted, and logged in
+    full only at first and then at the 10th, 100th, ... (the status line has the counts)."""
+    from edgemocap.daemon import build_sinks, fault_is_logged
 
     class Broken:
         name = "broken"
@@ -286,9 +288,14 @@ def test_a_sink_that_always_fails(tmp_path, skeleton):
     d = Daemon(make_config(tmp_path), tracker_factory=lambda _cfg: FakeTracker(skeleton),
                source_factory=lambda: ScriptedSource([frame(i) for i in range(12)]),
                sink_factory=lambda cfg, skel, fps: [Broken(), *build_sinks(cfg, skel, fps)])
-    stats = d.run()
+    with caplog.at_level(logging.WARNING, logger="edgemocap.daemon"):
+        stats = d.run()
     assert stats.sink_faults == {"broken": 12}
     assert [r["frame"] for r in records(tmp_path)] == list(range(12))
+    logged = [r.getMessage() for r in caplog.records if "sink broken" in r.getMessage()]
+    assert len(logged) == 6 and logged[-1].endswith("(10 so far)"), logged
+    assert [n for n in range(1, 20001) if fault_is_logged(n)] == [1, 2, 3, 4, 5, 10, 100, 1000,
+                                                                   10000]
 
 
 class TwoHalfTracker(FakeTracker):
