@@ -14,7 +14,7 @@ previous pose predicts farther away is dropped (`drop_duplicate_sides`): a wrong
 costs the solver more than a missing one.
 
 Far markers: while tracking, markers farther than `marker_gate_m` (25 cm) from where the last
-pose puts them are left out for the frame, if no more than `marker_gate_max` (4) are
+pose puts them are left out for the frame, if no more than `marker_gate_max` (6) are
 (`drop_far_markers`; more, and it is the last pose that is off, not they, and all are kept).
 These are the forest's worst mistakes: a kick's raised shin labelled head and arms leaves the
 lower-leg marker on the standing leg, and such a marker skews the KNN's rigid alignment, a
@@ -32,6 +32,15 @@ after 30 frames 37.8 / 64.4 / 66.1 / 59.0. Held out (7 motions x 3 seeds, `edgem
 entering the view kept a poor first pose: 02_01 108 -> 271, 16_16 75 -> 194 mm in single
 runs), after 10 frames clear of the edges 78.0; all four scenes with it (README) 33.0 / 52.2 /
 78.8 / 63.2 -> 32.6 / 49.6 / 78.0 / 62.1 mm, angles and mAP better in all four too.
+`marker_gate_max` 6, not 4 as first chosen (before the depth check): in a spinning kick
+(tuning 135_07 turning) five markers go wrong at once as the leg comes up (the raised leg
+labelled arm and shoulder), all five were kept, the pose followed them and was 200-340 mm off
+for ten frames. Tuning, three seeds (deg / mm / %, treadmill / crossing the room / turning /
+back start), 4 -> 6: 3.87 / 18.0 / 98.1 -> 3.85 / 17.7 / 98.2, 5.05 / 30.3 / 88.4 -> 5.05 /
+30.3 / 88.5, 4.74 / 27.2 / 95.8 -> 4.65 / 26.0 / 96.1, 5.03 / 28.3 / 95.6 -> 5.02 / 28.0 /
+95.7; no limit at all (15) the same but the back start 27.9 / 95.8; 5 (one seed) half way.
+Held out (three seeds, the README's ten rows) the same to the last digit: no held-out run has
+five or six far markers at once.
 Earlier variants (single seeds, tuning, before the in-view rule): gates of 0.18 / 0.35 m 38.1 /
 60.6 / 59.9 / 56.5 and 37.3 / 60.5 / 60.1 / 59.1 mm against 37.0 / 57.2 / 59.6 / 60.1 at 0.25;
 not kept: a marker far for more
@@ -165,7 +174,7 @@ class EstimatorParams:
     side_duplicate_m: float = 0.06
     # far markers left out while tracking (module doc, `drop_far_markers`); 0 m = never
     marker_gate_m: float = 0.25
-    marker_gate_max: int = 4
+    marker_gate_max: int = 6
     marker_gate_in_view: int = 10
     # the KNN's smoothness term covers the root heading too (`knn.knn_search`'s heading)
     heading_continuity: bool = True

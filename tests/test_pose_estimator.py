@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from mocap_fixtures import HELD_OUT, database, motion, require_cmu, subject
 
-from edgemocap.frames import Markers
+from edgemocap.frames import PART_INDEX, Markers
 from edgemocap.markerset import anchor_points
 from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
 from edgemocap.skeleton.kinematics import PointKinematics
@@ -219,7 +219,6 @@ def test_a_first_frame_seen_from_behind_is_initialised_facing_away(setup):
 def test_predicted_limbs_run_through_the_solver_points_of_the_last_pose(setup):
     """`predicted_limbs`: the lower leg from the upper-leg anchor through the lower-leg anchor
     to the sole; the lower arm ends at the hand (the hand bone's far end)."""
-    from edgemocap.frames import PART_INDEX
     from edgemocap.limb_sides import LIMBS
     from edgemocap.skeleton.kinematics import forward_kinematics
 
@@ -294,6 +293,38 @@ def test_far_leg_markers_are_left_out_once_the_performer_is_in_view(setup):
     print(f"anchor error over the 8 frames: gated {1000 * gated:.0f} mm, used {1000 * used:.0f} mm")
     assert far == [2] * 8 and none == [0] * 8
     assert gated < 0.02 and gated < 0.4 * used
+
+
+def test_five_far_markers_at_once_are_still_left_out(setup):
+    """A spinning kick's raised leg labelled arm and shoulder: five markers 60 cm off at once
+    for 8 frames. Up to `marker_gate_max` (6) far markers are left out, so the pose stays on
+    the walk; with the first choice of 4 all five are kept and pull it off (measured: mean
+    anchor error 20 mm gated, 81 mm kept)."""
+    sk, db_poses, truth, anchors = setup
+    kin = PointKinematics(sk, anchor_points(sk))
+    wrong = [PART_INDEX[p] for p in ("l_shoulder", "l_upper_arm", "l_lower_arm",
+                                     "l_lower_leg", "r_lower_leg")]
+
+    def run(params):
+        est = PoseEstimator(sk, db_poses, params=params)
+        errors, far = [], []
+        for f, m in enumerate(_frames(anchors[:28], 4, n_missing=0)):
+            if f >= 20:
+                pos = m.positions.copy()
+                pos[wrong] += [0.0, 0.3, 0.52]  # up and forward, 60 cm
+                m = Markers(pos, m.present, m.confidence)
+            r = est.estimate(m, frames_in_view=100)
+            if f >= 20:
+                errors.append(np.linalg.norm(kin.positions(r.pose) - anchors[f], axis=1).mean()
+                              if r.ok else np.inf)
+                far.append(r.far_markers)
+        return float(np.mean(errors)), far
+
+    gated, far = run(EstimatorParams())
+    kept, none = run(EstimatorParams(marker_gate_max=4))
+    print(f"five far markers: anchor error {1000 * gated:.0f} mm gated, {1000 * kept:.0f} mm kept")
+    assert far == [5] * 8 and none == [0] * 8
+    assert gated < 0.025 and gated < 0.5 * kept
 
 
 def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
