@@ -60,6 +60,13 @@ room 4.71 / 30.3 / 94.3 -> 4.56 / 28.0 / 94.9 (deg / mm / %), turning 3.99 -> 3.
 treadmill and the back start the same. `edgemocap bench --no-reference --turn 90`, alternated
 with three restarts (two pairs): "solve" mean 1.49 / 1.39 -> 1.43 / 1.43 ms, within the noise.
 
+Re-tried after the fourth restart and the far-marker gate's six (tuning, one seed, treadmill /
+crossing the room / turning / back start, mm): `threshold_m` 0.04 17.6 / 31.6 / 26.2 / 27.8 ->
+17.2 / 31.0 / 25.7 / 27.3, better in all four, but restarts are then tried on about half the
+turned frames (measured at 0.04 before: 54%, against 25% at 0.05), four initialisations each,
+which the 120 fps target cannot pay for on the box's slow stretches; not shipped, the lever
+if speed is to spare. 0.06 and `gain` 0.9 within 0.3 mm.
+
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
 markers themselves are wrong (a fast run seen from behind, tuning 127_31: 8-9 cm for the

@@ -41,6 +41,10 @@ back start), 4 -> 6: 3.87 / 18.0 / 98.1 -> 3.85 / 17.7 / 98.2, 5.05 / 30.3 / 88.
 95.7; no limit at all (15) the same but the back start 27.9 / 95.8; 5 (one seed) half way.
 Held out (three seeds, the README's ten rows) the same to the last digit: no held-out run has
 five or six far markers at once.
+Re-tried with it, not kept: `marker_gate_m` 0.20 (one seed all four better, 31.6 / 26.2 / 27.8
+-> 30.7 / 25.4 / 26.7 mm crossing the room / turning / back start; three seeds mixed: 17.7 ->
+18.1 treadmill, 26.0 -> 26.9 turning, 30.3 -> 29.7 and 28.0 -> 27.3 the others); 0.15 (one seed,
+treadmill 17.6 -> 18.7); 0.30 worse in three scenes; `marker_gate_in_view` 5 / 15 within 0.3 mm.
 Earlier variants (single seeds, tuning, before the in-view rule): gates of 0.18 / 0.35 m 38.1 /
 60.6 / 59.9 / 56.5 and 37.3 / 60.5 / 60.1 / 59.1 mm against 37.0 / 57.2 / 59.6 / 60.1 at 0.25;
 not kept: a marker far for more
