@@ -146,7 +146,9 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     a turn, 62 and 70 mm: the way back round is where the sides are lost). Without the depth
     check, which restarts the lower-legs-only run as well (67 mm, and 67 with all limbs).
     With the depth term (`edgemocap.depth_term`): 13 mm, lower legs only 42 mm (15 and 48
-    with the markers' solve run to convergence before its rounds)."""
+    with the markers' solve run to convergence before its rounds); with the far-marker gate
+    leaving out up to six markers (`EstimatorParams.marker_gate_max`), 13 and 18 mm: the gate
+    now drops much of what the lower-legs-only run got wrong."""
     import edgemocap.limb_sides as limb_sides
 
     _without_depth_check(monkeypatch)
@@ -154,7 +156,7 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
         monkeypatch, limb_sides, "turned_away", lambda heading, params=None: False,
         max_frames=86, turn_deg_per_s=90.0)
     _assert_shipped_tracks_better("turning (patched: lower legs only)", all_limbs,
-                                  lower_legs_only, max_mm=90, max_ratio=0.7)
+                                  lower_legs_only, max_mm=90, max_ratio=0.85)
 
 
 def test_a_performer_starting_with_their_back_to_the_camera_is_found_facing_away(monkeypatch):
