@@ -60,16 +60,17 @@ room 4.71 / 30.3 / 94.3 -> 4.56 / 28.0 / 94.9 (deg / mm / %), turning 3.99 -> 3.
 treadmill and the back start the same. `edgemocap bench --no-reference --turn 90`, alternated
 with three restarts (two pairs): "solve" mean 1.49 / 1.39 -> 1.43 / 1.43 ms, within the noise.
 
-`threshold_m` 0.04, not 0.05, re-chosen after the fourth restart and the far-marker gate's
-six (`pose_estimator`): tuning, three seeds (deg / mm / %), 0.05 -> 0.04: treadmill 3.85 /
-17.7 / 98.2 -> 3.82 / 17.4 / 98.3, crossing the room 5.05 / 30.3 / 88.5 -> 5.04 / 30.0 / 88.5,
-turning 4.65 / 26.0 / 96.1 -> 4.62 / 25.6 / 96.2, back start 5.02 / 28.0 / 95.7 -> 4.98 / 27.8
-/ 95.7. Held out, three seeds: treadmill 3.60 / 17.7 / 98.3 -> 3.59 / 17.5 / 98.4, crossing the
-room 4.56 / 28.0 / 94.9 -> 4.54 / 27.8 / 95.0, turning 3.98 / 20.7 / 97.4 -> 3.95 / 20.3 / 97.6,
-back start 3.89 / 20.8 / 98.0 -> 3.88 / 20.7 / 98.1. Cost: restarts are tried on more frames (about half the turned
-ones, against a quarter); `edgemocap bench --no-reference --turn 90`, alternated (two pairs,
-a slow stretch of the box): "solve" mean 1.89 / 2.10 -> 2.13 / 2.37 ms. 0.06 and `gain` 0.9
-(one seed) within 0.3 mm of 0.05.
+`threshold_m` 0.04, not 0.05, re-chosen after the fourth restart and the far-marker gate's six
+(`pose_estimator`): tuning, three seeds (deg / mm / %), 0.05 -> 0.04: treadmill 3.85 / 17.7 /
+98.2 -> 3.82 / 17.4 / 98.3, crossing the room 5.05 / 30.3 / 88.5 -> 5.04 / 30.0 / 88.5, turning
+4.65 / 26.0 / 96.1 -> 4.62 / 25.6 / 96.2, back start 5.02 / 28.0 / 95.7 -> 4.98 / 27.8 / 95.7.
+Held out, three seeds: treadmill 3.60 / 17.7 / 98.3 -> 3.59 / 17.5 / 98.4, crossing the room
+4.56 / 28.0 / 94.9 -> 4.54 / 27.8 / 95.0 (94.998), turning 3.98 / 20.7 / 97.4 -> 3.95 / 20.3 /
+97.6, back start 3.89 / 20.8 / 98.0 -> 3.88 / 20.7 / 98.1. Cost: restarts are tried on more
+frames (turning, measured when 0.05 was chosen: 54% of the frames at 0.04, 25% at 0.05);
+`edgemocap bench --no-reference --turn 90`, alternated (two pairs, a slow stretch of the box):
+"solve" mean 1.89 / 2.10 -> 2.13 / 2.37 ms. 0.06 and `gain` 0.9 (one seed) within 0.3 mm of
+0.05.
 
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
