@@ -44,8 +44,8 @@ ABLATIONS = {
     "all three terms": dict(use_prior=True, use_smoothness=True),
 }
 
-# each feed's words in the condition's name
-FEED_SUFFIXES = {"forest": "", "labels": ", true labels", "anchors": ", true markers"}
+# each feed's words in the condition's name (in `heldout.FEEDS` order: one list of feeds)
+FEED_SUFFIXES = dict(zip(FEEDS, ("", ", true labels", ", true markers"), strict=True))
 
 
 class TruthFedTracker(Tracker):
