@@ -328,7 +328,7 @@ def _floor_grid_points(depth, intr, row0: int, step: int, max_depth: float) -> n
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
     ok = (z > 0) & (z < max_depth)
     z, rr, cc = z[ok], rr[ok], cc[ok]
-    return np.stack([(cc - intr.cx) * z / intr.fx, (rr - intr.cy) * z / intr.fy, z], axis=1)
+    return intr.back_project(rr, cc, z)
 
 
 def reference_segment(depth: np.ndarray, intr, params=None) -> tuple[np.ndarray, bool]:
@@ -487,7 +487,7 @@ def reference_markers(rows, cols, probs, depth, intr, stride: int, previous: Mar
     rows, cols, z, probs = rows[valid], cols[valid], z[valid], np.asarray(probs)[valid]
     if votes is not None:
         votes = np.asarray(votes, np.float64)[valid]
-    surface = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], axis=1)
+    surface = intr.back_project(rows, cols, z)
     ray = surface / np.linalg.norm(surface, axis=1, keepdims=True)
     area = z * z * float(stride * stride) / (intr.fx * intr.fy)
     bandwidth = np.asarray(p.bandwidth_m, np.float64)

@@ -66,6 +66,13 @@ class CameraIntrinsics:
         return np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx,
                          self.fy * p[:, 1] / p[:, 2] + self.cy], axis=1)
 
+    def back_project(self, rows, cols, z) -> np.ndarray:
+        """Camera-frame points (N, 3) of pixels (rows, cols) at depths z (metres), the inverse
+        of `project`. For host-side NumPy code; the kernels inline the same formula."""
+        z = np.asarray(z, np.float64)
+        return np.stack([(np.asarray(cols) - self.cx) * z / self.fx,
+                         (np.asarray(rows) - self.cy) * z / self.fy, z], axis=1)
+
     def as_array(self) -> np.ndarray:
         """(fx, fy, cx, cy) as float64, the form kernels take."""
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)

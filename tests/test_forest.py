@@ -338,8 +338,7 @@ def test_height_feature_forest_matches_sklearn(scenes, tmp_path):
         rows, cols = sample_pixels(lab, 600, rng, d)
         x = feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE_H, intrinsics=intr,
                            floor_plane=FLOOR)
-        z = d[rows, cols].astype(np.float64)
-        pts = np.stack([(cols - intr.cx) * z / intr.fx, (rows - intr.cy) * z / intr.fy, z], 1)
+        pts = intr.back_project(rows, cols, d[rows, cols])
         np.testing.assert_allclose(x[:, -1], pts @ FLOOR[:3] + FLOOR[3], atol=1e-5)
         xs.append(x)
         ys.append(lab[rows, cols])
@@ -493,8 +492,7 @@ def _stride_pixels(lab, d, stride=2):
 def _centroids(d, lab):
     """Each part's centroid of its labelled 3D points: a stand-in for the body's part centres."""
     rr, cc = np.nonzero((lab > 0) & (d > 0))
-    z = d[rr, cc].astype(np.float64)
-    pts = np.stack([(cc - INTR.cx) * z / INTR.fx, (rr - INTR.cy) * z / INTR.fy, z], 1)
+    pts = INTR.back_project(rr, cc, d[rr, cc])
     out = np.full((15, 3), np.nan)
     for k in range(15):
         sel = lab[rr, cc] == k + 1
@@ -518,8 +516,7 @@ def test_leaf_offsets_are_the_mean_offset_to_the_part_centre(scenes, fitted):
     for d, lab, _, _, centres in views:
         rows, cols = _stride_pixels(lab, d, STRIDE)
         x = feature_matrix(probe_image(d, lab > 0), rows, cols, TABLE)
-        z = d[rows, cols].astype(np.float64)
-        pts = np.stack([(cols - INTR.cx) * z / INTR.fx, (rows - INTR.cy) * z / INTR.fy, z], 1)
+        pts = INTR.back_project(rows, cols, d[rows, cols])
         part = lab[rows, cols].astype(int) - 1
         for t_leaves in _sklearn_leaf_rows(forest, fitted, x).T:
             for i in np.flatnonzero(top[t_leaves] == part):

@@ -31,8 +31,8 @@ def _soft_probs(labels, rows, cols, seed):
 
 
 def _cloud(depth, rows, cols, stride=1):
-    z = depth[rows, cols].astype(np.float64)
-    pts = np.stack([(cols - INTR.cx) * z / INTR.fx, (rows - INTR.cy) * z / INTR.fy, z], 1)
+    pts = INTR.back_project(rows, cols, depth[rows, cols])
+    z = pts[:, 2]
     return pts, z * z * stride**2 / (INTR.fx * INTR.fy)
 
 

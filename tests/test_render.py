@@ -51,6 +51,16 @@ def test_camera_looking_at_frame():
     np.testing.assert_allclose(uv[0], [319.5, 239.5], atol=1e-6)
 
 
+def test_back_projected_pixels_project_to_themselves():
+    rows, cols = np.array([0, 35, 71, 10]), np.array([0, 47, 95, 80])
+    z = np.array([0.5, 2.0, 4.0, 3.3], np.float32)
+    points = SMALL.back_project(rows, cols, z)
+    np.testing.assert_allclose(points[:, 2], z)
+    np.testing.assert_allclose(SMALL.project(points), np.stack([cols, rows], 1), atol=1e-9)
+    # the principal point lies on the optical axis
+    np.testing.assert_allclose(SMALL.back_project([35.5], [47.5], [2.0]), [[0.0, 0.0, 2.0]])
+
+
 def test_capsule_depth_matches_the_circle_of_its_cross_section():
     cam = Camera.looking_at(3.0, 1.0, intrinsics=SMALL)
     r = 0.12

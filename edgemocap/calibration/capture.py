@@ -53,14 +53,11 @@ def part_points(obs, frame: DepthFrame, world_from_camera: np.ndarray) -> dict:
     """World points of each part (argmax label with probability > 0.5)."""
     parts = obs.parts
     intr = frame.intrinsics
-    z = obs.depth[parts.rows, parts.cols].astype(np.float64)
-    x = (parts.cols - intr.cx) / intr.fx * z
-    y = (parts.rows - intr.cy) / intr.fy * z
-    cam = np.stack([x, y, z], axis=1)
+    cam = intr.back_project(parts.rows, parts.cols, obs.depth[parts.rows, parts.cols])
     world = cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
     label = np.argmax(parts.probs, axis=1)
     sure = parts.probs.max(axis=1) > 0.5
-    return {name: world[(label == k) & sure & (z > 0)] for k, name in enumerate(BODY_PARTS)}
+    return {name: world[(label == k) & sure & (cam[:, 2] > 0)] for k, name in enumerate(BODY_PARTS)}
 
 
 def label_boundary(near: np.ndarray, far: np.ndarray) -> float | None:
@@ -150,8 +147,7 @@ def head_top(obs, frame: DepthFrame) -> float | None:
     rows, cols = np.nonzero(obs.segmentation.mask & (obs.depth > 0))
     if rows.size == 0:
         return None
-    z = obs.depth[rows, cols].astype(np.float64)
-    cam = np.stack([(cols - intr.cx) / intr.fx * z, (rows - intr.cy) / intr.fy * z, z], axis=1)
+    cam = intr.back_project(rows, cols, obs.depth[rows, cols])
     return float(np.percentile(cam @ world[1, :3] + world[1, 3], 99.8))
 
 
