@@ -225,6 +225,33 @@ def test_train_forest_on_geometric_scenes(scenes):
         train_forest([scenes[0], (*scenes[1][:2], wider)], TABLE, n_trees=1, max_depth=3)
 
 
+def test_edge_views_put_the_performer_at_the_image_side_and_leave_the_others_as_they_were():
+    from edgemocap.forest.views import ViewRanges, training_views
+    from edgemocap.posedb import load_pose_database
+    from edgemocap.skeleton.standard import standard_skeleton
+
+    db, skeleton = load_pose_database(), standard_skeleton()
+    small = CameraIntrinsics(160, 120, 525.0 / 4, 525.0 / 4, 79.5, 59.5)  # the Kinect's view
+
+    def views(edge_fraction):
+        return list(training_views(db, skeleton, 30, seed=3, intrinsics=small,
+                                   ranges=ViewRanges(edge_fraction=edge_fraction)))
+
+    centred, edged = views(0.0), views(0.3)
+    moved = [i for i in range(30) if not np.array_equal(centred[i][0], edged[i][0])]
+    assert 3 <= len(moved) <= 18, moved
+
+    def at_side(labels):  # within 3 columns of either side (the sensor model frays edges)
+        return bool((labels[:, :3] > 0).any() or (labels[:, -3:] > 0).any())
+
+    for i in moved:
+        labels = edged[i][1]
+        # partly outside: fewer of the performer's pixels than the same view centred
+        assert (labels > 0).sum() < 1.3 * (centred[i][1] > 0).sum()
+    assert sum(at_side(edged[i][1]) for i in moved) >= 0.7 * len(moved)
+    assert sum(at_side(v[1]) for v in centred) <= 3  # seldom: a wide pose close to the camera
+
+
 def _breadth_first_copy(forest):
     """The same trees with nodes renumbered breadth-first (children no longer next to their
     parent) and no feature table: the compact layout must re-lay and re-index it."""

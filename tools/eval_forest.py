@@ -13,7 +13,8 @@ back look alike, so side-on and behind is where the forest's left and right fail
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
 forest's own; --tracked those of a tracked stream (then also `limb_sides`).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
-       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--tracked [--no-limb-sides]]
+       [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--at-edge]
+       [--tracked [--no-limb-sides]]
        [--true-labels [--no-votes]]
        [--camera kinect|xtion|oak-d|oak-d-lite] [--noise kinect|stereo|...]
 """
@@ -26,9 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from edgemocap.body.model import BodyShape
+from edgemocap.body.render import Camera
 from edgemocap.body.scene import cut_body, heading_of, prepare_motion, render_scene, scene_body
 from edgemocap.cli.options import add_render_camera_arguments
-from edgemocap.evaluation import frame_camera, room_around
+from edgemocap.evaluation import frame_camera, on_treadmill, room_around
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame
 from edgemocap.heldout import HELD_OUT_MOTIONS, TUNING_MOTIONS
 from edgemocap.markers import find_markers
@@ -54,6 +56,26 @@ def view_of(scene, pose) -> int:
     return 0 if angle < 45 else (1 if angle <= 135 else 2)
 
 
+# --at-edge: the performer's mean root this far outside the image edge at its depth (negative:
+# inside), motion by motion, alternately at the left and the right edge
+EDGE_OFFSETS_M = (-0.25, -0.1, 0.05)
+
+
+def camera_at_edge(scene, m_i: int) -> Camera:
+    """The scene's camera moved along its own x axis so the image's left (even m_i) or right
+    edge cuts the performer: their mean root `EDGE_OFFSETS_M[m_i % 3]` outside the edge."""
+    camera = scene.camera
+    roots = transform_points(camera.camera_from_world, scene.poses[:, :3])
+    x0, z0 = roots[:, 0].mean(), roots[:, 2].mean()
+    intr = camera.intrinsics
+    side = -1.0 if m_i % 2 == 0 else 1.0
+    edge_x = side * z0 * (intr.width / 2) / intr.fx
+    target_x = edge_x + side * EDGE_OFFSETS_M[m_i % len(EDGE_OFFSETS_M)]
+    world_from_camera = camera.world_from_camera.copy()
+    world_from_camera[:3, 3] += (x0 - target_x) * world_from_camera[:3, 0]
+    return Camera(intr, world_from_camera)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--forest", default=None)
@@ -66,6 +88,10 @@ def main(argv=None):
                     help="after each motion's first frame, blank everything below mid-thigh "
                          "and the floor (a performer close to the camera); that frame's floor "
                          "is the only one the tracker sees")
+    ap.add_argument("--at-edge", action="store_true",
+                    help="each motion on a treadmill, the camera moved sideways so the image's "
+                         "left or right edge cuts the performer (`camera_at_edge`: someone "
+                         "half in view)")
     ap.add_argument("--no-smooth", action="store_true",
                     help="the forest's own labels (TrackerOptions.smooth_labels off)")
     ap.add_argument("--tracked", action="store_true",
@@ -105,8 +131,12 @@ def main(argv=None):
         n_t = args.frames if args.tpose else 0
         scene = prepare_motion(amc, asf, fps=30.0 if args.tracked else 10.0, shape=shape,
                                tpose_frames=n_t, max_frames=args.frames)
+        if args.at_edge:
+            scene = on_treadmill(scene)
         scene = replace(scene, camera=frame_camera(scene,
                                                    intrinsics=CameraIntrinsics.preset(args.camera)))
+        if args.at_edge:
+            scene = replace(scene, camera=camera_at_edge(scene, m_i))
         if args.tracked:
             tracker = Tracker.load(forest_path=args.forest, skeleton=scene.skeleton,
                                    options=replace(options, exclude_motions=(rel,)))

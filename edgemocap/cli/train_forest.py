@@ -49,6 +49,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--proportion-jitter", type=float, default=None,
                         help="+- fraction each bone length varies around the standard skeleton "
                              "(default 0.05; 0.10 with --tpose)")
+    parser.add_argument("--edge-fraction", type=float, default=0.0,
+                        help="share of views with the performer at the image's side edge, "
+                             "partly outside it (default 0, as the shipped forest: see "
+                             "edgemocap.forest.views for what 0.1 measured)")
     parser.add_argument("--offset-views", type=int, default=None,
                         help="renders to learn the leaves' offsets to their part's centre on, "
                              "after fitting (edgemocap.forest.votes; default 8000, about 6 "
@@ -86,8 +90,11 @@ def run(args) -> int:
         args.proportion_jitter = 0.10 if args.tpose else 0.05
     if args.pixels_per_view is None:
         args.pixels_per_view = 600 if args.tpose else 1000
+    if not 0.0 <= args.edge_fraction <= 1.0:
+        print("edgemocap train-forest: --edge-fraction must be in 0..1", file=sys.stderr)
+        return 2
     ranges = ViewRanges(tpose_fraction=1.0 if args.tpose else ViewRanges.tpose_fraction,
-                        proportion_jitter=args.proportion_jitter)
+                        proportion_jitter=args.proportion_jitter, edge_fraction=args.edge_fraction)
     out = Path(args.output) if args.output else (default_forest_path().with_name("forest_tpose.npz")
                                                  if args.tpose else default_forest_path())
     db = load_pose_database(args.database)
@@ -136,6 +143,7 @@ def run(args) -> int:
     meta = dict(parts[0].meta)
     meta.update({"tpose_only": bool(args.tpose), "n_trees": args.trees, "views": args.views,
                  "proportion_jitter": args.proportion_jitter,
+                 "edge_fraction": args.edge_fraction,
                  "views_per_tree": not args.shared_views,
                  "view_seeds": [s for s, _ in rounds],
                  "n_images": sum(p.meta["n_images"] for p in parts),

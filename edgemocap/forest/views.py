@@ -40,6 +40,19 @@ class ViewRanges:
     facing_fraction: float = 0.5  # views whose heading is within +-60 deg of the camera
     tpose_fraction: float = 0.06
     noise: bool = True
+    # views with the performer at the image's left or right edge, partly outside it (someone
+    # walking into view): the body's centre this far outside the edge at its distance, metres
+    # (negative: inside). Drawn from a generator of their own, so the other views are those
+    # the same seed gives without them. Not in the shipped forest: retrained with 0.1
+    # (`train-forest --edge-fraction 0.1`, 27 min), it labelled performers cut by the edge
+    # better (`tools/eval_forest.py --at-edge --frames 40`, held out: pixels 71.7 -> 73.7%,
+    # marker p90 15.5 -> 14.2 cm, markers reported for parts out of view 41.8 -> 33.9%) and
+    # whole ones a little worse (tuning, 40 frames: 77.5 -> 77.1%, p90 14.7 -> 15.3 cm), and
+    # tracked the tuning motions worse in all four scenes, crossing the room too (one seed:
+    # 17.2 / 31.0 / 25.7 / 27.3 -> 18.2 / 31.2 / 26.6 / 29.8 mm), as a first such retrain had
+    # (README, issue 4).
+    edge_fraction: float = 0.0
+    edge_offset_m: tuple[float, float] = (-0.3, 0.1)
 
 
 def random_performer(base: Skeleton, rng: np.random.Generator, ranges: ViewRanges) -> Skeleton:
@@ -68,6 +81,7 @@ def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0
     part_centres: yield a fifth item too, each part's centre on the rendered body (15, 3),
     camera frame (`Primitives.part_centres`: what the forest's leaf offsets point to)."""
     rng = np.random.default_rng(seed)
+    edge_rng = np.random.default_rng([seed, 1])
     intrinsics = intrinsics or CameraIntrinsics.kinect_default()
     allowed = np.flatnonzero(~np.isin(np.asarray(db.motions)[db.motion_id],
                                       np.asarray(exclude_motions, dtype=str)))
@@ -98,8 +112,13 @@ def training_views(db: PoseDatabase, base: Skeleton, n_views: int, seed: int = 0
         cam_height = rng.uniform(*ranges.camera_height_m)
         pitch = math.degrees(math.atan2(cam_height - 0.9 * skeleton_height(skeleton), distance))
         pitch += rng.normal(0, 4.0)
+        aim_x = pose[0]
+        if edge_rng.random() < ranges.edge_fraction:  # camera moved sideways, body at an edge
+            half_width_m = distance * intrinsics.width / (2 * intrinsics.fx)
+            aim_x += edge_rng.choice((-1.0, 1.0)) * (half_width_m
+                                                     + edge_rng.uniform(*ranges.edge_offset_m))
         camera = Camera.looking_at(distance, cam_height, yaw_deg=0.0, pitch_deg=pitch,
-                                   target=(pose[0], 0.0, pose[2]), intrinsics=intrinsics)
+                                   target=(aim_x, 0.0, pose[2]), intrinsics=intrinsics)
         room = Room.random(rng, clear_distance=distance)
         if renderer is None:
             renderer = Renderer(camera, room)
