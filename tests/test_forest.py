@@ -22,7 +22,7 @@ from edgemocap.forest import (
     save_forest,
 )
 from edgemocap.forest.kernel import camera_offsets, predict_from_features
-from edgemocap.forest.model import FORMAT
+from edgemocap.forest.model import FORMAT, VERSION
 from edgemocap.forest.train import sample_pixels, train_forest
 from edgemocap.frames import CameraIntrinsics
 
@@ -167,6 +167,28 @@ def test_save_load_round_trip(tmp_path, fitted, scenes):
     ws = ForestWorkspace(INTR.height, INTR.width, 2)
     np.testing.assert_array_equal(classify_pixels(back, d, lab > 0, ws).probs,
                                   classify_pixels(forest, d, lab > 0, ws).probs)
+
+
+def test_node_offsets_are_rebuilt_from_the_feature_table(tmp_path, fitted):
+    """Version 4 leaves out each node's (u, v), which repeat its feature-table row; version-3
+    files, which have them, read the same; a file without them and without the table is
+    refused."""
+    forest = export_sklearn_forest(fitted, TABLE)
+    save_forest(forest, tmp_path / "f.npz")
+    data = dict(np.load(tmp_path / "f.npz", allow_pickle=False))
+    assert int(data["version"]) == 4 and data["u"].shape == data["v"].shape == (0, 2)
+    np.testing.assert_array_equal(load_forest(tmp_path / "f.npz").nodes_i, forest.nodes_i)
+    v3 = dict(data, version=np.array(3, np.int32), u=forest.u.copy(), v=forest.v.copy())
+    np.savez(tmp_path / "v3.npz", **v3)
+    np.testing.assert_array_equal(load_forest(tmp_path / "v3.npz").nodes_i, forest.nodes_i)
+    np.savez(tmp_path / "no_table.npz", **dict(data, feature_index=np.zeros(0, np.int32)))
+    with pytest.raises(BadFileError, match="no feature table"):
+        load_forest(tmp_path / "no_table.npz")
+    # a forest whose nodes do not follow a table keeps its offsets in the file
+    odd = replace(forest, feature_index=None)
+    save_forest(odd, tmp_path / "odd.npz")
+    assert np.load(tmp_path / "odd.npz")["u"].shape == (forest.n_nodes, 2)
+    np.testing.assert_array_equal(load_forest(tmp_path / "odd.npz").nodes_i, forest.nodes_i)
 
 
 def test_bad_forest_files(tmp_path, fitted):
@@ -451,6 +473,7 @@ def test_version_1_forest_files_still_load(tmp_path, fitted):
     save_forest(forest, tmp_path / "f.npz")
     data = dict(np.load(tmp_path / "f.npz", allow_pickle=False))
     data["version"] = np.array(1, np.int32)
+    data["u"], data["v"] = forest.u.copy(), forest.v.copy()  # versions 1-3 wrote them out
     del data["feature_height"]
     np.savez(tmp_path / "v1.npz", **data)
     old = load_forest(tmp_path / "v1.npz")
@@ -626,5 +649,19 @@ def test_leaf_offsets_round_trip_and_bad_offsets(tmp_path, fitted):
     # a version-2 file (before leaf offsets) still loads, without votes
     v2 = {k: v for k, v in data.items() if k != "leaf_offsets"}
     v2["version"] = np.array(2, np.int32)
+    v2["u"], v2["v"] = forest.u.copy(), forest.v.copy()  # versions 1-3 wrote them out
     np.savez(tmp_path / "v2.npz", **v2)
     assert not load_forest(tmp_path / "v2.npz").has_votes
+
+
+def test_the_shipped_models_fit_the_40_mb_budget():
+    """Issue 4: all shipped model files together under 40 MB (the forests, the pose
+    database and the JSON tables beside them); the main forest in the current format."""
+    from importlib import resources
+
+    data = resources.files("edgemocap") / "data"
+    models = [p for p in data.iterdir() if p.name.endswith((".npz", ".json"))]
+    assert {"forest.npz", "forest_tpose.npz", "posedb.npz"} <= {p.name for p in models}
+    assert sum(p.stat().st_size for p in models) < 40e6
+    with np.load(data / "forest.npz", allow_pickle=False) as z:
+        assert int(z["version"]) == VERSION

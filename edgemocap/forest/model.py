@@ -21,14 +21,17 @@ Each pixel then votes for where its part's centre lies, not only that it belongs
 A node whose u and v are both zero is a height node: its feature is the pixel's height above
 the floor (`edgemocap.forest.features`); `Forest.uses_height` says whether a forest has any.
 
-File (.npz, no pickle): format "edgemocap-forest", version 3 (version 2, the same without leaf
-offsets, and version 1, also without the height feature, are still read), part_names, the node
-fields as separate arrays, roots, leaves, leaf_scale, background_depth, feature_clip, the
-candidate feature table (feature_u, feature_v, feature_height), a JSON `meta` string (training
-settings; `focal_px`, the training views' camera focal length (fx, fy), which
-`kernel.camera_offsets` scales the feature offsets by, is 525 when absent),
-leaf_offsets ((n_leaves, 3) int8 in steps of leaf_offset_step metres, -128 for none; (0, 3) when
-the forest has none) and leaf_offset_step.
+File (.npz, no pickle): format "edgemocap-forest", version 4 (version 3, the same with every
+node's offsets u and v written out, version 2, also without leaf offsets, and version 1, also
+without the height feature, are still read), part_names, the node fields as separate arrays,
+roots, leaves, leaf_scale, background_depth, feature_clip, the candidate feature table
+(feature_u, feature_v, feature_height), feature_index (each node's row of that table), a JSON
+`meta` string (training settings; `focal_px`, the training views' camera focal length (fx, fy),
+which `kernel.camera_offsets` scales the feature offsets by, is 525 when absent), leaf_offsets
+((n_leaves, 3) int8 in steps of leaf_offset_step metres, -128 for none; (0, 3) when the forest
+has none) and leaf_offset_step. u and v are (0, 2) when the table and feature_index give them
+(every forest `train_forest` makes): they repeat the table row by row, and took 5.7 MB of the
+shipped forest's 27.3 in version 3.
 
 What the pixel kernel walks is `Forest.compact` (`CompactForest`, built once per loaded forest,
 ~0.1 s; the file format is unchanged): 8-byte nodes in depth-first preorder, so a node's left
@@ -57,8 +60,8 @@ from edgemocap.frames import BODY_PARTS
 from edgemocap.npzio import save_npz
 
 FORMAT = "edgemocap-forest"
-VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 LEAF = -1
 DEFAULT_FOCAL_PX = 525.0  # CameraIntrinsics.kinect_default(), the training views' camera
 N_COLUMNS = len(BODY_PARTS) + 1  # background + parts
@@ -399,12 +402,16 @@ def save_forest(forest: Forest, path: str | os.PathLike) -> None:
     """Write a forest .npz (see module doc) to exactly `path` (np.savez would add ".npz" to any
     other name), atomically and byte-for-byte reproducibly (`edgemocap.npzio`)."""
     table = forest.feature_table
+    u, v = forest.u.copy(), forest.v.copy()
+    derived = _offsets_from_table(forest.left, forest.feature_index, table)
+    if derived is not None and np.array_equal(derived[0], u) and np.array_equal(derived[1], v):
+        u = v = np.zeros((0, 2), np.float32)  # the loader rebuilds them from the table
     save_npz(path, FORMAT, VERSION, dict(
         part_names=np.array(forest.part_names),
         left=forest.left.copy(),
         right=forest.right.copy(),
-        u=forest.u.copy(),
-        v=forest.v.copy(),
+        u=u,
+        v=v,
         threshold=forest.threshold.copy(),
         roots=forest.roots,
         leaves=forest.leaves,
@@ -421,6 +428,20 @@ def save_forest(forest: Forest, path: str | os.PathLike) -> None:
         else np.zeros((0, 3), np.int8),
         leaf_offset_step=np.array(OFFSET_STEP_M, np.float64),
     ))
+
+
+def _offsets_from_table(left, feature_index, table):
+    """Each node's (u, v) from its row of the feature table, zeros at leaves; None when the
+    forest has no table or no feature index to give them."""
+    if table is None or feature_index is None or feature_index.shape != left.shape:
+        return None
+    table_u, table_v = table.offsets_with_height()
+    if feature_index.size and not 0 <= int(feature_index.min()) <= int(feature_index.max()) \
+            < table_u.shape[0]:
+        return None
+    leaf = (left == LEAF)[:, None]
+    return (np.where(leaf, 0.0, table_u[feature_index]).astype(np.float32),
+            np.where(leaf, 0.0, table_v[feature_index]).astype(np.float32))
 
 
 # Leaf offsets in the file: int8 steps of 2.5 mm (+-0.3175 m; the shipped forest's largest is
@@ -472,6 +493,17 @@ def load_forest(path: str | os.PathLike) -> Forest:
     left, right, u, v, thr = data["left"], data["right"], data["u"], data["v"], data["threshold"]
     roots, leaves = data["roots"], data["leaves"]
     n = left.shape[0]
+    table = None
+    if "feature_u" in data and data["feature_u"].shape[0] > 0:
+        table = FeatureTable(data["feature_u"].astype(np.float32), data["feature_v"].astype(np.float32),
+                             bool(data["feature_height"]) if "feature_height" in data else False)
+    fidx = data.get("feature_index")
+    fidx = fidx.astype(np.int32) if fidx is not None and fidx.shape == (n,) else None
+    if int(data["version"]) >= 4 and u.shape == v.shape == (0, 2) and n > 0:
+        derived = _offsets_from_table(left, fidx, table)
+        if derived is None:
+            raise bad("node offsets left out but no feature table and index to give them")
+        u, v = derived
     if not (left.ndim == right.ndim == thr.ndim == 1 and right.shape[0] == thr.shape[0] == n
             and u.shape == v.shape == (n, 2)):
         raise bad("node arrays have inconsistent shapes")
@@ -491,18 +523,12 @@ def load_forest(path: str | os.PathLike) -> Forest:
     scale = float(data["leaf_scale"])
     if not scale > 0:
         raise bad("leaf_scale must be > 0")
-    table = None
-    if "feature_u" in data and data["feature_u"].shape[0] > 0:
-        table = FeatureTable(data["feature_u"].astype(np.float32), data["feature_v"].astype(np.float32),
-                             bool(data["feature_height"]) if "feature_height" in data else False)
     meta = {}
     if "meta" in data:
         try:
             meta = json.loads(str(data["meta"]))
         except json.JSONDecodeError:
             raise bad("meta is not valid JSON") from None
-    fidx = data.get("feature_index")
-    fidx = fidx.astype(np.int32) if fidx is not None and fidx.shape == (n,) else None
     if int(data["version"]) == 1 and np.any(~is_leaf & ~np.concatenate([u, v], axis=1).any(axis=1)):
         raise bad("a version-1 forest has a node without offsets (corrupt)")
     offsets = data.get("leaf_offsets")
