@@ -15,12 +15,13 @@ silhouettes, |z_observed - z_model| clipped at `clip_m`, and `clip_m` where only
 has the person; the mean is the pose's disagreement (metres). A well tracked pose scores
 3-5 cm (the body model is not the performer's shape, and its edges never match), a pose
 tracked turned round or lost 7-9 cm, the true pose 1.3-2.5 cm (tuning motions, rendered).
-Above `threshold_m` the tracker restarts the pose from the same markers four times: as
+Above `threshold_m` the tracker restarts the pose from the same markers five times: as
 labelled, with every left/right pair swapped (`PoseEstimator.restart`), as labelled
 without the four leg markers (`LEG_PARTS`: the lower legs' pixels are the forest's most mixed,
 between the two legs and the thighs, and a walk towards the camera can have both lower-leg
 markers on the thighs, which folds the legs; without them the prior places the legs), and
-with the two legs exchanged, upper and lower (`LEGS_EXCHANGED`, below). It keeps the candidate
+with the two legs exchanged, upper and lower (`LEGS_EXCHANGED`, below), and without the four
+arm markers (`ARM_PARTS`, below). It keeps the candidate
 that scores lowest if it scores below `gain` times the tracked pose's; else the tracked pose
 stays (and, with `cooldown_frames`, no restart is tried for that many frames).
 
@@ -72,10 +73,22 @@ frames (turning, measured when 0.05 was chosen: 54% of the frames at 0.04, 25% a
 "solve" mean 1.89 / 2.10 -> 2.13 / 2.37 ms. 0.06 and `gain` 0.9 (one seed) within 0.3 mm of
 0.05.
 
+The fifth restart, without the arm markers: side-on the forest can give the near forearm the
+far one's side and put the far one's marker elsewhere (tuning 127_31, a run ducking under
+something, crossing the room: for 30 frames the left forearm's marker on the right forearm,
+the right one's 33-48 cm off but next to where the last pose had it, so the far-marker gate
+kept it, and the right hand went 40-60 cm off); without the arm markers the
+database match, the prior and the depth points place the arms. Tuning, three seeds (deg / mm
+/ %), four restarts -> five: treadmill 3.82 / 17.4 / 98.3 -> 3.82 / 17.3 / 98.3, crossing the
+room 5.04 / 30.0 / 88.5 -> 4.95 / 28.9 / 88.8, turning 4.62 / 25.6 / 96.2 -> 4.57 / 24.8 /
+96.3, back start 4.98 / 27.8 / 95.7 both; leaving out the lower arms only: 17.4 / 29.6 /
+25.2 / 27.8 mm, less.
+
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
-markers themselves are wrong (a fast run seen from behind, tuning 127_31: 8-9 cm for the
-tracked pose and the restarts) nothing better is on offer; and the 10 cm cap cannot tell a leg
+markers themselves are wrong in more than the arms or the legs (a fast run seen from behind,
+tuning 127_31: 8-9 cm for the tracked pose and the first restarts) nothing better is on
+offer; and the 10 cm cap cannot tell a leg
 20 cm off from one 70 cm off (tuning 02_02 crossing the room: the tracked pose 135-221 mm,
 restarts without the leg markers 62-110 mm, scores alike).
 
@@ -146,6 +159,10 @@ from edgemocap.markerset import LEGS_EXCHANGED, LOWER_LEGS_EXCHANGED
 LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
 LEG_PARTS[[PART_INDEX[side + part] for side in ("l_", "r_") for part in ("upper_leg",
                                                                           "lower_leg")]] = True
+# left out of the fifth: the arms, upper and lower (module doc)
+ARM_PARTS = np.zeros(N_PARTS, dtype=bool)
+ARM_PARTS[[PART_INDEX[side + part] for side in ("l_", "r_") for part in ("upper_arm",
+                                                                          "lower_arm")]] = True
 
 
 @dataclass(frozen=True)
@@ -223,11 +240,12 @@ def disagreement(depth: np.ndarray, mask: np.ndarray, model_depth: np.ndarray, s
 def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
     """The restarts to try from a frame's markers, as (markers, swapped) for
     `PoseEstimator.restart`: as labelled, every left/right pair swapped, as labelled without
-    the leg markers (`LEG_PARTS`) and with the two legs exchanged (`LEGS_EXCHANGED`; module
-    doc)."""
+    the leg markers (`LEG_PARTS`), with the two legs exchanged (`LEGS_EXCHANGED`) and without
+    the arm markers (`ARM_PARTS`; module doc)."""
     without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS, markers.confidence)
+    without_arms = Markers(markers.positions, markers.present & ~ARM_PARTS, markers.confidence)
     return ((markers, False), (markers, True), (without_legs, False),
-            (markers.reordered(LEGS_EXCHANGED), False))
+            (markers.reordered(LEGS_EXCHANGED), False), (without_arms, False))
 
 
 def lower_legs_swapped(markers: Markers) -> Markers:

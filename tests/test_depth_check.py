@@ -1,12 +1,15 @@
 """The depth check: a tracked pose rendered and compared with the depth image, and the
-tracker's restart when the pose is turned round. Uses only files inside the package."""
+tracker's restart when the pose is turned round. Uses only files inside the package, but for
+one case from a CMU motion, which skips without ../shared/mocap."""
 
 from dataclasses import replace
 from importlib import resources
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import CMU, require_shared
 
 import edgemocap.tracker as tracker_module
 from edgemocap.body.model import BodyModel
@@ -14,8 +17,8 @@ from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement, restart_markers
 from edgemocap.errors import ConfigError
-from edgemocap.evaluation import frame_camera, turning
-from edgemocap.frames import PART_INDEX, DepthFrame
+from edgemocap.evaluation import frame_camera, room_around, turning
+from edgemocap.frames import PART_INDEX, DepthFrame, Markers
 from edgemocap.markerset import LEGS_EXCHANGED
 from edgemocap.prior import transform_root
 from edgemocap.skeleton.joints import JOINT_NAMES
@@ -183,6 +186,50 @@ def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, mon
     assert kept >= 1
     assert np.nanmean(restarted) < 0.05
     assert np.nanmean(three_only) > 2 * np.nanmean(restarted)
+
+
+def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeypatch):
+    """Tuning motion 127_31 (a run ducking under something) crossing the room, as `edgemocap
+    eval --travel` renders it: side-on the forest puts the left forearm's marker on the right
+    forearm and the right one's 33-48 cm off, next to where the last pose had it, for 30
+    frames. The depth check's fifth restart, without the arm markers, brings the right hand
+    back; with the first four it stays off (measured, frames 28-57: 98 mm mean with it, three
+    restarts kept; 399 mm without, none). The case needs the CMU motion (../shared/mocap)."""
+    amc = require_shared(CMU / "127" / "127_31.amc")
+    asf = require_shared(CMU / "127" / "127.asf")
+    scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
+    scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
+    frames = list(islice(render_scene(scene, "kinect", room_around(scene), seed=0), 60))
+    options = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
+
+    def run():
+        tracker = Tracker.load(options=options, skeleton=scene.skeleton)
+        errors = []
+        for i, (depth, _labels, truth, t) in enumerate(frames):
+            result = tracker.process(DepthFrame(depth, scene.camera.intrinsics, i, t))
+            errors.append(np.linalg.norm(np.subtract(result.joints["rhand"],
+                                                     truth["joints"]["rhand"]))
+                          if result.ok else np.nan)
+        return np.nanmean(errors[28:58]), tracker.depth_restarts
+
+    restarted, kept = run()
+    monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:4])
+    four_only, _ = run()
+    print(f"127_31: right hand {1000 * restarted:.0f} mm with the fifth restart ({kept} kept), "
+          f"{1000 * four_only:.0f} mm without")
+    assert kept >= 1
+    assert restarted < 0.2 and four_only > 2 * restarted
+
+
+def test_the_restarts_are_the_markers_five_ways():
+    rng = np.random.default_rng(1)
+    markers = Markers(rng.normal(size=(15, 3)), np.ones(15, bool), np.ones(15))
+    candidates = restart_markers(markers)
+    assert [swapped for _, swapped in candidates] == [False, True, False, False, False]
+    without_arms = candidates[4][0]
+    arms = [PART_INDEX[s + p] for s in ("l_", "r_") for p in ("upper_arm", "lower_arm")]
+    assert not without_arms.present[arms].any() and without_arms.present.sum() == 11
+    np.testing.assert_array_equal(without_arms.positions, markers.positions)
 
 
 def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_scene):
