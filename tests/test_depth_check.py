@@ -143,6 +143,16 @@ def test_a_pose_tracked_turned_round_is_restarted(walk_scene):
     assert np.nanmedian(checked) < 0.08
 
 
+def tracked_errors(tracker, frames, intrinsics, joints=JOINT_NAMES) -> np.ndarray:
+    """Per rendered frame the mean error of `joints` as `tracker` tracks them (m, NaN lost)."""
+    errors = []
+    for i, (depth, _labels, truth, t) in enumerate(frames):
+        result = tracker.process(DepthFrame(depth, intrinsics, i, t))
+        errors.append(np.mean([np.linalg.norm(np.subtract(result.joints[n], truth["joints"][n]))
+                               for n in joints]) if result.ok else np.nan)
+    return np.array(errors)
+
+
 class _LegsLabelledSwapped(Tracker):
     """A tracker whose markers have the two legs exchanged on the first `frames` frames: a
     forest giving a side-on performer's near leg the far leg's side, as on entering the view
@@ -162,7 +172,7 @@ def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, mon
     """Side-on (the walk turned by -90 deg, `evaluation.turning`), the legs' markers exchanged for
     12 frames: the depth check's fourth restart, the legs exchanged back, follows the walk;
     with only the first three restarts the pose goes wrong for most of them (measured, frames
-    1-11: 30 mm mean with it, 89 mm without)."""
+    1-11: 30 mm mean with it, 86 mm without; 89 before the fifth restart)."""
     scene = turning(walk_scene, 0.0, -90.0)
     frames = list(render_scene(scene, "kinect", seed=5))[:12]
     intr = scene.camera.intrinsics
@@ -170,13 +180,7 @@ def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, mon
 
     def run():
         tracker = _LegsLabelledSwapped.load(options=options, skeleton=scene.skeleton)
-        errors = []
-        for i, (depth, _labels, truth, t) in enumerate(frames):
-            result = tracker.process(DepthFrame(depth, intr, i, t))
-            errors.append(np.mean([np.linalg.norm(np.subtract(result.joints[n],
-                                                              truth["joints"][n]))
-                                   for n in JOINT_NAMES]) if result.ok else np.nan)
-        return np.array(errors[1:]), tracker.depth_restarts
+        return tracked_errors(tracker, frames, intr)[1:], tracker.depth_restarts
 
     restarted, kept = run()
     monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:3])
@@ -204,12 +208,7 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
 
     def run():
         tracker = Tracker.load(options=options, skeleton=scene.skeleton)
-        errors = []
-        for i, (depth, _labels, truth, t) in enumerate(frames):
-            result = tracker.process(DepthFrame(depth, scene.camera.intrinsics, i, t))
-            errors.append(np.linalg.norm(np.subtract(result.joints["rhand"],
-                                                     truth["joints"]["rhand"]))
-                          if result.ok else np.nan)
+        errors = tracked_errors(tracker, frames, scene.camera.intrinsics, ("rhand",))
         return np.nanmean(errors[28:58]), tracker.depth_restarts
 
     restarted, kept = run()
