@@ -82,7 +82,10 @@ database match, the prior and the depth points place the arms. Tuning, three see
 / %), four restarts -> five: treadmill 3.82 / 17.4 / 98.3 -> 3.82 / 17.3 / 98.3, crossing the
 room 5.04 / 30.0 / 88.5 -> 4.95 / 28.9 / 88.8, turning 4.62 / 25.6 / 96.2 -> 4.57 / 24.8 /
 96.3, back start 4.98 / 27.8 / 95.7 both; leaving out the lower arms only: 17.4 / 29.6 /
-25.2 / 27.8 mm, less.
+25.2 / 27.8 mm, less. Held out (no run has the case): the same to the digit but turning 3.95
+-> 3.94 deg, crossing the room's mAP 94.998 -> 95.006%, perfect markers 3.10 / 12.4 -> 3.11 /
+12.5. `edgemocap bench --no-reference --turn 90` alternated with four restarts (two pairs):
+"solve" mean 1.98 / 2.25 -> 2.11 / 2.33 ms.
 
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
