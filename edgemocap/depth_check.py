@@ -19,11 +19,11 @@ Above `threshold_m` the tracker restarts the pose from the same markers five tim
 labelled, with every left/right pair swapped (`PoseEstimator.restart`), as labelled
 without the four leg markers (`LEG_PARTS`: the lower legs' pixels are the forest's most mixed,
 between the two legs and the thighs, and a walk towards the camera can have both lower-leg
-markers on the thighs, which folds the legs; without them the prior places the legs), and
-with the two legs exchanged, upper and lower (`LEGS_EXCHANGED`, below), and without the four
-arm markers (`ARM_PARTS`, below). It keeps the candidate
-that scores lowest if it scores below `gain` times the tracked pose's; else the tracked pose
-stays (and, with `cooldown_frames`, no restart is tried for that many frames).
+markers on the thighs, which folds the legs; without them the prior places the legs), with
+the two legs exchanged, upper and lower (`LEGS_EXCHANGED`, below), and without the four arm
+markers (`ARM_PARTS`, below). It keeps the candidate that scores lowest if it scores below
+`gain` times the tracked pose's; else the tracked pose stays (and, with `cooldown_frames`, no
+restart is tried for that many frames).
 
 Chosen on the tuning motions (heldout.TUNING_MOTIONS + TUNING_MOTIONS_2, 14 x 120 frames, one
 noise seed unless said, MPJPE mm; a scratch prototype first, reproduced by this code to the last
@@ -77,9 +77,9 @@ The fifth restart, without the arm markers: side-on the forest can give the near
 far one's side and put the far one's marker elsewhere (tuning 127_31, a run ducking under
 something, crossing the room: for 30 frames the left forearm's marker on the right forearm,
 the right one's 33-48 cm off but next to where the last pose had it, so the far-marker gate
-kept it, and the right hand went 40-60 cm off); without the arm markers the
-database match, the prior and the depth points place the arms. Tuning, three seeds (deg / mm
-/ %), four restarts -> five: treadmill 3.82 / 17.4 / 98.3 -> 3.82 / 17.3 / 98.3, crossing the
+kept it, and the right hand went 40-60 cm off); without the arm markers the database match,
+the prior and the depth points place the arms. Tuning, three seeds (deg / mm / %), four
+restarts -> five: treadmill 3.82 / 17.4 / 98.3 -> 3.82 / 17.3 / 98.3, crossing the
 room 5.04 / 30.0 / 88.5 -> 4.95 / 28.9 / 88.8, turning 4.62 / 25.6 / 96.2 -> 4.57 / 24.8 /
 96.3, back start 4.98 / 27.8 / 95.7 both; leaving out the lower arms only: 17.4 / 29.6 /
 25.2 / 27.8 mm, less. Held out (no run has the case): the same to the digit but turning 3.95
@@ -91,9 +91,9 @@ Its gains are rare, large restarts (a run of frames tracked turned round or lost
 change nothing. What it cannot fix: a restart starts from the same markers, so where the
 markers themselves are wrong in more than the arms or the legs (a fast run seen from behind,
 tuning 127_31: 8-9 cm for the tracked pose and the first restarts) nothing better is on
-offer; and the 10 cm cap cannot tell a leg
-20 cm off from one 70 cm off (tuning 02_02 crossing the room: the tracked pose 135-221 mm,
-restarts without the leg markers 62-110 mm, scores alike).
+offer; and the 10 cm cap cannot tell a leg 20 cm off from one 70 cm off (tuning 02_02
+crossing the room: the tracked pose 135-221 mm, restarts without the leg markers 62-110 mm,
+scores alike).
 
 The leg-swap probe (`leg_swap_every`). A pose can also be wrong in a way the threshold does
 not see: held-out dance 05_02 (noise seed 0, 120 frames on a treadmill) starts with its left
