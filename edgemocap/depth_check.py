@@ -85,7 +85,9 @@ room 5.04 / 30.0 / 88.5 -> 4.95 / 28.9 / 88.8, turning 4.62 / 25.6 / 96.2 -> 4.5
 25.2 / 27.8 mm, less. Held out (no run has the case): the same to the digit but turning 3.95
 -> 3.94 deg, crossing the room's mAP 94.998 -> 95.006%, perfect markers 3.10 / 12.4 -> 3.11 /
 12.5. `edgemocap bench --no-reference --turn 90` alternated with four restarts (two pairs):
-"solve" mean 1.98 / 2.25 -> 2.11 / 2.33 ms.
+"solve" mean 1.98 / 2.25 -> 2.11 / 2.33 ms. A sixth, without the arm and the leg markers both
+(one seed): crossing the room 29.3 -> 28.9 mm, the other scenes the same to the digit: not
+worth a restart more.
 
 Its gains are rare, large restarts (a run of frames tracked turned round or lost); most checks
 change nothing. What it cannot fix: a restart starts from the same markers, so where the

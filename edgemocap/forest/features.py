@@ -25,6 +25,11 @@ motions worse (48.1 vs 45.8 mm: a kick's raised leg sits at waist height) and bo
 at mid-thigh much worse (76.3 vs 84.0% per pixel, even with the floor known), so the shipped
 forest does not use it.
 
+Probes outside the image reading the nearest edge pixel instead (a performer cut by the
+image's edge then seems to go on past it), tried with the shipped forest as it is: tracked
+the tuning motions crossing the room no better (one seed: 31.0 mm both, mAP 88.3 -> 88.0%),
+so they read the constant.
+
 Kernels read a "probe image": depth where the mask is set, BACKGROUND_DEPTH_M elsewhere
 (`probe_image`), so each probe is one load.
 """

@@ -390,7 +390,11 @@ def smooth_probabilities(parts: PartProbabilities, workspace: ForestWorkspace,
     with the shipped forest on the tuning motions (tools/eval_forest.py --motions tuning,
     30 frames): per-pixel accuracy 79.2 -> 84.7%, markers unchanged (median 3.9 -> 4.0 cm,
     p90 12.4 -> 12.3 cm; mean-shift averages over the part anyway); max_dz 0.05 / 0.3 m gave
-    84.7 / 84.4%. parts must come from `classify_pixels` with this workspace (its probe and
+    84.7 / 84.4%. A second pass (the average of the averages) labels more pixels right still
+    (held out, tools/eval_forest.py --frames 120: 79.5 -> 80.0%) but tracked the tuning
+    motions worse (edgemocap eval, one seed, MPJPE: treadmill 17.2 -> 17.7, turning 25.7 ->
+    25.9, back start 27.3 -> 29.3 mm; crossing the room 31.0 -> 30.9), so one pass.
+    parts must come from `classify_pixels` with this workspace (its probe and
     grid); the result is a view into the workspace, valid until its next use.
     """
     ws = workspace
