@@ -153,6 +153,15 @@ def tracked_errors(tracker, frames, intrinsics, joints=JOINT_NAMES) -> np.ndarra
     return np.array(errors)
 
 
+def with_the_first_restarts_only(run, monkeypatch, n: int):
+    """(error, restarts kept) of `run()` with every restart of `restart_markers`, then the
+    error of `run()` again with only its first `n` (the tracker module's name patched)."""
+    restarted, kept = run()
+    monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:n])
+    fewer, _ = run()
+    return restarted, kept, fewer
+
+
 class _LegsLabelledSwapped(Tracker):
     """A tracker whose markers have the two legs exchanged on the first `frames` frames: a
     forest giving a side-on performer's near leg the far leg's side, as on entering the view
@@ -182,9 +191,7 @@ def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, mon
         tracker = _LegsLabelledSwapped.load(options=options, skeleton=scene.skeleton)
         return tracked_errors(tracker, frames, intr)[1:], tracker.depth_restarts
 
-    restarted, kept = run()
-    monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:3])
-    three_only, _ = run()
+    restarted, kept, three_only = with_the_first_restarts_only(run, monkeypatch, 3)
     print(f"legs exchanged: {1000 * np.nanmean(restarted):.0f} mm with the fourth restart "
           f"({kept} kept), {1000 * np.nanmean(three_only):.0f} mm without")
     assert kept >= 1
@@ -211,9 +218,7 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
         errors = tracked_errors(tracker, frames, scene.camera.intrinsics, ("rhand",))
         return np.nanmean(errors[28:58]), tracker.depth_restarts
 
-    restarted, kept = run()
-    monkeypatch.setattr(tracker_module, "restart_markers", lambda m: restart_markers(m)[:4])
-    four_only, _ = run()
+    restarted, kept, four_only = with_the_first_restarts_only(run, monkeypatch, 4)
     print(f"127_31: right hand {1000 * restarted:.0f} mm with the fifth restart ({kept} kept), "
           f"{1000 * four_only:.0f} mm without")
     assert kept >= 1
