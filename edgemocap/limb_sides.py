@@ -8,13 +8,24 @@ the margin) and within `reach_m` of it has the other side's probability of that 
 this side. Where the two predicted limbs are close (crossing, feet together) the margin leaves
 the forest's labels alone, so a prediction that is a little off is not enforced there.
 
-Which parts: the lower legs on every tracked frame (`margin_m`). All six left/right parts
-(shoulders, upper and lower arms, waist halves, upper and lower legs; `turned_margin_m`) when
+Which parts: the lower and upper legs on every tracked frame (`margin_m`, `EVERY_FRAME`). All
+six left/right parts (shoulders, upper and lower arms, waist halves, upper and lower legs;
+`turned_margin_m`, the upper legs too) when
 the last pose is turned more than `turned_away_deg` from the camera: seen from the side or
 behind, front and back look alike in depth and the forest's sides are little better than a
 guess (a performer turning in place: ~60% of side pixels right at 90 deg, mostly mirrored from
-behind), while facing the camera it is right and the step gains nothing (arms, upper legs on
-every frame, tuning motions on a treadmill: 41.5 / 41.2 vs 41.1 mm).
+behind), while facing the camera it is mostly right. The upper legs on every frame gained
+nothing when first tried (tuning motions on a treadmill: 41.2 vs 41.1 mm; the arms 41.5),
+but did with the tracker as it is now (poses nearer the truth, so nearer limbs to
+relabel from): tuning, three noise seeds, deg / MPJPE mm / mAP@10cm % on a treadmill, crossing
+the room, turning at 90 deg/s, starting from behind turning at 45 deg/s: lower legs only
+3.82 / 17.3 / 98.3, 4.95 / 28.9 / 88.8, 4.57 / 24.8 / 96.3, 4.98 / 27.8 / 95.7; upper legs too
+3.81 / 17.2 / 98.3, 4.92 / 28.4 / 88.8, 4.54 / 24.8 / 96.3, 4.91 / 26.9 / 96.0 (the tracked
+r_upper_leg marker was swapped in 4.2% of held-out frames, 1.1% now, `tools/eval_forest.py
+--tracked`); held out (README), every scene's MPJPE 0.2-0.5 mm better.
+Not kept, one seed: margin 0.05 / 0.15 m for them (treadmill 17.4 / 17.3 mm, back start 26.1 /
+27.1, against 17.2 / 26.2 at 0.10); the waist halves too (17.4 on the treadmill); the arms
+too (three seeds: treadmill 3.88 deg / 17.6 mm).
 
 The predicted limb of a side is two segments through the solver's own points on the previous
 pose (`PoseEstimator.predicted_limbs`, `LIMBS`): e.g. upper-leg anchor -> lower-leg anchor ->
@@ -49,15 +60,16 @@ from edgemocap._numba import jit
 from edgemocap.frames import PART_INDEX
 from edgemocap.prior import turned_more_than
 
-# the left/right parts, lower legs first (the ones relabelled on every tracked frame)
-LIMBS = ("lower_leg", "shoulder", "upper_arm", "lower_arm", "waist", "upper_leg")
+# the left/right parts, those relabelled on every tracked frame first
+LIMBS = ("lower_leg", "upper_leg", "shoulder", "upper_arm", "lower_arm", "waist")
+EVERY_FRAME = LIMBS[:2]
 _LEFT = np.array([PART_INDEX["l_" + limb] for limb in LIMBS], dtype=np.int64)
 _RIGHT = np.array([PART_INDEX["r_" + limb] for limb in LIMBS], dtype=np.int64)
 
 
 @dataclass(frozen=True)
 class LimbSideParams:
-    """margin_m: a lower-leg pixel must be this much nearer one predicted leg than the other;
+    """margin_m: a leg pixel must be this much nearer one predicted leg than the other;
     reach_m: and at most this far from it (a stray arm pixel is left alone).
     turned_away_deg / turned_margin_m: beyond this heading from the camera every left/right
     part is relabelled, with this margin."""
@@ -126,18 +138,20 @@ def assign_limb_sides(parts, depth: np.ndarray, intrinsics, limbs_camera: np.nda
     parts: `PartProbabilities` of this frame; depth: the frame's depth (metres);
     limbs_camera: (6, 2, 3, 3) per limb of `LIMBS`, per side (left, right), three points of the
     predicted limb in the camera frame (`PoseEstimator.predicted_limbs`); all_limbs: relabel
-    every limb (the pose is `turned_away`), else the lower legs only. Returns the probability
-    mass moved (pixels' worth).
+    every limb (the pose is `turned_away`), else the legs only (`EVERY_FRAME`). Returns the
+    probability mass moved (pixels' worth).
     """
     params = params or LimbSideParams()
     limbs = np.ascontiguousarray(limbs_camera, dtype=np.float64)
     if limbs.shape != (len(LIMBS), 2, 3, 3):
         raise ValueError(f"limbs_camera must be ({len(LIMBS)}, 2, 3, 3), got {limbs.shape}")
+    # turned away, only the lower legs keep the wider margin (the upper legs' was chosen so)
+    n_limbs = len(LIMBS) if all_limbs else len(EVERY_FRAME)
     margins = np.full(len(LIMBS), params.turned_margin_m)
-    margins[0] = params.margin_m
+    margins[:1 if all_limbs else n_limbs] = params.margin_m
     return float(_assign(parts.rows, parts.cols, parts.probs, depth, float(intrinsics.fx),
                          float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
-                         limbs, len(LIMBS) if all_limbs else 1, margins, params.reach_m,
+                         limbs, n_limbs, margins, params.reach_m,
                          params.min_probability, _LEFT, _RIGHT))
 
 

@@ -62,8 +62,8 @@ class TrackerOptions:
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy. min_person_pixels: smaller masks are "no person".
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
-    depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give lower-leg
-    pixels (and every left/right part's, when the performer is turned away from the camera)
+    depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give leg pixels
+    (and every left/right part's, when the performer is turned away from the camera)
     to the side the previous pose puts them on (`edgemocap.limb_sides`). depth_check: check
     each tracked pose against the depth image (`edgemocap.depth_check`). depth_term: fit the
     person's depth points to the body surface in the solve (`edgemocap.depth_term`).
@@ -459,8 +459,8 @@ class Tracker:
     def _markers_from_parts(self, frame, depth, seg, parts, previous, timings,
                             predicted_limbs=None, all_limbs: bool = False) -> Observation:
         """predicted_limbs: (6, 2, 3, 3) camera-frame limb points of the previous pose, or None;
-        all_limbs: relabel every left/right part, not only the lower legs
-        (`edgemocap.limb_sides`). The limb sides count as forest time."""
+        all_limbs: relabel every left/right part, not only the legs (`edgemocap.limb_sides`,
+        `EVERY_FRAME`). The limb sides count as forest time."""
         from edgemocap.limb_sides import assign_limb_sides
         from edgemocap.markers import find_markers
 

@@ -148,10 +148,13 @@ def test_a_performer_turning_round_keeps_their_sides(monkeypatch):
     With the depth term (`edgemocap.depth_term`): 13 mm, lower legs only 42 mm (15 and 48
     with the markers' solve run to convergence before its rounds); with the far-marker gate
     leaving out up to six markers (`EstimatorParams.marker_gate_max`), 13 and 18 mm: the gate
-    now drops much of what the lower-legs-only run got wrong."""
+    now drops much of what the lower-legs-only run got wrong. "Lower legs only" here, though
+    facing the camera the upper legs are relabelled too (`limb_sides.EVERY_FRAME`; with them
+    and no other limb, 14 mm)."""
     import edgemocap.limb_sides as limb_sides
 
     _without_depth_check(monkeypatch)
+    monkeypatch.setattr(limb_sides, "EVERY_FRAME", limb_sides.LIMBS[:1])
     all_limbs, lower_legs_only = _shipped_and_patched(
         monkeypatch, limb_sides, "turned_away", lambda heading, params=None: False,
         max_frames=86, turn_deg_per_s=90.0)

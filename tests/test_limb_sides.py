@@ -11,6 +11,7 @@ from edgemocap.limb_sides import LIMBS, LimbSideParams, assign_limb_sides, turne
 
 LEFT, RIGHT = PART_INDEX["l_lower_leg"], PART_INDEX["r_lower_leg"]
 ARM_L, ARM_R = PART_INDEX["l_upper_arm"], PART_INDEX["r_upper_arm"]
+THIGH_L, THIGH_R = PART_INDEX["l_upper_leg"], PART_INDEX["r_upper_leg"]
 # 1 pixel = 2 cm at the 2 m depth of every pixel below; column 50 is x = 0
 INTRINSICS = CameraIntrinsics(100, 100, 100.0, 100.0, 50.0, 50.0)
 DEPTH = np.full((100, 100), 2.0, np.float32)
@@ -75,6 +76,24 @@ def test_the_other_limbs_only_when_the_performer_is_turned_away():
     assert not turned_away(0.0) and not turned_away(math.radians(55))
     assert turned_away(math.radians(65)) and turned_away(math.radians(-120))
     assert turned_away(math.pi)
+
+
+def test_the_upper_legs_on_every_frame_too_with_the_legs_margin():
+    # left leg at x = -0.2 m (column 40), right at +0.2 m (column 60); column 47 is 12 cm
+    # nearer the left (beyond the 10 cm margin), column 48 8 cm (inside it)
+    parts = _pixels([40, 60, 47, 48], parts=(THIGH_L, THIGH_R))
+    assert assign_limb_sides(parts, DEPTH, INTRINSICS, _limbs(-0.2, 0.2)) > 0
+    p = parts.probs
+    assert p[0, THIGH_L] == pytest.approx(0.8) and p[0, THIGH_R] == 0.0
+    assert p[1, THIGH_R] == pytest.approx(0.8) and p[1, THIGH_L] == 0.0
+    assert p[2, THIGH_L] == pytest.approx(0.8)
+    np.testing.assert_allclose(p[3, [THIGH_L, THIGH_R]], [0.3, 0.5])
+    # turned away they take the other limbs' narrower margin (5 cm), the lower legs keep 10
+    thighs = _pixels([48], parts=(THIGH_L, THIGH_R))
+    assign_limb_sides(thighs, DEPTH, INTRINSICS, _limbs(-0.2, 0.2), all_limbs=True)
+    assert thighs.probs[0, THIGH_L] == pytest.approx(0.8)
+    shins = _pixels([48])
+    assert assign_limb_sides(shins, DEPTH, INTRINSICS, _limbs(-0.2, 0.2), all_limbs=True) == 0.0
 
 
 def test_bad_limb_points_are_refused():
