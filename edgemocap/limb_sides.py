@@ -25,7 +25,12 @@ r_upper_leg marker was swapped in 4.2% of held-out frames, 1.1% now, `tools/eval
 --tracked`); held out (README), every scene's MPJPE 0.2-0.5 mm better.
 Not kept, one seed: margin 0.05 / 0.15 m for them (treadmill 17.4 / 17.3 mm, back start 26.1 /
 27.1, against 17.2 / 26.2 at 0.10); the waist halves too (17.4 on the treadmill); the arms
-too (three seeds: treadmill 3.88 deg / 17.6 mm).
+too (three seeds: treadmill 3.88 deg / 17.6 mm; with a 0.15 m margin 3.87 / 17.5, the other
+scenes 0.2-0.3 mm better: mixed). The other parameters re-tried with the upper legs, one seed,
+none better in all four scenes (treadmill / crossing the room / turning / back start mm,
+against 17.2 / 28.7 / 24.8 / 26.2): reach_m 0.35 17.2 / 28.5 / 24.5 / 26.9, turned_away_deg
+45 17.1 / 28.8 / 24.3 / 27.2, margin_m 0.08 17.5 / 28.7 / 25.0 / 29.0, turned_margin_m 0.08
+17.9 / 28.5 / 25.4 / 26.8.
 
 The predicted limb of a side is two segments through the solver's own points on the previous
 pose (`PoseEstimator.predicted_limbs`, `LIMBS`): e.g. upper-leg anchor -> lower-leg anchor ->
