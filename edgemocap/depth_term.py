@@ -69,6 +69,18 @@ solve (with the single LM step before, random builds 30.49 -> 29.82 mm, 4.62 -> 
 about a millisecond a frame on the bench's slow box: kept at two). The weight re-checked with
 the single step (random builds): 160 / 320 / 640: 32.18 / 30.49 / 30.64 mm, 4.80 / 4.62 / 4.74
 deg: 320 kept.
+The number of points re-tried with the tracker of later sessions (the depth check's restarts,
+the far-marker gate, the upper legs' limb sides): 160 -> 200 -> 240 points, tuning, three
+seeds, deg / MPJPE mm / mAP@10cm % on a treadmill 3.81 / 17.2 / 98.3 -> 3.76 / 17.1 / 98.3 ->
+3.67 / 16.6 / 98.4, crossing the room 4.92 / 28.4 / 88.8 -> 4.79 / 27.7 / 89.0 -> 4.75 / 26.8
+/ 89.1, turning at 90 deg/s 4.54 / 24.8 / 96.3 -> 4.47 / 24.6 / 96.4 -> 4.40 / 23.6 / 96.6,
+starting from behind 4.91 / 26.9 / 96.0 -> 4.80 / 26.6 / 96.2 -> 4.74 / 26.1 / 96.2; random
+builds (the build estimated while tracking) 4.28 / 23.7 / 97.6 -> 4.18 / 22.9 / 97.8 -> 4.13 /
+22.9 / 97.7 (180 points: 4.29 / 23.7 / 97.5; one seed alone had 240 worse, 24.8 -> 25.6 mm:
+single random-build runs swing). 240: the weight is spread over the points (lambda_depth / D),
+so more points fit the same total pull with less sampling noise. Cost: `edgemocap bench
+--no-reference` alternated (two pairs), "solve" median 1.96 / 1.48 against 1.65 / 1.64 ms:
+within the box's noise. More than 240 not tried.
 """
 
 from __future__ import annotations
@@ -96,7 +108,7 @@ class DepthTermParams:
     solves, and IK without the prior, keep the solver's `max_iterations`)."""
 
     enabled: bool = True
-    n_points: int = 160
+    n_points: int = 240
     weight: float = 320.0
     sigma_m: float = 0.02
     max_distance_m: float = 0.15

@@ -70,16 +70,18 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
 def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
     """An OAK-D's stereo depth at 640x400 has a focal length of ~441 px against the training
     views' 525: the forest's offsets are scaled to it (`forest.kernel.camera_offsets`).
-    Measured on 20 frames of the walk: OAK-D 13 mm, OAK-D unscaled 18 mm (14 and 21 with the markers' solve
-    run to convergence before the depth rounds; before the depth
-    term: Kinect 27 mm, OAK-D 28, unscaled 42; OAK-D Lite, 432 px: 29 / 46 mm)."""
+    Measured on 20 frames of the walk: OAK-D 11 mm, OAK-D unscaled 13 mm (with 160 depth
+    points, `DepthTermParams.n_points`, 13 and 18; 14 and 21 with the markers' solve run to
+    convergence before the depth rounds; before the depth term: Kinect 27 mm, OAK-D 28,
+    unscaled 42; OAK-D Lite, 432 px: 29 / 46 mm): the denser depth term makes up for much of
+    the unscaled forest's labels, so the bound is 0.9x."""
     from edgemocap.forest import kernel
 
     oak = CameraIntrinsics.preset("oak-d")
     shipped, unscaled = _shipped_and_patched(
         monkeypatch, kernel, "camera_offsets", lambda forest, *_a, **_k: forest.compact.offsets,
         intrinsics=oak)
-    _assert_shipped_tracks_better("OAK-D 640x400", shipped, unscaled, 35, 0.8)
+    _assert_shipped_tracks_better("OAK-D 640x400", shipped, unscaled, 35, 0.9)
 
 
 def test_an_oaks_stereo_depth_needs_subpixel_disparity():
@@ -302,29 +304,37 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
     """Held-out dance 05_02, noise seed 0, 120 frames on a treadmill: at its first frame the
     left lower leg is nearly hidden and the forest gives the right one's pixels to the left,
     so the pose starts with its left lower leg on the right one, and the limb sides then
-    relabel the pixels to fit it: 83 mm for all 120 frames, its depth disagreement (3 cm) under
+    relabel the pixels to fit it: 77-83 mm for all 120 frames, its depth disagreement (3 cm) under
     the check's threshold. The probe's restart with the lower legs swapped fits the depth
-    better (2 cm) and replaces it within a few frames (measured 24 mm)."""
+    better (2 cm) and replaces it within a few frames (measured 24 mm). That was with the
+    depth term's 160 points, kept here for the case; with the 240 shipped the depth term frees
+    the leg by itself (23 mm without the probe), which the last run checks."""
     import functools
 
     from shared_data import CMU, require_shared
 
     from edgemocap import evaluation
     from edgemocap.depth_check import DepthCheckParams
+    from edgemocap.depth_term import DepthTermParams
 
     amc, asf = require_shared(CMU / "05" / "05_02.amc"), require_shared(CMU / "05" / "05.asf")
 
-    def mpjpe_mm():
+    def mpjpe_mm(**options):
+        monkeypatch.setattr(evaluation, "TrackerOptions",
+                            functools.partial(TrackerOptions, **options))
         return run_motion(amc, asf, max_frames=120, seed=0, motion_name="05/05_02.amc"
                           ).summary()["mpjpe_mm"]
 
-    probed = mpjpe_mm()
-    monkeypatch.setattr(evaluation, "TrackerOptions", functools.partial(
-        evaluation.TrackerOptions, depth_check=DepthCheckParams(leg_swap_every=0)))
-    locked = mpjpe_mm()
-    print(f"05_02 seed 0: {probed:.0f} mm with the leg-swap probe, {locked:.0f} mm without")
+    TrackerOptions = evaluation.TrackerOptions
+    sparse, no_probe = DepthTermParams(n_points=160), DepthCheckParams(leg_swap_every=0)
+    probed = mpjpe_mm(depth_term=sparse)
+    locked = mpjpe_mm(depth_term=sparse, depth_check=no_probe)
+    dense_unprobed = mpjpe_mm(depth_check=no_probe)
+    print(f"05_02 seed 0, 160 depth points: {probed:.0f} mm with the leg-swap probe, "
+          f"{locked:.0f} mm without; 240 points without it: {dense_unprobed:.0f} mm")
     assert locked > 60
     assert probed < 40
+    assert dense_unprobed < 40
 
 
 def test_a_calibrated_build_tracks_a_heavy_performer_like_the_true_one():
