@@ -150,7 +150,8 @@ def assign_limb_sides(parts, depth: np.ndarray, intrinsics, limbs_camera: np.nda
     limbs = np.ascontiguousarray(limbs_camera, dtype=np.float64)
     if limbs.shape != (len(LIMBS), 2, 3, 3):
         raise ValueError(f"limbs_camera must be ({len(LIMBS)}, 2, 3, 3), got {limbs.shape}")
-    # turned away, only the lower legs keep the wider margin (the upper legs' was chosen so)
+    # turned away, only the lower legs keep the wider margin: the turned-away rule was
+    # chosen with the upper legs at turned_margin_m
     n_limbs = len(LIMBS) if all_limbs else len(EVERY_FRAME)
     margins = np.full(len(LIMBS), params.turned_margin_m)
     margins[:1 if all_limbs else n_limbs] = params.margin_m

@@ -319,13 +319,15 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
 
     amc, asf = require_shared(CMU / "05" / "05_02.amc"), require_shared(CMU / "05" / "05.asf")
 
+    shipped_options = evaluation.TrackerOptions
+
     def mpjpe_mm(**options):
+        """The run with `options` over the shipped TrackerOptions."""
         monkeypatch.setattr(evaluation, "TrackerOptions",
-                            functools.partial(TrackerOptions, **options))
+                            functools.partial(shipped_options, **options))
         return run_motion(amc, asf, max_frames=120, seed=0, motion_name="05/05_02.amc"
                           ).summary()["mpjpe_mm"]
 
-    TrackerOptions = evaluation.TrackerOptions
     sparse, no_probe = DepthTermParams(n_points=160), DepthCheckParams(leg_swap_every=0)
     probed = mpjpe_mm(depth_term=sparse)
     locked = mpjpe_mm(depth_term=sparse, depth_check=no_probe)
