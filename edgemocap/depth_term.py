@@ -80,7 +80,11 @@ builds (the build estimated while tracking) 4.28 / 23.7 / 97.6 -> 4.18 / 22.9 / 
 single random-build runs swing). 240: the weight is spread over the points (lambda_depth / D),
 so more points fit the same total pull with less sampling noise. Cost: `edgemocap bench
 --no-reference` alternated (two pairs), "solve" median 1.96 / 1.48 against 1.65 / 1.64 ms:
-within the box's noise. More than 240 not tried.
+within the box's noise. 320 points, tuning only so far (not shipped: the held-out runs, the
+bench and the tests not yet re-run with it): three seeds 3.55 / 16.2 / 98.4, 4.62 / 26.6 /
+89.2, 4.25 / 23.2 / 96.6, 4.63 / 26.1 / 96.2, random builds 4.03 / 22.2 / 97.9: better again
+in every figure but the back start's MPJPE (equal); the next step to try, with its cost.
+Weight 480 at 160 points (one seed): treadmill 16.8 mm, random builds 24.6 against 24.8.
 """
 
 from __future__ import annotations

@@ -66,6 +66,11 @@ from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, CameraIntrinsics, 
 # (l_lower_leg swapped 9.6% -> 30% at 0.14 m with 2 point seeds): 29-34% of a lower leg's
 # mean-shift weight comes from the other leg's pixels (11-12% while tracking, after
 # `edgemocap.limb_sides`), and the wide kernel averages the two instead.
+# Re-tried with the upper legs' limb sides (one seed, tuning, the marker table not re-measured,
+# treadmill / crossing the room / turning / back start mm, against 17.2 / 28.7 / 24.8 / 26.2):
+# lower legs 0.20 m 18.5 / 28.8 / 24.5 / 26.6, 0.36 m 17.1 / 29.0 / 24.8 / 26.3: 0.28 kept.
+# previous_stickiness 1.2 / 2.0 the same way: 17.1 / 29.2 / 24.9 / 27.3, 17.2 / 28.3 / 25.6 /
+# 26.6: 1.5 kept.
 BANDWIDTH_M = np.array([0.08, 0.05, 0.06, 0.06, 0.06, 0.06, 0.12, 0.12, 0.12, 0.08, 0.08, 0.08,
                         0.08, 0.28, 0.28])
 # approximate radius of each part (adult): how far the surface mode sits in front of the bone
