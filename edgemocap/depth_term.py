@@ -83,7 +83,10 @@ so more points fit the same total pull with less sampling noise. Cost: `edgemoca
 within the box's noise. 320 points, tuning only so far (not shipped: the held-out runs, the
 bench and the tests not yet re-run with it): three seeds 3.55 / 16.2 / 98.4, 4.62 / 26.6 /
 89.2, 4.25 / 23.2 / 96.6, 4.63 / 26.1 / 96.2, random builds 4.03 / 22.2 / 97.9: better again
-in every figure but the back start's MPJPE (equal); the next step to try, with its cost.
+in every figure but the back start's MPJPE (equal); held out (three seeds, scratch patch)
+treadmill 3.31 / 15.8 / 98.6, crossing the room 4.27 / 25.9 / 95.5, turning 3.64 / 18.5 /
+97.9, back start 3.61 / 19.0 / 98.3, random builds 3.77 / 23.8 / 97.8, all better than 240.
+The next step, with its cost and the tests.
 Weight 480 at 160 points (one seed): treadmill 16.8 mm, random builds 24.6 against 24.8.
 """
 
