@@ -160,14 +160,18 @@ from edgemocap.errors import ConfigError
 from edgemocap.frames import N_PARTS, PART_INDEX, Markers
 from edgemocap.markerset import LEGS_EXCHANGED, LOWER_LEGS_EXCHANGED
 
+
+def _both_sides(*parts: str) -> np.ndarray:
+    """(15,) bool mask of the left and right `parts` (e.g. "upper_leg")."""
+    mask = np.zeros(N_PARTS, dtype=bool)
+    mask[[PART_INDEX[side + part] for side in ("l_", "r_") for part in parts]] = True
+    return mask
+
+
 # left out of the third restart: the forest's least reliable markers (module doc)
-LEG_PARTS = np.zeros(N_PARTS, dtype=bool)
-LEG_PARTS[[PART_INDEX[side + part] for side in ("l_", "r_") for part in ("upper_leg",
-                                                                          "lower_leg")]] = True
+LEG_PARTS = _both_sides("upper_leg", "lower_leg")
 # left out of the fifth: the arms, upper and lower (module doc)
-ARM_PARTS = np.zeros(N_PARTS, dtype=bool)
-ARM_PARTS[[PART_INDEX[side + part] for side in ("l_", "r_") for part in ("upper_arm",
-                                                                          "lower_arm")]] = True
+ARM_PARTS = _both_sides("upper_arm", "lower_arm")
 
 
 @dataclass(frozen=True)
@@ -247,10 +251,11 @@ def restart_markers(markers: Markers) -> tuple[tuple[Markers, bool], ...]:
     `PoseEstimator.restart`: as labelled, every left/right pair swapped, as labelled without
     the leg markers (`LEG_PARTS`), with the two legs exchanged (`LEGS_EXCHANGED`) and without
     the arm markers (`ARM_PARTS`; module doc)."""
-    without_legs = Markers(markers.positions, markers.present & ~LEG_PARTS, markers.confidence)
-    without_arms = Markers(markers.positions, markers.present & ~ARM_PARTS, markers.confidence)
-    return ((markers, False), (markers, True), (without_legs, False),
-            (markers.reordered(LEGS_EXCHANGED), False), (without_arms, False))
+    def without(parts):
+        return Markers(markers.positions, markers.present & ~parts, markers.confidence)
+
+    return ((markers, False), (markers, True), (without(LEG_PARTS), False),
+            (markers.reordered(LEGS_EXCHANGED), False), (without(ARM_PARTS), False))
 
 
 def lower_legs_swapped(markers: Markers) -> Markers:

@@ -150,11 +150,13 @@ def assign_limb_sides(parts, depth: np.ndarray, intrinsics, limbs_camera: np.nda
     limbs = np.ascontiguousarray(limbs_camera, dtype=np.float64)
     if limbs.shape != (len(LIMBS), 2, 3, 3):
         raise ValueError(f"limbs_camera must be ({len(LIMBS)}, 2, 3, 3), got {limbs.shape}")
-    # turned away, only the lower legs keep the wider margin: the turned-away rule was
-    # chosen with the upper legs at turned_margin_m
-    n_limbs = len(LIMBS) if all_limbs else len(EVERY_FRAME)
     margins = np.full(len(LIMBS), params.turned_margin_m)
-    margins[:1 if all_limbs else n_limbs] = params.margin_m
+    if all_limbs:  # only the lower legs keep the wider margin: the turned-away rule was
+        n_limbs = len(LIMBS)  # chosen with the upper legs at turned_margin_m
+        margins[0] = params.margin_m
+    else:
+        n_limbs = len(EVERY_FRAME)
+        margins[:n_limbs] = params.margin_m
     return float(_assign(parts.rows, parts.cols, parts.probs, depth, float(intrinsics.fx),
                          float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
                          limbs, n_limbs, margins, params.reach_m,
