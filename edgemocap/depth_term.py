@@ -198,18 +198,43 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
                    offsets, normals, keep):
     """Each point's nearest primitive surface point (the distance approximated along the ray
     from the capsule's axis, `_from_axis`): its bone, its rest-frame offset from the bone
-    start, the unit normal there (world), kept if near."""
+    start, the unit normal there (world), kept if near.
+
+    A primitive lies within its bounding sphere (centre the axis' midpoint, radius half its
+    length + its larger radius), so a point at distance d from that sphere is at least d from
+    the primitive's surface along any ray; primitives farther than the best so far (or than
+    max_distance) are skipped, the previous point's best tried first (raster order: usually
+    the same part). The same matches as trying them all (ties to the lower index as there)."""
+    n_prims = p0.shape[0]
+    centre = np.empty((n_prims, 3))
+    bound = np.empty(n_prims)
+    for i in range(n_prims):
+        length = 0.0
+        for k in range(3):
+            centre[i, k] = 0.5 * (p0[i, k] + p1[i, k])
+            length += (p1[i, k] - p0[i, k]) ** 2
+        bound[i] = 0.5 * np.sqrt(length) + max(radii[i, 0], radii[i, 1])
+    last = 0
     for j in range(points.shape[0]):
         best = np.inf
         best_i = -1
-        for i in range(p0.shape[0]):
+        for n in range(n_prims):
+            i = last if n == 0 else (n - 1 if n <= last else n)  # `last` first, then in order
+            gap = 0.0
+            for k in range(3):
+                gap += (points[j, k] - centre[i, k]) ** 2
+            gap = np.sqrt(gap) - bound[i]
+            if gap > best or gap > max_distance:
+                continue
             du, dv, dw, _t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
             if rho < 1e-9:
                 continue
             dist = abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
-            if dist < best:
+            if dist < best or (dist == best and i < best_i):
                 best = dist
                 best_i = i
+        if best_i >= 0:
+            last = best_i
         keep[j] = best_i >= 0 and best <= max_distance
         if best_i < 0:
             continue

@@ -17,7 +17,10 @@ Robust term: iteratively reweighted least squares. With s_i = |e_i|^2, the exact
 log(1 + s_i / 2 sigma^2) is w_i J_i^T e_i with w_i = 2 / (2 sigma^2 + s_i); the Hessian is
 approximated by w_i J_i^T J_i (the exact Gauss-Newton of the Lorentzian adds a term in
 rho'' < 0 that can make the normal matrix indefinite). J^T J is accumulated directly from the
-(15, 3, 36) Jacobian, no residual matrix is formed.
+(15, 3, 36) Jacobian, no residual matrix is formed; the depth points' rows are summed per bone
+in 6 x 6 form and mapped through the bone's dof columns once (`_depth_normal_equations`), so a
+point costs a 6 x 6 update and no Jacobian of its own (900 points, 3 linearisations: 0.78 ->
+0.18 ms a solve on this machine, the same poses to 1e-13).
 
 LM: solve (H + mu diag(H)) delta = -g by Cholesky (float64, 36 x 36) over the free dofs (a dof
 at a limit of `pose_limits` whose descent direction points outside is held: projected Newton
@@ -158,13 +161,13 @@ class SolveResult:
 @jit
 def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p, prior_w,
                   prior_mean, use_smooth, lam_s, pred, scale2, targets, normals, lam_d,
-                  two_sigma2_d):
+                  two_sigma2_d, surf_points):
     e = 0.0
     n_m = observed.shape[0]
-    for j in range(targets.shape[0]):  # depth points: point-to-plane, after the markers' rows
+    for j in range(targets.shape[0]):  # depth points: point-to-plane
         r = 0.0
         for k in range(3):
-            r += normals[j, k] * (points[n_m + j, k] - targets[j, k])
+            r += normals[j, k] * (surf_points[j, k] - targets[j, k])
         e += lam_d * np.log(1.0 + r * r / two_sigma2_d)
     for i in range(n_m):
         if present[i, 0] + present[i, 1] + present[i, 2] > 0.0:
@@ -189,34 +192,117 @@ def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, la
 
 
 @jit
+def _surface_positions(surf_bone, surf_offset, rot, start, out):
+    """World positions of the depth term's surface points (each fixed on its bone) from the
+    bone frames `_pose_one` left in rot, start."""
+    for j in range(surf_bone.shape[0]):
+        b = surf_bone[j]
+        for k in range(3):
+            out[j, k] = start[b, k] + (rot[b, k, 0] * surf_offset[j, 0]
+                                       + rot[b, k, 1] * surf_offset[j, 1]
+                                       + rot[b, k, 2] * surf_offset[j, 2])
+
+
+@jit
+def _depth_normal_equations(surf_points, surf_bone, targets, normals, lam_d, two_sigma2_d,
+                            start, axis_world, dof_index, ancestors, scratch, h, g):
+    """Adds the depth points' IRLS rows to h's upper triangle and to g, bone by bone.
+
+    A surface point s on bone b moves rigidly with it: over a rotation dof of world axis w
+    through c its point-to-plane row is n . (w x (s - c)) = [w; c x w] . [s x n; n], over a
+    root translation e_k it is [0; e_k] . [s x n; n]. So with u_j = [s_j x n_j; n_j] the
+    points of one bone add B^T (sum_j w_j u_j u_j^T) B to h and B^T (sum_j w_j r_j u_j) to g,
+    B (6, dofs) the bone's dof columns: a 6 x 6 update per point, not a 36 x 36 one, which is
+    what lets the term take many points (`DepthTermParams.n_points`)."""
+    moment, force, cols, idx, moment_cols = scratch
+    n_bones = start.shape[0]
+    for b in range(n_bones):
+        for a in range(6):
+            force[b, a] = 0.0
+            for c in range(6):
+                moment[b, a, c] = 0.0
+    u = np.empty(6)
+    for j in range(targets.shape[0]):
+        b = surf_bone[j]
+        r = 0.0
+        for k in range(3):
+            r += normals[j, k] * (surf_points[j, k] - targets[j, k])
+        w = lam_d * 2.0 / (two_sigma2_d + r * r)
+        s0, s1, s2 = surf_points[j, 0], surf_points[j, 1], surf_points[j, 2]
+        n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
+        u[0], u[1], u[2] = s1 * n2 - s2 * n1, s2 * n0 - s0 * n2, s0 * n1 - s1 * n0
+        u[3], u[4], u[5] = n0, n1, n2
+        for a in range(6):
+            force[b, a] += w * r * u[a]
+            wa = w * u[a]
+            for c in range(a, 6):
+                moment[b, a, c] += wa * u[c]
+    for b in range(n_bones):
+        if moment[b, 3, 3] + moment[b, 4, 4] + moment[b, 5, 5] <= 0.0:
+            continue  # no point on this bone (|n| = 1: the trace is the points' weight)
+        for a in range(6):
+            for c in range(a):
+                moment[b, a, c] = moment[b, c, a]
+        m = 0
+        for k in range(3):  # the root translations
+            for a in range(6):
+                cols[m, a] = 0.0
+            cols[m, 3 + k] = 1.0
+            idx[m] = k
+            m += 1
+        for a in range(n_bones):
+            if not ancestors[b, a]:
+                continue
+            c0, c1, c2 = start[a, 0], start[a, 1], start[a, 2]
+            for ax in range(3):
+                i = dof_index[a, ax]
+                if i < 0:
+                    continue
+                w0, w1, w2 = axis_world[a, ax, 0], axis_world[a, ax, 1], axis_world[a, ax, 2]
+                cols[m, 0], cols[m, 1], cols[m, 2] = w0, w1, w2
+                cols[m, 3], cols[m, 4], cols[m, 5] = c1 * w2 - c2 * w1, c2 * w0 - c0 * w2, \
+                    c0 * w1 - c1 * w0
+                idx[m] = i
+                m += 1
+        for k in range(m):
+            acc = 0.0
+            for a in range(6):
+                acc += cols[k, a] * force[b, a]
+                t = 0.0
+                for c in range(6):
+                    t += moment[b, a, c] * cols[k, c]
+                moment_cols[k, a] = t
+            g[idx[k]] += acc
+        for k in range(m):
+            for k2 in range(m):
+                if idx[k] > idx[k2]:
+                    continue
+                t = 0.0
+                for a in range(6):
+                    t += cols[k, a] * moment_cols[k2, a]
+                h[idx[k], idx[k2]] += t
+
+
+@jit
+def _depth_scratch(n_bones, n_dof):
+    """Work arrays of `_depth_normal_equations`: per-bone moments and forces, dof columns."""
+    return (np.empty((n_bones, 6, 6)), np.empty((n_bones, 6)), np.empty((n_dof, 6)),
+            np.empty(n_dof, np.int64), np.empty((n_dof, 6)))
+
+
+@jit
 def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                       prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
-                      lam_d, two_sigma2_d, h, g):
-    """IRLS normal matrix h (36, 36) and exact gradient g (36,) of E at q."""
+                      lam_d, two_sigma2_d, surf_bone, surf_points, start, axis_world,
+                      dof_index, ancestors, scratch, h, g):
+    """IRLS normal matrix h (36, 36) and exact gradient g (36,) of E at q (the depth points'
+    rows from their bones' frames start, axis_world: `_depth_normal_equations`)."""
     n = q.shape[0]
     for a in range(n):
         g[a] = 0.0
         for b in range(n):
             h[a, b] = 0.0
     n_m = observed.shape[0]
-    row = np.empty(n)
-    for j in range(targets.shape[0]):  # depth points: one residual n . (s - p) each
-        i = n_m + j
-        r = 0.0
-        for k in range(3):
-            r += normals[j, k] * (points[i, k] - targets[j, k])
-        w = lam_d * 2.0 / (two_sigma2_d + r * r)
-        for a in range(n):
-            row[a] = normals[j, 0] * jac[i, 0, a] + normals[j, 1] * jac[i, 1, a] \
-                + normals[j, 2] * jac[i, 2, a]
-        for a in range(n):
-            ja = row[a]
-            if ja == 0.0:
-                continue
-            g[a] += w * r * ja
-            wja = w * ja
-            for b in range(a, n):
-                h[a, b] += wja * row[b]
     for i in range(n_m):
         if present[i, 0] + present[i, 1] + present[i, 2] <= 0.0:
             continue
@@ -239,6 +325,9 @@ def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_
                 wja = wk * ja
                 for b in range(a, n):
                     h[a, b] += wja * jrow[b]
+    if targets.shape[0] > 0:
+        _depth_normal_equations(surf_points, surf_bone, targets, normals, lam_d, two_sigma2_d,
+                                start, axis_world, dof_index, ancestors, scratch, h, g)
     for a in range(n):
         for b in range(a):
             h[a, b] = h[b, a]
@@ -296,7 +385,7 @@ def _kinematics_scratch(n_bones, n_pts, n_dof):
 def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bone,
               point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p, prior_w,
               prior_mean, use_smooth, lam_s, pred, scale2, targets, normals, lam_d, two_sigma2_d,
-              lower, upper, max_iter, tol, tol_abs, mu0, info):
+              surf_bone, surf_offset, lower, upper, max_iter, tol, tol_abs, mu0, info):
     """LM in place on q (36,). info <- [linearisations, energy, converged]."""
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
@@ -309,13 +398,16 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
     step = np.empty(n)
     trial = np.empty(n)
     fixed = np.zeros(n, dtype=np.bool_)
+    surf_points = np.empty((surf_bone.shape[0], 3))
+    scratch = _depth_scratch(parents.shape[0], n)
     for a in range(n):
         q[a] = min(max(q[a], lower[a]), upper[a])
     _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
                 ancestors, points, jac, True, rot, start, end, axis_world)
+    _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
     energy = _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                            prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
-                           normals, lam_d, two_sigma2_d)
+                           normals, lam_d, two_sigma2_d, surf_points)
     mu = mu0
     n_lin = 0
     converged = False
@@ -324,10 +416,12 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
         if need_jac:
             _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset,
                         point_blend, ancestors, points, jac, True, rot, start, end, axis_world)
+            _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
         n_lin += 1
         _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior,
                           lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
-                          normals, lam_d, two_sigma2_d, h, g)
+                          normals, lam_d, two_sigma2_d, surf_bone, surf_points, start,
+                          axis_world, dof_index, ancestors, scratch, h, g)
         # active set: a dof at a bound whose descent direction points outside stays fixed
         # (projected Newton); without it the clipped steps crawl along the limits
         for a in range(n):
@@ -360,9 +454,11 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
                 step_max = max(step_max, abs(trial[a] - q[a]))
             _points_one(trial, parents, offsets, axes, dof_index, point_bone, point_offset,
                         point_blend, ancestors, points, jac, False, rot, start, end, axis_world)
+            _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
             e_new = _energy_terms(trial, points, observed, present, two_sigma2, lam_m,
                                   use_prior, lam_p, prior_w, prior_mean, use_smooth, lam_s,
-                                  pred, scale2, targets, normals, lam_d, two_sigma2_d)
+                                  pred, scale2, targets, normals, lam_d, two_sigma2_d,
+                                  surf_points)
             if e_new < energy:
                 decrease = energy - e_new
                 for a in range(n):
@@ -391,19 +487,22 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
 def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, point_bone,
                      point_offset, point_blend, ancestors, two_sigma2, lam_m, use_prior, lam_p,
                      prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
-                     lam_d, two_sigma2_d, g):
+                     lam_d, two_sigma2_d, surf_bone, surf_offset, g, h):
+    """E at q, its gradient into g and the IRLS normal matrix into h (the LM step's)."""
     n = q.shape[0]
     rot, start, end, axis_world, points, jac = _kinematics_scratch(parents.shape[0],
                                                                    point_bone.shape[0], n)
-    h = np.empty((n, n))
+    surf_points = np.empty((surf_bone.shape[0], 3))
     _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
                 ancestors, points, jac, True, rot, start, end, axis_world)
+    _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
     _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                       prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
-                      lam_d, two_sigma2_d, h, g)
+                      lam_d, two_sigma2_d, surf_bone, surf_points, start, axis_world,
+                      dof_index, ancestors, _depth_scratch(parents.shape[0], n), h, g)
     return _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                          prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
-                         normals, lam_d, two_sigma2_d)
+                         normals, lam_d, two_sigma2_d, surf_points)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -444,7 +543,8 @@ class PoseSolver:
         self.scale2 = pose_scale(self.params.translation_scale_m) ** 2
         self._zero_w = np.zeros((N_DOF, N_DOF))
         self._zero_q = np.zeros(N_DOF)
-        self._no_surface = (np.zeros((0, 3)), np.zeros((0, 3)), 0.0, 1.0)
+        self._no_surface = (np.zeros((0, 3)), np.zeros((0, 3)), 0.0, 1.0,
+                            np.zeros(0, np.int32), np.zeros((0, 3)))
 
     def _terms(self, observed, present, prior, prev1, prev2, surface=None):
         p = self.params
@@ -468,18 +568,16 @@ class PoseSolver:
                       and p.lambda_smooth > 0)
         pred = (2.0 * np.asarray(prev1, dtype=np.float64) - np.asarray(prev2, dtype=np.float64)
                 if use_smooth else self._zero_q)
-        kin, data = self._kin, self._no_surface
+        data = self._no_surface
         if surface is not None and len(surface.bone):
-            # the matched surface points ride on their bones like markers, after the markers
-            n = len(surface.bone)
-            kin = (*kin[:4], np.concatenate([kin[4], np.asarray(surface.bone, np.int32)]),
-                   np.concatenate([kin[5], np.asarray(surface.offset, np.float64)]),
-                   np.concatenate([kin[6], np.zeros((n, 5))]), kin[7])
+            # the matched surface points ride on their bones (`_surface_positions`)
             data = (np.ascontiguousarray(surface.target, dtype=np.float64),
                     np.ascontiguousarray(surface.normal, dtype=np.float64),
-                    float(surface.weight), 2.0 * float(surface.sigma_m) ** 2)
+                    float(surface.weight), 2.0 * float(surface.sigma_m) ** 2,
+                    np.ascontiguousarray(surface.bone, dtype=np.int32),
+                    np.ascontiguousarray(surface.offset, dtype=np.float64))
         return (np.ascontiguousarray(observed), np.ascontiguousarray(present),
-                *kin, 2.0 * p.sigma_m ** 2, p.lambda_markers, use_prior, p.lambda_prior,
+                *self._kin, 2.0 * p.sigma_m ** 2, p.lambda_markers, use_prior, p.lambda_prior,
                 w, mean, use_smooth, p.lambda_smooth, np.ascontiguousarray(pred), self.scale2,
                 *data)
 
@@ -536,11 +634,20 @@ class PoseSolver:
     def energy_and_gradient(self, q, observed, present, prior=None, prev1=None, prev2=None,
                             surface: SurfacePoints | None = None):
         """E(q) and its exact gradient (36,) (the tests compare it with finite differences)."""
+        e, g, _h = self._linearise(q, observed, present, prior, prev1, prev2, surface)
+        return e, g
+
+    def normal_matrix(self, q, observed, present, prior=None, prev1=None, prev2=None,
+                      surface: SurfacePoints | None = None) -> np.ndarray:
+        """(36, 36) the IRLS normal matrix at q that an LM step solves with (for checks)."""
+        return self._linearise(q, observed, present, prior, prev1, prev2, surface)[2]
+
+    def _linearise(self, q, observed, present, prior, prev1, prev2, surface):
         q = np.ascontiguousarray(q, dtype=np.float64)
-        g = np.empty(N_DOF)
+        g, h = np.empty(N_DOF), np.empty((N_DOF, N_DOF))
         e = _energy_gradient(q, *self._terms(observed, present, prior, prev1, prev2, surface),
-                             g)
-        return float(e), g
+                             g, h)
+        return float(e), g, h
 
     def energy(self, q, observed, present, prior=None, prev1=None, prev2=None,
                surface: SurfacePoints | None = None) -> float:

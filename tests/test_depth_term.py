@@ -82,6 +82,36 @@ def test_rendered_points_match_the_surface_they_came_from(walk_frame):
     assert surface.weight == pytest.approx(DepthTermParams().weight / len(points))
 
 
+def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
+    """`_match_surface` skips primitives whose bounding sphere is farther than the best match
+    so far: every point's primitive must still be the nearest of all of them (by the same ray
+    distance, each primitive tried), for points on, off and far from the body."""
+    from edgemocap.depth_term import _from_axis
+
+    skeleton, pose, points = walk_frame
+    rng = np.random.default_rng(3)
+    points = np.concatenate([points, points + rng.normal(scale=0.06, size=points.shape),
+                             points[:50] + rng.normal(scale=0.4, size=(50, 3))])
+    params = DepthTermParams()
+    surface = SurfaceMatcher(skeleton, params).match(pose, points)
+    prims = BodyModel(skeleton).primitives(pose)
+    bone_of = BodyModel(skeleton).templates.bone
+    nearest, kept = [], []
+    for j in range(len(points)):
+        dist = []
+        for i in range(len(prims.p0)):
+            du, dv, dw, _t, rho = _from_axis(points, j, prims.p0, prims.p1, prims.axes,
+                                             prims.radii, i)
+            dist.append(abs(1 - 1 / rho) * np.sqrt(du * du + dv * dv + dw * dw) if rho > 1e-9
+                        else np.inf)
+        if min(dist) <= params.max_distance_m:
+            kept.append(j)
+            nearest.append(bone_of[int(np.argmin(dist))])
+    np.testing.assert_array_equal(surface.target, points[kept])
+    np.testing.assert_array_equal(surface.bone, nearest)
+    assert 0 < len(points) - len(kept) < 0.1 * len(points)  # some left out, most kept
+
+
 def test_the_depth_term_finds_a_knee_the_markers_do_not_show(walk_frame):
     """Without the two lower-leg markers (and no prior) nothing tells the solver where the
     shins point: started with both knees bent 20 degrees more, the markers alone leave them

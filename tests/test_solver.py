@@ -6,7 +6,7 @@ from mocap_fixtures import database, require_cmu, subject
 
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import fit_local_model
-from edgemocap.skeleton.kinematics import PointKinematics
+from edgemocap.skeleton.kinematics import PointKinematics, PointSet
 from edgemocap.skeleton.pose import N_DOF
 from edgemocap.skeleton.standard import standard_skeleton
 from edgemocap.solver import PoseSolver, SolverParams, SurfacePoints
@@ -165,3 +165,23 @@ def test_a_dof_the_markers_do_not_see_goes_to_the_neighbours_mean(standard):
             errors[weight, offset] = abs(result.pose[head_twist] - truth[head_twist])
     assert max(errors[1.0, -0.3], errors[1.0, 0.3]) < 0.05
     assert min(errors[0.0, -0.3], errors[0.0, 0.3]) > 2 * max(errors[1.0, -0.3], errors[1.0, 0.3])
+
+
+def test_the_depth_points_normal_matrix_is_their_jacobians(standard):
+    """The depth rows are summed bone by bone in 6 x 6 form (`_depth_normal_equations`); the
+    normal matrix must be the plain sum over points of w_j (n_j . J_j)^T (n_j . J_j), with J_j
+    the point's Jacobian from `PointKinematics` and w_j the Lorentzian's IRLS weight."""
+    sk, solver, _ = standard
+    rng = np.random.default_rng(4)
+    q = _pose(rng)
+    surface = _surface(rng, sk, n=300)
+    no_markers = np.zeros(15, dtype=bool)
+    h = solver.normal_matrix(q, np.zeros((15, 3)), no_markers, surface=surface)
+    points, jac = PointKinematics(sk, PointSet(surface.bone, surface.offset)
+                                  ).positions_and_jacobian(q)
+    rows = np.einsum("jk,jkd->jd", surface.normal, jac)
+    r = np.einsum("jk,jk->j", surface.normal, points - surface.target)
+    w = surface.weight * 2.0 / (2.0 * surface.sigma_m ** 2 + r ** 2)
+    expected = (rows * w[:, None]).T @ rows
+    np.testing.assert_allclose(h, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+    assert np.abs(expected[:3, 3:]).max() > 0  # translations and rotations coupled: a real check
