@@ -66,7 +66,8 @@ more on every frame (median 24-28 mm, tuning 16_32 and 135_11), the second by 3-
 6-12), so a stop once a round moves no anchor by more than 3 mm almost never fires (8 of 180
 rounds with three; figures the same to the last digit) and a third round, better, costs a
 solve (with the single LM step before, random builds 30.49 -> 29.82 mm, 4.62 -> 4.54 deg, for
-about a millisecond a frame on the bench's slow box: kept at two). The weight re-checked with
+about a millisecond a frame on the bench's slow box: kept at two; five since the points' cost
+fell, below). The weight re-checked with
 the single step (random builds): 160 / 320 / 640: 32.18 / 30.49 / 30.64 mm, 4.80 / 4.62 / 4.74
 deg: 320 kept.
 The number of points re-tried with the tracker of later sessions (the depth check's restarts,
@@ -77,17 +78,35 @@ seeds, deg / MPJPE mm / mAP@10cm % on a treadmill 3.81 / 17.2 / 98.3 -> 3.76 / 1
 starting from behind 4.91 / 26.9 / 96.0 -> 4.80 / 26.6 / 96.2 -> 4.74 / 26.1 / 96.2; random
 builds (the build estimated while tracking) 4.28 / 23.7 / 97.6 -> 4.18 / 22.9 / 97.8 -> 4.13 /
 22.9 / 97.7 (180 points: 4.29 / 23.7 / 97.5; one seed alone had 240 worse, 24.8 -> 25.6 mm:
-single random-build runs swing). 240: the weight is spread over the points (lambda_depth / D),
-so more points fit the same total pull with less sampling noise. Cost: `edgemocap bench
---no-reference` alternated (two pairs), "solve" median 1.96 / 1.48 against 1.65 / 1.64 ms:
-within the box's noise. 320 points, tuning only so far (not shipped: the held-out runs, the
-bench and the tests not yet re-run with it): three seeds 3.55 / 16.2 / 98.4, 4.62 / 26.6 /
-89.2, 4.25 / 23.2 / 96.6, 4.63 / 26.1 / 96.2, random builds 4.03 / 22.2 / 97.9: better again
-in every figure but the back start's MPJPE (equal); held out (three seeds, scratch patch)
-treadmill 3.31 / 15.8 / 98.6, crossing the room 4.27 / 25.9 / 95.5, turning 3.64 / 18.5 /
-97.9, back start 3.61 / 19.0 / 98.3, random builds 3.77 / 23.8 / 97.8, all better than 240.
-The next step, with its cost and the tests.
-Weight 480 at 160 points (one seed): treadmill 16.8 mm, random builds 24.6 against 24.8.
+single random-build runs swing). The weight is spread over the points (lambda_depth / D), so
+more points fit the same total pull with less sampling noise; 240 shipped first, as the
+points' cost grew with them (`edgemocap bench --no-reference`, "solve" median 1.75 -> 3.82 ms
+at 960 points).
+Then the solver was made to take a depth point for a 6 x 6 update (`solver`,
+`_depth_normal_equations`) and the match to skip far primitives (`_match_surface`), the same
+poses for less (960 points: a solve 4.3x, a match 3x faster), and the points, rounds and weight
+re-tried together, tuning, three seeds, in the order tried (treadmill, crossing the room,
+turning, back start, random builds):
+  points 320: 3.55 / 16.2 / 98.4, 4.62 / 26.6 / 89.2, 4.25 / 23.2 / 96.6, 4.63 / 26.1 / 96.2,
+    4.03 / 22.2 / 97.9; 400: 3.56 / 15.9, 4.56 / 26.2, 4.20 / 22.9, 4.56 / 25.3, 3.98 / 21.8;
+    480: 3.44 / 15.6, 4.51 / 26.1, 4.18 / 22.9, 4.49 / 25.0, 3.88 / 21.5; 640: 3.41 / 15.5,
+    4.41 / 25.8, 4.13 / 22.4, 4.46 / 25.0, 3.86 / 21.4; 960: 3.31 / 15.1 / 98.5, 4.38 / 25.1 /
+    89.3, 4.05 / 22.1 / 96.8, 4.40 / 24.6 / 96.4, 3.80 / 21.1 / 98.1; 1280: 3.28 / 14.9, 4.33 /
+    25.5, 4.03 / 21.6, 4.40 / 24.9, 3.71 / 20.9; 1920: 3.28 / 14.9, 4.33 / 25.2, 4.02 / 21.6,
+    4.33 / 24.2, 3.73 / 20.8 (the gain flattens past 960: 960 kept);
+  at 960 points, rounds 3: 3.15 / 13.6 / 98.9, 4.11 / 22.6 / 89.8, 3.80 / 19.6 / 97.3, 4.17 /
+    22.3 / 96.9, 3.60 / 19.7 / 98.4; weight 480: 3.17 / 14.3, 4.25 / 24.5, 3.92 / 21.2, 4.26 /
+    23.9, 3.63 / 20.4; rounds 4: 3.05 / 12.9 / 99.1, 3.96 / 21.0 / 90.1, 3.73 / 19.0 / 97.3,
+    4.07 / 22.1 / 96.9, 3.54 / 19.2 / 98.5; rounds 3, weight 480: 2.97 / 12.8, 3.98 / 22.0,
+    3.67 / 19.0, 4.01 / 21.9, 3.48 / 19.3; rounds 4, weight 480: 2.88 / 12.1 / 99.1, 3.83 /
+    20.4 / 90.0, 3.54 / 17.9 / 97.4, 3.85 / 20.2 / 97.2, 3.43 / 18.5 / 98.6; rounds 5, weight
+    480: 2.84 / 11.7 / 99.2, 3.68 / 19.3 / 90.2, 3.47 / 17.3 / 97.5, 3.74 / 19.2 / 97.3, 3.38 /
+    18.0 / 98.8, shipped (960 points, 5 rounds, weight 480).
+Each round still moves the pose (the ICP has not converged at five, and more rounds or weight
+were not tried: the next step, with a stop once a round moves nothing); the cost is the
+rounds' matches and solves, `edgemocap bench --no-reference` alternated with the code before
+(two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve 3.1-3.3 ->
+4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
 """
 
 from __future__ import annotations
@@ -115,11 +134,11 @@ class DepthTermParams:
     solves, and IK without the prior, keep the solver's `max_iterations`)."""
 
     enabled: bool = True
-    n_points: int = 240
-    weight: float = 320.0
+    n_points: int = 960
+    weight: float = 480.0
     sigma_m: float = 0.02
     max_distance_m: float = 0.15
-    rounds: int = 2
+    rounds: int = 5
     iterations: int = 3
     markers_iterations: int = 1
 

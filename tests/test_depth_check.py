@@ -16,6 +16,7 @@ from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement, restart_markers
+from edgemocap.depth_term import DepthTermParams
 from edgemocap.errors import ConfigError
 from edgemocap.evaluation import frame_camera, room_around, turning
 from edgemocap.frames import PART_INDEX, DepthFrame, Markers
@@ -181,7 +182,8 @@ def test_legs_labelled_the_wrong_way_round_side_on_are_restarted(walk_scene, mon
     """Side-on (the walk turned by -90 deg, `evaluation.turning`), the legs' markers exchanged for
     12 frames: the depth check's fourth restart, the legs exchanged back, follows the walk;
     with only the first three restarts the pose goes wrong for most of them (measured, frames
-    1-11: 30 mm mean with it, 86 mm without; 89 before the fifth restart)."""
+    1-11: 16 mm mean with it, 57 mm without; 30 and 86 with the depth term's 240 points and 2
+    rounds; 89 without it before the fifth restart)."""
     scene = turning(walk_scene, 0.0, -90.0)
     frames = list(render_scene(scene, "kinect", seed=5))[:12]
     intr = scene.camera.intrinsics
@@ -205,24 +207,31 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     forearm and the right one's 33-48 cm off, next to where the last pose had it, for 30
     frames. The depth check's fifth restart, without the arm markers, brings the right hand
     back; with the first four it stays off (measured, frames 28-57: 98 mm mean with it, three
-    restarts kept; 399 mm without, none). The case needs the CMU motion (../shared/mocap)."""
+    restarts kept; 399 mm without, none). That was with the depth term's 240 points, 2 rounds
+    and weight 320, kept here for the case; the depth term shipped (960 points, 5 rounds,
+    weight 480) holds the arm by itself (33 mm with the first four restarts only), which the
+    last run checks. The case needs the CMU motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")
     scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     frames = list(islice(render_scene(scene, "kinect", room_around(scene), seed=0), 60))
-    options = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
+    shipped = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
+    sparse = replace(shipped, depth_term=DepthTermParams(n_points=240, rounds=2, weight=320.0))
 
-    def run():
+    def run(options=sparse):
         tracker = Tracker.load(options=options, skeleton=scene.skeleton)
         errors = tracked_errors(tracker, frames, scene.camera.intrinsics, ("rhand",))
         return np.nanmean(errors[28:58]), tracker.depth_restarts
 
     restarted, kept, four_only = with_the_first_restarts_only(run, monkeypatch, 4)
-    print(f"127_31: right hand {1000 * restarted:.0f} mm with the fifth restart ({kept} kept), "
-          f"{1000 * four_only:.0f} mm without")
+    dense_four_only, _ = run(shipped)  # restart_markers still patched to the first four
+    print(f"127_31, 240 depth points: right hand {1000 * restarted:.0f} mm with the fifth "
+          f"restart ({kept} kept), {1000 * four_only:.0f} mm without; as shipped, without it: "
+          f"{1000 * dense_four_only:.0f} mm")
     assert kept >= 1
     assert restarted < 0.2 and four_only > 2 * restarted
+    assert dense_four_only < 0.1
 
 
 def test_the_restarts_are_the_markers_five_ways():
