@@ -102,8 +102,11 @@ turning, back start, random builds):
     20.4 / 90.0, 3.54 / 17.9 / 97.4, 3.85 / 20.2 / 97.2, 3.43 / 18.5 / 98.6; rounds 5, weight
     480: 2.84 / 11.7 / 99.2, 3.68 / 19.3 / 90.2, 3.47 / 17.3 / 97.5, 3.74 / 19.2 / 97.3, 3.38 /
     18.0 / 98.8, shipped (960 points, 5 rounds, weight 480).
-Each round still moves the pose (the ICP has not converged at five, and more rounds or weight
-were not tried: the next step, with a stop once a round moves nothing); the cost is the
+Each round still moves the pose: the ICP has not converged at five. Rounds 8 (weight 480),
+measured after, not shipped (held out, bench and tests not run): 2.74 / 11.1 / 99.3, 3.66 /
+18.9 / 90.1, 3.30 / 15.6 / 97.8, 3.57 / 17.6 / 97.7, 3.31 / 17.5 / 98.9, better again in all
+but crossing the room's mAP; more rounds, with a stop once a round moves nothing and fewer
+linearisations a round to pay for them, are the next step. The cost is the
 rounds' matches and solves, `edgemocap bench --no-reference` alternated with the code before
 (two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve 3.1-3.3 ->
 4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
