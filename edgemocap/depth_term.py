@@ -105,8 +105,11 @@ turning, back start, random builds):
 Each round still moves the pose: the ICP has not converged at five. Rounds 8 (weight 480),
 measured after, not shipped (held out, bench and tests not run): 2.74 / 11.1 / 99.3, 3.66 /
 18.9 / 90.1, 3.30 / 15.6 / 97.8, 3.57 / 17.6 / 97.7, 3.31 / 17.5 / 98.9, better again in all
-but crossing the room's mAP; more rounds, with a stop once a round moves nothing and fewer
-linearisations a round to pay for them, are the next step. The cost is the
+but crossing the room's mAP; rounds 8 of 2 linearisations each (16 a frame against 15
+now): 2.77 / 11.2 / 99.3, 3.70 / 19.2 / 90.1, 3.33 / 15.9 / 97.8, 3.55 / 17.2 / 97.8, 3.32 /
+17.5 / 98.9, better than five rounds of 3 in every figure (bench not yet judged: one pair on a
+slow stretch, "solve" 4.07 / 3.73 ms against 4.28 / 5.81). More rounds at the same cost, with a
+stop once a round moves nothing, are the next step. The cost is the
 rounds' matches and solves, `edgemocap bench --no-reference` alternated with the code before
 (two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve 3.1-3.3 ->
 4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
