@@ -219,6 +219,16 @@ def _from_axis(points, j, p0, p1, axes, radii, i):
 
 
 @jit
+def _ray_distance(points, j, p0, p1, axes, radii, i):
+    """Point j's distance from primitive i's surface along the ray from its axis (`_from_axis`;
+    inf on the axis itself, where the ray has no direction)."""
+    du, dv, dw, _t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
+    if rho < 1e-9:
+        return np.inf
+    return abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
+
+
+@jit
 def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, bones,
                    offsets, normals, keep):
     """Each point's nearest primitive surface point (the distance approximated along the ray
@@ -251,10 +261,7 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
             gap = np.sqrt(gap) - bound[i]
             if gap > best or gap > max_distance:
                 continue
-            du, dv, dw, _t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
-            if rho < 1e-9:
-                continue
-            dist = abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
+            dist = _ray_distance(points, j, p0, p1, axes, radii, i)
             if dist < best or (dist == best and i < best_i):
                 best = dist
                 best_i = i

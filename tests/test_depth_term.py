@@ -86,7 +86,7 @@ def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     """`_match_surface` skips primitives whose bounding sphere is farther than the best match
     so far: every point's primitive must still be the nearest of all of them (by the same ray
     distance, each primitive tried), for points on, off and far from the body."""
-    from edgemocap.depth_term import _from_axis
+    from edgemocap.depth_term import _ray_distance
 
     skeleton, pose, points = walk_frame
     rng = np.random.default_rng(3)
@@ -98,12 +98,8 @@ def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     bone_of = BodyModel(skeleton).templates.bone
     nearest, kept = [], []
     for j in range(len(points)):
-        dist = []
-        for i in range(len(prims.p0)):
-            du, dv, dw, _t, rho = _from_axis(points, j, prims.p0, prims.p1, prims.axes,
-                                             prims.radii, i)
-            dist.append(abs(1 - 1 / rho) * np.sqrt(du * du + dv * dv + dw * dw) if rho > 1e-9
-                        else np.inf)
+        dist = [_ray_distance(points, j, prims.p0, prims.p1, prims.axes, prims.radii, i)
+                for i in range(len(prims.p0))]
         if min(dist) <= params.max_distance_m:
             kept.append(j)
             nearest.append(bone_of[int(np.argmin(dist))])
