@@ -113,6 +113,14 @@ stop once a round moves nothing, are the next step. The cost is the
 rounds' matches and solves, `edgemocap bench --no-reference` alternated with the code before
 (two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve 3.1-3.3 ->
 4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
+Then the same work made cheaper, the same poses (the walk 1.3072985 deg / 7.9007708 mm before
+and after): the match works out each primitive's constants once (`_primitive_table`: the ray
+distance with one division, not four, and a sqrt fewer), tests the bounding spheres on squared
+distances and tries first each point's primitive of the round before (`nearest`); the solver
+sums the depth rows per subtree (`solver._depth_normal_equations`), takes one log per 8 points
+and caches the prior's matrix for the frame. A 960-point match 0.30 -> 0.09 ms, a
+linearisation with the points 58 -> 44 us; the walk's solve stage, alternated with the code
+before (three pairs of runs, ms a frame): 3.21 / 3.28 / 3.36 -> 1.69 / 1.70 / 2.14.
 """
 
 from __future__ import annotations
@@ -197,94 +205,126 @@ def person_points(depth: np.ndarray, mask: np.ndarray, intrinsics, n_points: int
     return points
 
 
+# `_primitive_table` columns: each primitive's axis length, the inverse squared radii of its
+# scaled capsule (u, v, and w past the ends), its bounding sphere's centre and radius
+_LENGTH, _INV_U2, _INV_V2, _INV_W2, _CENTRE, _BOUND = 0, 1, 2, 3, 4, 7
+_TABLE_COLUMNS = 8
+
+
 @jit
-def _from_axis(points, j, p0, p1, axes, radii, i):
+def _primitive_table(p0, p1, radii):
+    """Per-primitive constants of one match (`_LENGTH` ... `_BOUND`), worked out once instead
+    of per point: the ray distance then takes no division but one."""
+    n_prims = p0.shape[0]
+    table = np.empty((n_prims, _TABLE_COLUMNS))
+    for i in range(n_prims):
+        length = np.sqrt((p1[i, 0] - p0[i, 0]) ** 2 + (p1[i, 1] - p0[i, 1]) ** 2
+                         + (p1[i, 2] - p0[i, 2]) ** 2)
+        rc = min(radii[i, 0], radii[i, 1])
+        table[i, _LENGTH] = length
+        table[i, _INV_U2] = 1.0 / radii[i, 0] ** 2
+        table[i, _INV_V2] = 1.0 / radii[i, 1] ** 2
+        table[i, _INV_W2] = 1.0 / rc ** 2
+        for k in range(3):
+            table[i, _CENTRE + k] = 0.5 * (p0[i, k] + p1[i, k])
+        table[i, _BOUND] = 0.5 * length + max(radii[i, 0], radii[i, 1])
+    return table
+
+
+@jit
+def _from_axis(points, j, p0, axes, table, i):
     """Point j in primitive i's (u, v, w) frame, relative to the nearest point of its axis
-    (t along w): (du, dv, dw, t, rho), rho the scaled distance from the axis (1 on the
-    surface, the scaled capsule of `edgemocap.body.model`)."""
-    length = 0.0
-    for k in range(3):
-        length += (p1[i, k] - p0[i, k]) ** 2
+    (t along w): (du, dv, dw, t, rho2), rho2 the squared scaled distance from the axis (1 on
+    the surface, the scaled capsule of `edgemocap.body.model`)."""
     y0 = y1 = y2 = 0.0
     for k in range(3):
         x = points[j, k] - p0[i, k]
         y0 += axes[i, 0, k] * x
         y1 += axes[i, 1, k] * x
         y2 += axes[i, 2, k] * x
-    t = min(max(y2, 0.0), np.sqrt(length))
-    rc = min(radii[i, 0], radii[i, 1])
+    t = min(max(y2, 0.0), table[i, _LENGTH])
     du, dv, dw = y0, y1, y2 - t
-    rho = np.sqrt((du / radii[i, 0]) ** 2 + (dv / radii[i, 1]) ** 2 + (dw / rc) ** 2)
-    return du, dv, dw, t, rho
+    rho2 = du * du * table[i, _INV_U2] + dv * dv * table[i, _INV_V2] + dw * dw * table[i, _INV_W2]
+    return du, dv, dw, t, rho2
 
 
 @jit
-def _ray_distance(points, j, p0, p1, axes, radii, i):
+def _ray_distance(points, j, p0, axes, table, i):
     """Point j's distance from primitive i's surface along the ray from its axis (`_from_axis`;
-    inf on the axis itself, where the ray has no direction)."""
-    du, dv, dw, _t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
-    if rho < 1e-9:
+    inf on the axis itself, where the ray has no direction): |r - r / rho|, r the distance
+    from the axis."""
+    du, dv, dw, _t, rho2 = _from_axis(points, j, p0, axes, table, i)
+    if rho2 < 1e-18:
         return np.inf
-    return abs(1.0 - 1.0 / rho) * np.sqrt(du * du + dv * dv + dw * dw)
+    r2 = du * du + dv * dv + dw * dw
+    return abs(np.sqrt(r2) - np.sqrt(r2 / rho2))
 
 
 @jit
-def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, bones,
-                   offsets, normals, keep):
+def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, nearest,
+                   bones, offsets, targets, normals):
     """Each point's nearest primitive surface point (the distance approximated along the ray
     from the capsule's axis, `_from_axis`): its bone, its rest-frame offset from the bone
-    start, the unit normal there (world), kept if near.
+    start, the unit normal there (world). The n points within max_distance are written to the
+    first n rows of bones, offsets, targets (the point itself) and normals, in order; returns n.
 
     A primitive lies within its bounding sphere (centre the axis' midpoint, radius half its
     length + its larger radius), so a point at distance d from that sphere is at least d from
     the primitive's surface along any ray; primitives farther than the best so far (or than
-    max_distance) are skipped, the previous point's best tried first (raster order: usually
-    the same part). The same matches as trying them all (ties to the lower index as there)."""
+    max_distance) are skipped, the best tried first: nearest[j] if >= 0 (the point's primitive
+    in the round before: the pose moved little), else the previous point's (raster order:
+    usually the same part). The same matches as trying them all (ties to the lower index as
+    there), whatever is tried first; nearest[j] is left the point's primitive (-1: none)."""
     n_prims = p0.shape[0]
-    centre = np.empty((n_prims, 3))
-    bound = np.empty(n_prims)
-    for i in range(n_prims):
-        length = 0.0
-        for k in range(3):
-            centre[i, k] = 0.5 * (p0[i, k] + p1[i, k])
-            length += (p1[i, k] - p0[i, k]) ** 2
-        bound[i] = 0.5 * np.sqrt(length) + max(radii[i, 0], radii[i, 1])
+    table = _primitive_table(p0, p1, radii)
+    cx, cy, cz = table[:, _CENTRE].copy(), table[:, _CENTRE + 1].copy(), \
+        table[:, _CENTRE + 2].copy()
+    bound = table[:, _BOUND].copy()
+    reach2 = (bound + max_distance) ** 2  # the sphere tests below without a sqrt
+    d2 = np.empty(n_prims)  # one point's squared distances to the centres
     last = 0
+    n_kept = 0
     for j in range(points.shape[0]):
+        x, y, z = points[j, 0], points[j, 1], points[j, 2]
+        for i in range(n_prims):  # branch-free: the compiler vectorises it
+            d2[i] = (x - cx[i]) ** 2 + (y - cy[i]) ** 2 + (z - cz[i]) ** 2
         best = np.inf
         best_i = -1
+        if nearest[j] >= 0:
+            last = nearest[j]
         for n in range(n_prims):
             i = last if n == 0 else (n - 1 if n <= last else n)  # `last` first, then in order
-            gap = 0.0
-            for k in range(3):
-                gap += (points[j, k] - centre[i, k]) ** 2
-            gap = np.sqrt(gap) - bound[i]
-            if gap > best or gap > max_distance:
+            # |x - c| - bound > best <=> |x - c|^2 > (best + bound)^2, both sides >= 0
+            if d2[i] > reach2[i] or d2[i] > (best + bound[i]) ** 2:
                 continue
-            dist = _ray_distance(points, j, p0, p1, axes, radii, i)
+            dist = _ray_distance(points, j, p0, axes, table, i)
             if dist < best or (dist == best and i < best_i):
                 best = dist
                 best_i = i
+        nearest[j] = best_i
         if best_i >= 0:
             last = best_i
-        keep[j] = best_i >= 0 and best <= max_distance
-        if best_i < 0:
+        if best_i < 0 or best > max_distance:
             continue
         i = best_i
-        du, dv, dw, t, rho = _from_axis(points, j, p0, p1, axes, radii, i)
-        rc = min(radii[i, 0], radii[i, 1])
+        m = n_kept
+        n_kept += 1
+        du, dv, dw, t, rho2 = _from_axis(points, j, p0, axes, table, i)
+        rho = np.sqrt(rho2)
         # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
         su, sv, sw = du / rho, dv / rho, t + dw / rho
-        nu, nv, nw = du / radii[i, 0] ** 2, dv / radii[i, 1] ** 2, dw / rc ** 2
+        nu, nv, nw = du * table[i, _INV_U2], dv * table[i, _INV_V2], dw * table[i, _INV_W2]
         nn = np.sqrt(nu * nu + nv * nv + nw * nw)
         nu, nv, nw = nu / nn, nv / nn, nw / nn
-        bones[j] = bone_of[i]
+        bones[m] = bone_of[i]
         for k in range(3):
-            normals[j, k] = axes[i, 0, k] * nu + axes[i, 1, k] * nv + axes[i, 2, k] * nw
+            targets[m, k] = points[j, k]
+            normals[m, k] = axes[i, 0, k] * nu + axes[i, 1, k] * nv + axes[i, 2, k] * nw
         # rest frame: x_rest = t_p0 + W^T (x - p0), W^T v = A_rest^T (A v); (su, sv, sw) = A v
         for k in range(3):
-            offsets[j, k] = t_p0[i, k] + t_axes[i, 0, k] * su + t_axes[i, 1, k] * sv \
+            offsets[m, k] = t_p0[i, k] + t_axes[i, 0, k] * su + t_axes[i, 1, k] * sv \
                 + t_axes[i, 2, k] * sw
+    return n_kept
 
 
 class SurfaceMatcher:
@@ -296,23 +336,26 @@ class SurfaceMatcher:
         self.params = params
         self.body = BodyModel(skeleton, shape)
 
-    def match(self, pose: np.ndarray, points: np.ndarray) -> SurfacePoints:
+    def match(self, pose: np.ndarray, points: np.ndarray,
+              nearest: np.ndarray | None = None) -> SurfacePoints:
         """The `SurfacePoints` of depth points (D, 3) on the surface at `pose` (36,), both in
-        the same frame; points far from the surface are left out."""
+        the same frame; points far from the surface are left out. nearest: (D,) int32, each
+        point's primitive in the previous match of the same points (-1 unknown), updated in
+        place: the next round's match then tries it first (the same matches, found sooner)."""
         prims = self.body.primitives(pose)
         t = self.body.templates
         points = np.ascontiguousarray(points, dtype=np.float64)
         n = points.shape[0]
-        bones = np.zeros(n, np.int32)
-        offsets = np.zeros((n, 3))
-        normals = np.zeros((n, 3))
-        keep = np.zeros(n, np.bool_)
-        _match_surface(points, prims.p0, prims.p1, prims.radii, prims.axes, t.p0,
-                       t.axes, self.params.max_distance_m, t.bone, bones, offsets, normals,
-                       keep)
-        n_kept = max(int(keep.sum()), 1)
-        return SurfacePoints(bones[keep], offsets[keep], points[keep], normals[keep],
-                             self.params.weight / n_kept, self.params.sigma_m)
+        bones = np.empty(n, np.int32)
+        offsets, targets, normals = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        if nearest is None:
+            nearest = np.full(n, -1, np.int32)
+        n_kept = _match_surface(points, prims.p0, prims.p1, prims.radii, prims.axes, t.p0,
+                                t.axes, self.params.max_distance_m, t.bone, nearest, bones,
+                                offsets, targets, normals)
+        return SurfacePoints(bones[:n_kept], offsets[:n_kept], targets[:n_kept],
+                             normals[:n_kept], self.params.weight / max(n_kept, 1),
+                             self.params.sigma_m)
 
 
 def warmup() -> None:
@@ -324,5 +367,5 @@ def warmup() -> None:
     one = np.zeros((1, 3))
     _match_surface(np.array([[0.1, 0.0, 0.5]]), one, np.array([[0.0, 0.0, 1.0]]),
                    np.full((1, 2), 0.05), axes, one, axes, 0.15, np.zeros(1, np.int32),
-                   np.zeros(1, np.int32), np.zeros((1, 3)), np.zeros((1, 3)),
-                   np.zeros(1, np.bool_))
+                   np.full(1, -1, np.int32), np.zeros(1, np.int32), np.zeros((1, 3)),
+                   np.zeros((1, 3)), np.zeros((1, 3)))

@@ -619,8 +619,9 @@ class PoseEstimator:
         # the depth term after the markers' solve: matched at the last pose instead (one
         # solve fewer) its stale matches hold the body back (tuning, treadmill, weight 320:
         # 3.99 -> 4.77 deg, 20.0 -> 29.1 mm; `depth_term` module doc)
+        nearest = np.full(len(local_points), -1, np.int32) if rounds else None
         for _round in range(rounds):  # match at the pose so far, solve, match again
-            surface = self.surface.match(result.pose, local_points)
+            surface = self.surface.match(result.pose, local_points, nearest)
             result = self.solver.solve(result.pose, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.iterations, surface=surface)
             n_iter += result.n_iterations

@@ -162,13 +162,20 @@ class SolveResult:
 def _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p, prior_w,
                   prior_mean, use_smooth, lam_s, pred, scale2, targets, normals, lam_d,
                   two_sigma2_d, surf_points):
-    e = 0.0
-    n_m = observed.shape[0]
-    for j in range(targets.shape[0]):  # depth points: point-to-plane
+    # depth points, point-to-plane: the logs of 8 points' factors as one log of their product
+    # (a log costs ~20 multiplies; a factor is 1 + r^2 / 2 sigma^2 < 1e6 for r < 20 m)
+    log_sum = 0.0
+    product = 1.0
+    for j in range(targets.shape[0]):
         r = 0.0
         for k in range(3):
             r += normals[j, k] * (surf_points[j, k] - targets[j, k])
-        e += lam_d * np.log(1.0 + r * r / two_sigma2_d)
+        product *= 1.0 + r * r / two_sigma2_d
+        if j % 8 == 7:
+            log_sum += np.log(product)
+            product = 1.0
+    e = lam_d * (log_sum + np.log(product))
+    n_m = observed.shape[0]
     for i in range(n_m):
         if present[i, 0] + present[i, 1] + present[i, 2] > 0.0:
             s = 0.0
@@ -203,98 +210,137 @@ def _surface_positions(surf_bone, surf_offset, rot, start, out):
                                        + rot[b, k, 2] * surf_offset[j, 2])
 
 
+# `_depth_normal_equations` sums, per bone, sum_j w_j u_j u_j^T (its upper triangle, row by
+# row: 21 numbers) and sum_j w_j r_j u_j (6): one flat row of 27
+_N_MOMENT = 21
+_N_SUMS = 27
+
+
 @jit
 def _depth_normal_equations(surf_points, surf_bone, targets, normals, lam_d, two_sigma2_d,
-                            start, axis_world, dof_index, ancestors, scratch, h, g):
-    """Adds the depth points' IRLS rows to h's upper triangle and to g, bone by bone.
+                            parents, start, axis_world, dof_index, scratch, h, g):
+    """Adds the depth points' IRLS rows to h's upper triangle and to g.
 
     A surface point s on bone b moves rigidly with it: over a rotation dof of world axis w
     through c its point-to-plane row is n . (w x (s - c)) = [w; c x w] . [s x n; n], over a
-    root translation e_k it is [0; e_k] . [s x n; n]. So with u_j = [s_j x n_j; n_j] the
-    points of one bone add B^T (sum_j w_j u_j u_j^T) B to h and B^T (sum_j w_j r_j u_j) to g,
-    B (6, dofs) the bone's dof columns: a 6 x 6 update per point, not a 36 x 36 one, which is
+    root translation e_k it is [0; e_k] . [s x n; n]. With u_j = [s_j x n_j; n_j], a dof's
+    column B_i (its twist) and S_a = sum_j w_j u_j u_j^T over the points of a's subtree (the
+    points a dof of bone a moves), dofs i of bone a and k of a or an ancestor of it add
+    B_i^T S_a B_k to h, and i adds B_i^T sum_j w_j r_j u_j to g: a 6 x 6 update per point and
+    one small product per pair of dofs on a chain, not a 36 x 36 update per point, which is
     what lets the term take many points (`DepthTermParams.n_points`)."""
-    moment, force, cols, idx, moment_cols = scratch
+    sums, moment, cols, idx, first, moment_cols = scratch
     n_bones = start.shape[0]
     for b in range(n_bones):
-        for a in range(6):
-            force[b, a] = 0.0
-            for c in range(6):
-                moment[b, a, c] = 0.0
-    u = np.empty(6)
-    for j in range(targets.shape[0]):
+        for a in range(_N_SUMS):
+            sums[b, a] = 0.0
+    for j in range(targets.shape[0]):  # written out: the loops' triangle costs a third more
         b = surf_bone[j]
-        r = 0.0
-        for k in range(3):
-            r += normals[j, k] * (surf_points[j, k] - targets[j, k])
-        w = lam_d * 2.0 / (two_sigma2_d + r * r)
-        s0, s1, s2 = surf_points[j, 0], surf_points[j, 1], surf_points[j, 2]
         n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
-        u[0], u[1], u[2] = s1 * n2 - s2 * n1, s2 * n0 - s0 * n2, s0 * n1 - s1 * n0
-        u[3], u[4], u[5] = n0, n1, n2
-        for a in range(6):
-            force[b, a] += w * r * u[a]
-            wa = w * u[a]
-            for c in range(a, 6):
-                moment[b, a, c] += wa * u[c]
+        s0, s1, s2 = surf_points[j, 0], surf_points[j, 1], surf_points[j, 2]
+        r = n0 * (s0 - targets[j, 0]) + n1 * (s1 - targets[j, 1]) + n2 * (s2 - targets[j, 2])
+        w = lam_d * 2.0 / (two_sigma2_d + r * r)
+        u0, u1, u2 = s1 * n2 - s2 * n1, s2 * n0 - s0 * n2, s0 * n1 - s1 * n0
+        w0, w1, w2, w3, w4, w5 = w * u0, w * u1, w * u2, w * n0, w * n1, w * n2
+        row = sums[b]
+        row[0] += w0 * u0
+        row[1] += w0 * u1
+        row[2] += w0 * u2
+        row[3] += w0 * n0
+        row[4] += w0 * n1
+        row[5] += w0 * n2
+        row[6] += w1 * u1
+        row[7] += w1 * u2
+        row[8] += w1 * n0
+        row[9] += w1 * n1
+        row[10] += w1 * n2
+        row[11] += w2 * u2
+        row[12] += w2 * n0
+        row[13] += w2 * n1
+        row[14] += w2 * n2
+        row[15] += w3 * n0
+        row[16] += w3 * n1
+        row[17] += w3 * n2
+        row[18] += w4 * n1
+        row[19] += w4 * n2
+        row[20] += w5 * n2
+        row[21] += w0 * r
+        row[22] += w1 * r
+        row[23] += w2 * r
+        row[24] += w3 * r
+        row[25] += w4 * r
+        row[26] += w5 * r
+    for b in range(n_bones - 1, -1, -1):  # subtree sums (parents come before children)
+        p = parents[b]
+        if p >= 0:
+            for a in range(_N_SUMS):
+                sums[p, a] += sums[b, a]
+    n_cols = 0  # each dof's column once; the root translations count as the root's
     for b in range(n_bones):
-        if moment[b, 3, 3] + moment[b, 4, 4] + moment[b, 5, 5] <= 0.0:
-            continue  # no point on this bone (|n| = 1: the trace is the points' weight)
-        for a in range(6):
-            for c in range(a):
-                moment[b, a, c] = moment[b, c, a]
-        m = 0
-        for k in range(3):  # the root translations
-            for a in range(6):
-                cols[m, a] = 0.0
-            cols[m, 3 + k] = 1.0
-            idx[m] = k
-            m += 1
-        for a in range(n_bones):
-            if not ancestors[b, a]:
+        first[b] = n_cols
+        if parents[b] < 0:
+            for k in range(3):
+                for a in range(6):
+                    cols[n_cols, a] = 0.0
+                cols[n_cols, 3 + k] = 1.0
+                idx[n_cols] = k
+                n_cols += 1
+        c0, c1, c2 = start[b, 0], start[b, 1], start[b, 2]
+        for ax in range(3):
+            i = dof_index[b, ax]
+            if i < 0:
                 continue
-            c0, c1, c2 = start[a, 0], start[a, 1], start[a, 2]
-            for ax in range(3):
-                i = dof_index[a, ax]
-                if i < 0:
-                    continue
-                w0, w1, w2 = axis_world[a, ax, 0], axis_world[a, ax, 1], axis_world[a, ax, 2]
-                cols[m, 0], cols[m, 1], cols[m, 2] = w0, w1, w2
-                cols[m, 3], cols[m, 4], cols[m, 5] = c1 * w2 - c2 * w1, c2 * w0 - c0 * w2, \
-                    c0 * w1 - c1 * w0
-                idx[m] = i
+            w0, w1, w2 = axis_world[b, ax, 0], axis_world[b, ax, 1], axis_world[b, ax, 2]
+            cols[n_cols, 0], cols[n_cols, 1], cols[n_cols, 2] = w0, w1, w2
+            cols[n_cols, 3], cols[n_cols, 4], cols[n_cols, 5] = c1 * w2 - c2 * w1, \
+                c2 * w0 - c0 * w2, c0 * w1 - c1 * w0
+            idx[n_cols] = i
+            n_cols += 1
+    first[n_bones] = n_cols
+    for b in range(n_bones):
+        row = sums[b]
+        if row[15] + row[18] + row[20] <= 0.0:
+            continue  # no point in b's subtree (|n| = 1: the trace is the points' weight)
+        m = 0
+        for a in range(6):  # the symmetric 6 x 6 from its upper triangle
+            for c in range(a, 6):
+                moment[a, c] = row[m]
+                moment[c, a] = row[m]
                 m += 1
-        for k in range(m):
+        for k in range(first[b], first[b + 1]):
             acc = 0.0
             for a in range(6):
-                acc += cols[k, a] * force[b, a]
+                acc += cols[k, a] * row[_N_MOMENT + a]
                 t = 0.0
                 for c in range(6):
-                    t += moment[b, a, c] * cols[k, c]
+                    t += moment[a, c] * cols[k, c]
                 moment_cols[k, a] = t
             g[idx[k]] += acc
-        for k in range(m):
-            for k2 in range(m):
-                if idx[k] > idx[k2]:
-                    continue
-                t = 0.0
-                for a in range(6):
-                    t += cols[k, a] * moment_cols[k2, a]
-                h[idx[k], idx[k2]] += t
+            chain = b  # pairs with the dofs of b (each pair once) and of its ancestors
+            while chain >= 0:
+                last = first[chain + 1] if chain != b else k + 1
+                for k2 in range(first[chain], last):
+                    t = 0.0
+                    for a in range(6):
+                        t += cols[k2, a] * moment_cols[k, a]
+                    lo, hi = min(idx[k], idx[k2]), max(idx[k], idx[k2])
+                    h[lo, hi] += t
+                chain = parents[chain]
 
 
 @jit
 def _depth_scratch(n_bones, n_dof):
-    """Work arrays of `_depth_normal_equations`: per-bone moments and forces, dof columns."""
-    return (np.empty((n_bones, 6, 6)), np.empty((n_bones, 6)), np.empty((n_dof, 6)),
-            np.empty(n_dof, np.int64), np.empty((n_dof, 6)))
+    """Work arrays of `_depth_normal_equations`: per-bone sums, one bone's 6 x 6, the dof
+    columns, their dof indices, each bone's first column, S_a B_i."""
+    return (np.empty((n_bones, _N_SUMS)), np.empty((6, 6)), np.empty((n_dof, 6)),
+            np.empty(n_dof, np.int64), np.empty(n_bones + 1, np.int64), np.empty((n_dof, 6)))
 
 
 @jit
 def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                       prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
-                      lam_d, two_sigma2_d, surf_bone, surf_points, start, axis_world,
-                      dof_index, ancestors, scratch, h, g):
+                      lam_d, two_sigma2_d, surf_bone, surf_points, parents, start, axis_world,
+                      dof_index, scratch, h, g):
     """IRLS normal matrix h (36, 36) and exact gradient g (36,) of E at q (the depth points'
     rows from their bones' frames start, axis_world: `_depth_normal_equations`)."""
     n = q.shape[0]
@@ -327,7 +373,7 @@ def _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_
                     h[a, b] += wja * jrow[b]
     if targets.shape[0] > 0:
         _depth_normal_equations(surf_points, surf_bone, targets, normals, lam_d, two_sigma2_d,
-                                start, axis_world, dof_index, ancestors, scratch, h, g)
+                                parents, start, axis_world, dof_index, scratch, h, g)
     for a in range(n):
         for b in range(a):
             h[a, b] = h[b, a]
@@ -413,15 +459,14 @@ def _lm_solve(q, observed, present, parents, offsets, axes, dof_index, point_bon
     converged = False
     need_jac = False  # the Jacobian at q was computed together with the points above
     while n_lin < max_iter:
-        if need_jac:
+        if need_jac:  # q is the trial just accepted: its surface points are in surf_points
             _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset,
                         point_blend, ancestors, points, jac, True, rot, start, end, axis_world)
-            _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
         n_lin += 1
         _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior,
                           lam_p, prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
-                          normals, lam_d, two_sigma2_d, surf_bone, surf_points, start,
-                          axis_world, dof_index, ancestors, scratch, h, g)
+                          normals, lam_d, two_sigma2_d, surf_bone, surf_points, parents, start,
+                          axis_world, dof_index, scratch, h, g)
         # active set: a dof at a bound whose descent direction points outside stays fixed
         # (projected Newton); without it the clipped steps crawl along the limits
         for a in range(n):
@@ -498,8 +543,8 @@ def _energy_gradient(q, observed, present, parents, offsets, axes, dof_index, po
     _surface_positions(surf_bone, surf_offset, rot, start, surf_points)
     _normal_equations(q, points, jac, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                       prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets, normals,
-                      lam_d, two_sigma2_d, surf_bone, surf_points, start, axis_world,
-                      dof_index, ancestors, _depth_scratch(parents.shape[0], n), h, g)
+                      lam_d, two_sigma2_d, surf_bone, surf_points, parents, start, axis_world,
+                      dof_index, _depth_scratch(parents.shape[0], n), h, g)
     return _energy_terms(q, points, observed, present, two_sigma2, lam_m, use_prior, lam_p,
                          prior_w, prior_mean, use_smooth, lam_s, pred, scale2, targets,
                          normals, lam_d, two_sigma2_d, surf_points)
@@ -542,6 +587,7 @@ class PoseSolver:
         self.upper = np.ascontiguousarray(upper, dtype=np.float64)
         self.scale2 = pose_scale(self.params.translation_scale_m) ** 2
         self._zero_w = np.zeros((N_DOF, N_DOF))
+        self._prior_matrix = (None, self._zero_w)  # the last LocalPoseModel's W (`_terms`)
         self._zero_q = np.zeros(N_DOF)
         self._no_surface = (np.zeros((0, 3)), np.zeros((0, 3)), 0.0, 1.0,
                             np.zeros(0, np.int32), np.zeros((0, 3)))
@@ -557,7 +603,11 @@ class PoseSolver:
         use_prior = p.use_prior and prior is not None and p.lambda_prior > 0
         if use_prior:
             if isinstance(prior, LocalPoseModel):
-                w, mean = prior.prior_matrix(p.prior_subspace_weight), prior.mean
+                cached = self._prior_matrix  # a frame solves with one model six times
+                if cached[0] is not prior:
+                    cached = self._prior_matrix = (prior,
+                                                   prior.prior_matrix(p.prior_subspace_weight))
+                w, mean = cached[1], prior.mean
             else:
                 mean, w = prior
             w = np.ascontiguousarray(w, dtype=np.float64)

@@ -85,8 +85,9 @@ def test_rendered_points_match_the_surface_they_came_from(walk_frame):
 def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     """`_match_surface` skips primitives whose bounding sphere is farther than the best match
     so far: every point's primitive must still be the nearest of all of them (by the same ray
-    distance, each primitive tried), for points on, off and far from the body."""
-    from edgemocap.depth_term import _ray_distance
+    distance, each primitive tried), for points on, off and far from the body, and whichever
+    primitive a point tries first (`nearest`, the round before's: here random ones)."""
+    from edgemocap.depth_term import _primitive_table, _ray_distance
 
     skeleton, pose, points = walk_frame
     rng = np.random.default_rng(3)
@@ -95,16 +96,22 @@ def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     params = DepthTermParams()
     surface = SurfaceMatcher(skeleton, params).match(pose, points)
     prims = BodyModel(skeleton).primitives(pose)
+    tried_first = rng.integers(0, len(prims.p0), len(points)).astype(np.int32)
+    hinted = SurfaceMatcher(skeleton, params).match(pose, points, tried_first)
     bone_of = BodyModel(skeleton).templates.bone
+    table = _primitive_table(prims.p0, prims.p1, prims.radii)
     nearest, kept = [], []
     for j in range(len(points)):
-        dist = [_ray_distance(points, j, prims.p0, prims.p1, prims.axes, prims.radii, i)
+        dist = [_ray_distance(points, j, prims.p0, prims.axes, table, i)
                 for i in range(len(prims.p0))]
         if min(dist) <= params.max_distance_m:
             kept.append(j)
             nearest.append(bone_of[int(np.argmin(dist))])
-    np.testing.assert_array_equal(surface.target, points[kept])
-    np.testing.assert_array_equal(surface.bone, nearest)
+            assert tried_first[j] == np.argmin(dist)  # left the point's primitive
+    for match in (surface, hinted):
+        np.testing.assert_array_equal(match.target, points[kept])
+        np.testing.assert_array_equal(match.bone, nearest)
+    np.testing.assert_array_equal(hinted.offset, surface.offset)
     assert 0 < len(points) - len(kept) < 0.1 * len(points)  # some left out, most kept
 
 
