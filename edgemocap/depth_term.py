@@ -101,18 +101,10 @@ turning, back start, random builds):
     3.67 / 19.0, 4.01 / 21.9, 3.48 / 19.3; rounds 4, weight 480: 2.88 / 12.1 / 99.1, 3.83 /
     20.4 / 90.0, 3.54 / 17.9 / 97.4, 3.85 / 20.2 / 97.2, 3.43 / 18.5 / 98.6; rounds 5, weight
     480: 2.84 / 11.7 / 99.2, 3.68 / 19.3 / 90.2, 3.47 / 17.3 / 97.5, 3.74 / 19.2 / 97.3, 3.38 /
-    18.0 / 98.8, shipped (960 points, 5 rounds, weight 480).
-Each round still moves the pose: the ICP has not converged at five. Rounds 8 (weight 480),
-measured after, not shipped (held out, bench and tests not run): 2.74 / 11.1 / 99.3, 3.66 /
-18.9 / 90.1, 3.30 / 15.6 / 97.8, 3.57 / 17.6 / 97.7, 3.31 / 17.5 / 98.9, better again in all
-but crossing the room's mAP; rounds 8 of 2 linearisations each (16 a frame against 15
-now): 2.77 / 11.2 / 99.3, 3.70 / 19.2 / 90.1, 3.33 / 15.9 / 97.8, 3.55 / 17.2 / 97.8, 3.32 /
-17.5 / 98.9, better than five rounds of 3 in every figure (bench not yet judged: one pair on a
-slow stretch, "solve" 4.07 / 3.73 ms against 4.28 / 5.81). More rounds at the same cost, with a
-stop once a round moves nothing, are the next step. The cost is the
-rounds' matches and solves, `edgemocap bench --no-reference` alternated with the code before
-(two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve 3.1-3.3 ->
-4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
+    18.0 / 98.8, shipped then (960 points, 5 rounds, weight 480).
+Their cost is the rounds' matches and solves, `edgemocap bench --no-reference` alternated with
+the code before (two pairs): "solve" median 1.75 / 1.94 -> 2.98 / 3.14 ms, KNN + prior + solve
+3.1-3.3 -> 4.3-4.5 ms (target 5), pipelined 221 / 163 -> 133 / 142 fps (target 120).
 Then the same work made cheaper, the same poses (the walk 1.3072985 deg / 7.9007708 mm before
 and after): the match works out each primitive's constants once (`_primitive_table`: the ray
 distance with one division, not four, and a sqrt fewer), tests the bounding spheres on squared
@@ -121,6 +113,25 @@ sums the depth rows per subtree (`solver._depth_normal_equations`), takes one lo
 and caches the prior's matrix for the frame. A 960-point match 0.30 -> 0.09 ms, a
 linearisation with the points 58 -> 44 us; the walk's solve stage, alternated with the code
 before (three pairs of runs, ms a frame): 3.21 / 3.28 / 3.36 -> 1.69 / 1.70 / 2.14.
+Each round still moved the pose at five: the ICP had not converged. More rounds of 2
+linearisations each, measured then (tuning, three seeds, the same five scenes):
+  rounds 8 of 3: 2.74 / 11.1 / 99.3, 3.66 / 18.9 / 90.1, 3.30 / 15.6 / 97.8, 3.57 / 17.6 / 97.7,
+    3.31 / 17.5 / 98.9; rounds 8 of 2: 2.77 / 11.2 / 99.3, 3.70 / 19.2 / 90.1, 3.33 / 15.9 /
+    97.8, 3.55 / 17.2 / 97.8, 3.32 / 17.5 / 98.9; rounds 10 of 2: 2.74 / 10.9 / 99.3, 3.64 /
+    18.6 / 90.2, 3.28 / 15.5 / 97.8, 3.53 / 17.2 / 97.7, 3.29 / 17.3 / 98.9; rounds 12 of 2
+    (two scenes): 2.65 / 10.7 / 99.3, 3.67 / 18.6 / 90.2.
+By the sixth round of 2 most frames have settled (16_32, 10 rounds: the anchors' largest move
+a round, median 22.4, 5.5, 2.3, 1.1, 0.6, 0.3 ... 0.0 mm; the round's solve converged at its
+first linearisation on 0, 0, 1, 9, 59, 82 ... 99% of frames), so the rounds stop once one
+converges at its first linearisation (`stop_converged`; the next match would be the same):
+  rounds up to 10 of 2 with the stop: 2.68 / 10.9 / 99.3, 3.68 / 19.1 / 90.1, 3.29 / 15.6 /
+    97.9, 3.54 / 17.2 / 97.6, 3.29 / 17.3 / 98.9, shipped: better than five of 3 in every
+    figure but crossing the room's mAP (-0.1), about as good as ten rounds without the stop,
+    for 5.4 / 6.2 / 8.6 rounds a frame (16_32 / 05_04 / 135_11; 9.9 / 11.4 / 16.5
+    linearisations, against 15 for five of 3). `edgemocap bench --no-reference`, alternated in
+    the same minutes (a slow stretch), "solve" median: five of 3 3.14 / 3.30 / 2.38 ms, up to
+    ten of 2 with the stop 2.86 / 2.88 / 3.11, ten of 2 without it 3.59 / 3.51 / 7.10, the code
+    before the cheaper match 4.77 / 4.63 / 4.45.
 """
 
 from __future__ import annotations
@@ -145,16 +156,19 @@ class DepthTermParams:
     farther from the surface are left out; rounds: match-and-solve rounds per frame;
     iterations: LM linearisations per round; markers_iterations: at most this many for the
     markers' solve before the rounds while tracking with the prior (the initialisation's
-    solves, and IK without the prior, keep the solver's `max_iterations`)."""
+    solves, and IK without the prior, keep the solver's `max_iterations`); stop_converged:
+    end the rounds early once a round's solve converges at its first linearisation (the pose
+    barely moved, so the next match would be the same: `rounds` is then a cap)."""
 
     enabled: bool = True
     n_points: int = 960
     weight: float = 480.0
     sigma_m: float = 0.02
     max_distance_m: float = 0.15
-    rounds: int = 5
-    iterations: int = 3
+    rounds: int = 10
+    iterations: int = 2
     markers_iterations: int = 1
+    stop_converged: bool = True
 
     def __post_init__(self):
         if min(self.n_points, self.rounds, self.iterations, self.markers_iterations) < 1:

@@ -625,6 +625,8 @@ class PoseEstimator:
             result = self.solver.solve(result.pose, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.iterations, surface=surface)
             n_iter += result.n_iterations
+            if term.stop_converged and result.converged and result.n_iterations == 1:
+                break
         t3 = time.perf_counter()
         timings = {"knn": (t1 - t0) * 1e3, "prior": (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
         residual = float(np.nanmedian(result.marker_error))

@@ -141,7 +141,7 @@ class SurfacePoints(NamedTuple):
 class SolveResult:
     """pose (36,) float64; energy E at the pose; n_iterations linearisations; converged: stopped
     by the tolerance; marker_error (15 + extra,) metres |f_i(q) - a_i| (NaN for missing
-    markers), computed when first read: a tracked frame solves three times and reads it once."""
+    markers), computed when first read: a tracked frame solves up to 11 times and reads it once."""
 
     pose: np.ndarray
     energy: float
@@ -603,7 +603,7 @@ class PoseSolver:
         use_prior = p.use_prior and prior is not None and p.lambda_prior > 0
         if use_prior:
             if isinstance(prior, LocalPoseModel):
-                cached = self._prior_matrix  # a frame solves with one model six times
+                cached = self._prior_matrix  # a frame solves with one model up to 11 times
                 if cached[0] is not prior:
                     cached = self._prior_matrix = (prior,
                                                    prior.prior_matrix(p.prior_subspace_weight))

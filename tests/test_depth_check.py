@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from early_depth_term import sparse_depth_term
 from shared_data import CMU, require_shared
 
 import edgemocap.tracker as tracker_module
@@ -16,13 +17,12 @@ from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Camera, Renderer, Room
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.depth_check import DepthCheck, DepthCheckParams, disagreement, restart_markers
-from edgemocap.depth_term import DepthTermParams
 from edgemocap.errors import ConfigError
 from edgemocap.evaluation import frame_camera, room_around, turning
 from edgemocap.frames import PART_INDEX, DepthFrame, Markers
 from edgemocap.markerset import LEGS_EXCHANGED
 from edgemocap.prior import transform_root
-from edgemocap.skeleton.joints import JOINT_NAMES
+from edgemocap.skeleton.joints import JOINT_NAMES, joint_positions
 from edgemocap.tracker import Tracker, TrackerOptions
 
 DATA = Path(str(resources.files("edgemocap") / "data"))
@@ -208,16 +208,17 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     frames. The depth check's fifth restart, without the arm markers, brings the right hand
     back; with the first four it stays off (measured, frames 28-57: 98 mm mean with it, three
     restarts kept; 399 mm without, none). That was with the depth term's 240 points, 2 rounds
-    and weight 320, kept here for the case; the depth term shipped (960 points, 5 rounds,
-    weight 480) holds the arm by itself (33 mm with the first four restarts only), which the
-    last run checks. The case needs the CMU motion (../shared/mocap)."""
+    and weight 320 (`early_depth_term`; 91 mm, 3 kept, against 393 now), kept here for the
+    case; the depth term shipped (960 points, weight 480, up to 10 rounds) holds the arm by
+    itself (30 mm with the first four restarts only; 33 with 5 rounds of 3), which the last run
+    checks. The case needs the CMU motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")
     scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     frames = list(islice(render_scene(scene, "kinect", room_around(scene), seed=0), 60))
     shipped = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
-    sparse = replace(shipped, depth_term=DepthTermParams(n_points=240, rounds=2, weight=320.0))
+    sparse = replace(shipped, depth_term=sparse_depth_term(240))
 
     def run(options=sparse):
         tracker = Tracker.load(options=options, skeleton=scene.skeleton)
@@ -250,7 +251,11 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
     the lower legs exchanged; on a walk tracked right that candidate fits the depth worse, is
     dropped, and the estimator goes on exactly as without the probe (its state restored).
     With the gate (`leg_swap_gate`) the candidate is made without the depth rounds and, not
-    promising here, never redone with them; without it, with them at once."""
+    promising here, never redone with them; without it, with them at once. Then the depth
+    rounds can bring the exchanged legs back themselves (up to ten rounds: measured, frame 19's
+    candidate disagreed 20% less than the tracked pose and was kept, 1.7 and 1.3 deg from the
+    poses without the probe on frames 19 and 20, mean over the DoFs, 2.08 -> 1.92 and 2.40 ->
+    3.12 deg from the truth): a pose kept so must have each foot on its own side."""
     frames = list(render_scene(walk_scene, "kinect", seed=5))[:21]
     intr = walk_scene.camera.intrinsics
 
@@ -290,5 +295,13 @@ def test_the_leg_swap_probe_runs_on_schedule_and_leaves_a_good_pose_alone(walk_s
     ungated, ungated_probes, _, ungated_kept = run(5, gate=0.0)
     assert [(p[0], p[4]) for p in ungated_probes] == [(4, True), (9, True), (14, True),
                                                       (19, True)]
-    assert ungated_kept == 0
-    np.testing.assert_array_equal(ungated, plain)
+    assert ungated_kept <= 1
+    if ungated_kept == 0:
+        np.testing.assert_array_equal(ungated, plain)
+    # each foot where the run without the probe has it, not where it has the other one
+    feet = [JOINT_NAMES.index(f) for f in ("lfoot", "rfoot")]
+    at = joint_positions(walk_scene.skeleton, ungated)[:, feet]
+    plain_at = joint_positions(walk_scene.skeleton, plain)[:, feet]
+    same = np.linalg.norm(at - plain_at, axis=2).max(axis=1)
+    other = np.linalg.norm(at - plain_at[:, ::-1], axis=2).max(axis=1)
+    assert (same < 0.5 * other).all()  # measured: at most 7.8 cm, the other foot 60 cm there

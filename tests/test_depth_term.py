@@ -162,17 +162,20 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
     initialises from database candidates solved to convergence, then the depth rounds; a
     tracked frame takes `markers_iterations` linearisations from the last pose, then the
     rounds. Without the depth term, or without the prior (the IK ablation), the markers'
-    solve runs to convergence every frame."""
+    solve runs to convergence every frame. The rounds end at the first whose solve converged
+    at its first linearisation (`stop_converged`), else after `rounds`."""
     scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=4)
     scene = replace(scene, camera=frame_camera(scene))
     options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",), use_prior=prior)
     options = replace(options, depth_term=replace(options.depth_term, enabled=enabled))
     tracker = Tracker.load(options=options, skeleton=scene.skeleton)
-    solve, calls = tracker.estimator.solver.solve, []
+    solve, calls, settled = tracker.estimator.solver.solve, [], []
 
     def recorded(*args, max_iterations=None, surface=None, **kwargs):
+        result = solve(*args, max_iterations=max_iterations, surface=surface, **kwargs)
         calls[-1].append((max_iterations, surface is not None))
-        return solve(*args, max_iterations=max_iterations, surface=surface, **kwargs)
+        settled.append(result.converged and result.n_iterations == 1)
+        return result
 
     monkeypatch.setattr(tracker.estimator.solver, "solve", recorded)
     intr = scene.camera.intrinsics
@@ -182,8 +185,18 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
         states.append(tracker.process(DepthFrame(depth, intr, i, t)).state)
     assert states == ["init", "ok", "ok", "ok"]
     term = options.depth_term
-    rounds = [(term.iterations, True)] * term.rounds if enabled else []
     n_candidates = tracker.estimator.params.init_candidates
-    assert calls[0] == [(None, False)] * n_candidates + rounds
-    for frame in calls[1:]:
-        assert frame == [(term.markers_iterations if enabled and prior else None, False)] + rounds
+    firsts = [[(None, False)] * n_candidates] + [
+        [(term.markers_iterations if enabled and prior else None, False)]] * 3
+    n_rounds, i = [], 0
+    for frame, first in zip(calls, firsts):
+        assert frame[:len(first)] == first
+        rounds = frame[len(first):]
+        stops = settled[i + len(first):i + len(frame)]
+        i += len(frame)
+        assert rounds == [(term.iterations, True)] * len(rounds)
+        if enabled:
+            assert 1 <= len(rounds) <= term.rounds and not any(stops[:-1])
+            assert stops[-1] or len(rounds) == term.rounds
+        n_rounds.append(len(rounds))
+    assert not enabled or min(n_rounds) < term.rounds  # the stop fires on some frame

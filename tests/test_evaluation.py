@@ -63,7 +63,7 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
     assert anchors["mpjpe_mm"] < 25
     # the depth term sees the body whatever the markers are, so better markers gain less than
     # before it (true markers 0.5 x true labels' MPJPE without it, 0.7 x with 240 points, 0.82
-    # x with 960 points and 5 rounds: 5.3 against 6.5 mm)
+    # x with 960 points and 5 rounds, 5.3 against 6.5 mm, and with up to 10, 5.4 against 6.6)
     assert anchors["mpjpe_mm"] < 0.9 * labels["mpjpe_mm"]
     assert labels["mpjpe_mm"] < forest["mpjpe_mm"]
 
@@ -71,10 +71,11 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
 def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
     """An OAK-D's stereo depth at 640x400 has a focal length of ~441 px against the training
     views' 525: the forest's offsets are scaled to it (`forest.kernel.camera_offsets`).
-    Measured on 20 frames of the walk: OAK-D 7 mm, OAK-D unscaled 10 mm (with 240 depth
-    points and 2 rounds, `DepthTermParams`, 11 and 13; with 160 points 13 and 18; 14 and 21
-    with the markers' solve run to convergence before the depth rounds; before the depth term: Kinect 27 mm, OAK-D 28,
-    unscaled 42; OAK-D Lite, 432 px: 29 / 46 mm): the denser depth term makes up for much of
+    Measured on 20 frames of the walk: OAK-D 6 mm, OAK-D unscaled 10 mm (7 and 10 with 5
+    depth rounds of 3; with 240 depth points and 2 rounds, `DepthTermParams`, 11 and 13; with
+    160 points 13 and 18; 14 and 21 with the markers' solve run to convergence before the
+    depth rounds; before the depth term: Kinect 27 mm, OAK-D 28, unscaled 42; OAK-D Lite,
+    432 px: 29 / 46 mm): the denser depth term makes up for much of
     the unscaled forest's labels, so the bound is 0.9x."""
     from edgemocap.forest import kernel
 
@@ -89,7 +90,7 @@ def test_an_oaks_stereo_depth_needs_subpixel_disparity():
     """Why the OAK profiles turn subpixel disparity on (`firmware_cfg/oak-*.toml`): without it
     an OAK-D at 640x400 resolves depth at 3 m in 27 cm steps (`SensorModel.stereo`). Measured
     on 20 frames of the walk: stereo depth with DepthAI's 1/8 px steps 9 mm, whole pixels
-    89 mm (with 240 depth points and 2 rounds 14 and 63; 62 with the markers' solve run to
+    81 mm (89 with 5 depth rounds of 3; with 240 depth points and 2 rounds 14 and 63; 62 with the markers' solve run to
     convergence first; before the depth term 28 and
     76 mm; the Kinect-like model on the same camera 28)."""
     oak = CameraIntrinsics.preset("oak-d")
@@ -309,16 +310,16 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
     relabel the pixels to fit it: 77-83 mm for all 120 frames, its depth disagreement (3 cm) under
     the check's threshold. The probe's restart with the lower legs swapped fits the depth
     better (2 cm) and replaces it within a few frames (measured 24 mm). That was with the
-    depth term's 160 points, 2 rounds and weight 320, kept here for the case; with the
-    depth term shipped (`DepthTermParams`: denser, more rounds) it frees the leg by itself
-    (240 points: 23 mm without the probe), which the last run checks."""
+    depth term's 160 points, 2 rounds and weight 320 (`early_depth_term`), kept here for the
+    case; the depth term shipped (`DepthTermParams`: denser, more rounds) frees the leg by
+    itself (240 points: 23 mm without the probe; now 18), which the last run checks."""
     import functools
 
+    from early_depth_term import sparse_depth_term
     from shared_data import CMU, require_shared
 
     from edgemocap import evaluation
     from edgemocap.depth_check import DepthCheckParams
-    from edgemocap.depth_term import DepthTermParams
 
     amc, asf = require_shared(CMU / "05" / "05_02.amc"), require_shared(CMU / "05" / "05.asf")
 
@@ -331,7 +332,7 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
         return run_motion(amc, asf, max_frames=120, seed=0, motion_name="05/05_02.amc"
                           ).summary()["mpjpe_mm"]
 
-    sparse = DepthTermParams(n_points=160, rounds=2, weight=320.0)
+    sparse = sparse_depth_term(160)
     no_probe = DepthCheckParams(leg_swap_every=0)
     probed = mpjpe_mm(depth_term=sparse)
     locked = mpjpe_mm(depth_term=sparse, depth_check=no_probe)
