@@ -158,7 +158,8 @@ class DepthTermParams:
     markers' solve before the rounds while tracking with the prior (the initialisation's
     solves, and IK without the prior, keep the solver's `max_iterations`); stop_converged:
     end the rounds early once a round's solve converges at its first linearisation (the pose
-    barely moved, so the next match would be the same: `rounds` is then a cap)."""
+    barely moved, so the next match would be the same: `rounds` is then a cap; with the
+    prior on: IK, the ablation without it, runs every round)."""
 
     enabled: bool = True
     n_points: int = 960

@@ -596,6 +596,7 @@ class PoseEstimator:
             local_points = _turned(np.asarray(depth_points, dtype=np.float64) - origin, c, s)
         rounds = term.rounds if local_points is not None else 0
         prev_a = prev_b = None
+        prior_on = p.solver.use_prior and p.solver.lambda_prior > 0
         if tracking:
             start = self._to_local(self._history[-1], yaw, origin)
             if smooth:
@@ -603,7 +604,6 @@ class PoseEstimator:
             # the depth rounds move the pose on anyway: a markers' fit to convergence only
             # drifts towards the markers' biases first (`depth_term` module doc); without the
             # prior to hold it (the IK ablation) a single step is worse, so IK runs in full
-            prior_on = p.solver.use_prior and p.solver.lambda_prior > 0
             result = self.solver.solve(start, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.markers_iterations
                                        if rounds and prior_on else None)
@@ -625,7 +625,11 @@ class PoseEstimator:
             result = self.solver.solve(result.pose, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.iterations, surface=surface)
             n_iter += result.n_iterations
-            if term.stop_converged and result.converged and result.n_iterations == 1:
+            # settled: the next match would be the same. Not for IK (no prior): a round there
+            # can settle and the next move on again (docs/eval, seed 0: 4.86 deg with every
+            # round, 5.32 with the stop)
+            if term.stop_converged and prior_on and result.converged \
+                    and result.n_iterations == 1:
                 break
         t3 = time.perf_counter()
         timings = {"knn": (t1 - t0) * 1e3, "prior": (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}

@@ -162,8 +162,9 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
     initialises from database candidates solved to convergence, then the depth rounds; a
     tracked frame takes `markers_iterations` linearisations from the last pose, then the
     rounds. Without the depth term, or without the prior (the IK ablation), the markers'
-    solve runs to convergence every frame. The rounds end at the first whose solve converged
-    at its first linearisation (`stop_converged`), else after `rounds`."""
+    solve runs to convergence every frame. With the prior the rounds end at the first whose
+    solve converged at its first linearisation (`stop_converged`), else after `rounds`; IK
+    runs them all."""
     scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=4)
     scene = replace(scene, camera=frame_camera(scene))
     options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",), use_prior=prior)
@@ -195,8 +196,11 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
         stops = settled[i + len(first):i + len(frame)]
         i += len(frame)
         assert rounds == [(term.iterations, True)] * len(rounds)
-        if enabled:
+        if enabled and prior:
             assert 1 <= len(rounds) <= term.rounds and not any(stops[:-1])
             assert stops[-1] or len(rounds) == term.rounds
         n_rounds.append(len(rounds))
-    assert not enabled or min(n_rounds) < term.rounds  # the stop fires on some frame
+    if enabled and prior:
+        assert min(n_rounds) < term.rounds  # the stop fires on some frame
+    else:
+        assert n_rounds == [term.rounds if enabled else 0] * 4
