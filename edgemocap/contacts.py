@@ -24,6 +24,17 @@ without contacts at 0.5; the lower-leg-marker check took the kick from 115 to 10
 min_points 6 / 20 / 30 and max_height 0.10 / 0.12 m within 0.2 mm of each other. A foot
 pivoting on its toes still reads as standing (the mid-sole is then ~10 cm up): ~20% of the
 contact frames of a walk.
+Re-tried with the depth term of up to ten rounds (tuning, three seeds, deg / MPJPE mm / mAP %;
+treadmill, crossing the room, turning, back start, random builds), shipped 2.68 / 10.9 / 99.3,
+3.68 / 19.1 / 90.1, 3.29 / 15.6 / 97.9, 3.54 / 17.2 / 97.6, 3.29 / 17.3 / 98.9: without
+contacts 2.59 / 10.7 / 99.2, 3.64 / 18.7 / 90.0, 3.23 / 15.2 / 97.9, 3.54 / 18.7 / 97.1, 3.16 /
+16.7 / 98.9 (the angles better, but from behind 135_07 24.8 -> 61.1 mm, seed 0); at half the
+weight (`axes` x 0.5) 2.72 / 10.8 / 99.3, 3.65 / 18.2 / 90.3, 3.27 / 15.4 / 97.8, 3.54 / 17.6
+/ 97.5, 3.27 / 17.2 / 98.9 (mixed): kept as they are. Where they cost most is a dancer on her
+toes: held-out 05_02 with perfect markers (`eval --feed anchors`, seed 0) 5.14 deg / 14.1 mm
+with contacts, 4.75 / 13.2 without, the left foot's pitch 27.0 -> 16.6 deg (the mid-sole put on
+the floor flattens the pointed foot); telling a foot on its toes from a flat one is the next
+step for the feet.
 """
 
 from __future__ import annotations

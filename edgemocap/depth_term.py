@@ -132,6 +132,10 @@ converges at its first linearisation (`stop_converged`; the next match would be 
     the same minutes (a slow stretch), "solve" median: five of 3 3.14 / 3.30 / 2.38 ms, up to
     ten of 2 with the stop 2.86 / 2.88 / 3.11, ten of 2 without it 3.59 / 3.51 / 7.10, the code
     before the cheaper match 4.77 / 4.63 / 4.45.
+The points spread part by part over the forest's labels instead, each part given at least 64
+of the 960 (feet and forearms get more than their area's share): treadmill 2.76 / 10.8 / 99.3
+against 2.68 / 10.9 / 99.3, the feet the same (foot DoFs within 0.2 deg), the right upper arm
+1 deg worse (its mislabelled pixels): dropped.
 """
 
 from __future__ import annotations
