@@ -34,7 +34,9 @@ weight (`axes` x 0.5) 2.72 / 10.8 / 99.3, 3.65 / 18.2 / 90.3, 3.27 / 15.4 / 97.8
 toes: held-out 05_02 with perfect markers (`eval --feed anchors`, seed 0) 5.14 deg / 14.1 mm
 with contacts, 4.75 / 13.2 without, the left foot's pitch 27.0 -> 16.6 deg (the mid-sole put on
 the floor flattens the pointed foot); telling a foot on its toes from a flat one is the next
-step for the feet.
+step for the feet. No contact where the predicted mid-sole is over 5 cm up (a foot on its
+toes in the pose before) was tried: 2.79 / 10.8 / 99.4, 3.65 / 18.9 / 90.1, 3.28 / 15.5 /
+97.8, 3.53 / 17.2 / 97.6, 3.27 / 17.2 / 99.0 (the treadmill's angles 0.11 deg worse): dropped.
 """
 
 from __future__ import annotations
