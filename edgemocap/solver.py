@@ -234,7 +234,7 @@ def _depth_normal_equations(surf_points, surf_bone, targets, normals, lam_d, two
     for b in range(n_bones):
         for a in range(_N_SUMS):
             sums[b, a] = 0.0
-    for j in range(targets.shape[0]):  # written out: the loops' triangle costs a third more
+    for j in range(targets.shape[0]):  # written out: as loops over the triangle, a quarter more
         b = surf_bone[j]
         n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
         s0, s1, s2 = surf_points[j, 0], surf_points[j, 1], surf_points[j, 2]
