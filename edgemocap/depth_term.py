@@ -132,6 +132,8 @@ converges at its first linearisation (`stop_converged`; the next match would be 
     the same minutes (a slow stretch), "solve" median: five of 3 3.14 / 3.30 / 2.38 ms, up to
     ten of 2 with the stop 2.86 / 2.88 / 3.11, ten of 2 without it 3.59 / 3.51 / 7.10, the code
     before the cheaper match 4.77 / 4.63 / 4.45.
+  up to 14 with the stop (four scenes): 2.67 / 10.8 / 99.3, 3.73 / 19.3 / 90.0, 3.28 / 15.3 /
+    97.9, 3.57 / 18.3 / 97.4: worse crossing the room and from behind, 10 kept.
 The points spread part by part over the forest's labels instead, each part given at least 64
 of the 960 (feet and forearms get more than their area's share): treadmill 2.76 / 10.8 / 99.3
 against 2.68 / 10.9 / 99.3, the feet the same (foot DoFs within 0.2 deg), the right upper arm
