@@ -37,6 +37,9 @@ the floor flattens the pointed foot); telling a foot on its toes from a flat one
 step for the feet. No contact where the predicted mid-sole is over 5 cm up (a foot on its
 toes in the pose before) was tried: 2.79 / 10.8 / 99.4, 3.65 / 18.9 / 90.1, 3.28 / 15.5 /
 97.8, 3.53 / 17.2 / 97.6, 3.27 / 17.2 / 99.0 (the treadmill's angles 0.11 deg worse): dropped.
+Nor did pinning the toe end instead of the mid-sole (`sole_points` forward_fraction 1, three
+scenes: 2.69 / 10.5 / 99.4, 3.72 / 19.1 / 90.1, 3.31 / 15.7 / 97.8), or the toe end by its
+height alone (2.77 / 10.5 / 99.4, 3.69 / 18.5 / 90.3, 3.33 / 15.9 / 97.7), help overall.
 """
 
 from __future__ import annotations
