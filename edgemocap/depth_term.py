@@ -226,7 +226,7 @@ def person_points(depth: np.ndarray, mask: np.ndarray, intrinsics, n_points: int
     return points
 
 
-# `_primitive_table` columns: each primitive's axis length, the inverse squared radii of its
+# `_primitive_table` rows: each primitive's axis length, the inverse squared radii of its
 # scaled capsule (u, v, and w past the ends), its bounding sphere's centre and radius
 _LENGTH, _INV_U2, _INV_V2, _INV_W2, _CENTRE, _BOUND = 0, 1, 2, 3, 4, 7
 _TABLE_COLUMNS = 8
@@ -237,18 +237,18 @@ def _primitive_table(p0, p1, radii):
     """Per-primitive constants of one match (`_LENGTH` ... `_BOUND`), worked out once instead
     of per point: the ray distance then takes no division but one."""
     n_prims = p0.shape[0]
-    table = np.empty((n_prims, _TABLE_COLUMNS))
+    table = np.empty((_TABLE_COLUMNS, n_prims))  # a row per constant: each row contiguous
     for i in range(n_prims):
         length = np.sqrt((p1[i, 0] - p0[i, 0]) ** 2 + (p1[i, 1] - p0[i, 1]) ** 2
                          + (p1[i, 2] - p0[i, 2]) ** 2)
         rc = min(radii[i, 0], radii[i, 1])
-        table[i, _LENGTH] = length
-        table[i, _INV_U2] = 1.0 / radii[i, 0] ** 2
-        table[i, _INV_V2] = 1.0 / radii[i, 1] ** 2
-        table[i, _INV_W2] = 1.0 / rc ** 2
+        table[_LENGTH, i] = length
+        table[_INV_U2, i] = 1.0 / radii[i, 0] ** 2
+        table[_INV_V2, i] = 1.0 / radii[i, 1] ** 2
+        table[_INV_W2, i] = 1.0 / rc ** 2
         for k in range(3):
-            table[i, _CENTRE + k] = 0.5 * (p0[i, k] + p1[i, k])
-        table[i, _BOUND] = 0.5 * length + max(radii[i, 0], radii[i, 1])
+            table[_CENTRE + k, i] = 0.5 * (p0[i, k] + p1[i, k])
+        table[_BOUND, i] = 0.5 * length + max(radii[i, 0], radii[i, 1])
     return table
 
 
@@ -263,9 +263,9 @@ def _from_axis(points, j, p0, axes, table, i):
         y0 += axes[i, 0, k] * x
         y1 += axes[i, 1, k] * x
         y2 += axes[i, 2, k] * x
-    t = min(max(y2, 0.0), table[i, _LENGTH])
+    t = min(max(y2, 0.0), table[_LENGTH, i])
     du, dv, dw = y0, y1, y2 - t
-    rho2 = du * du * table[i, _INV_U2] + dv * dv * table[i, _INV_V2] + dw * dw * table[i, _INV_W2]
+    rho2 = du * du * table[_INV_U2, i] + dv * dv * table[_INV_V2, i] + dw * dw * table[_INV_W2, i]
     return du, dv, dw, t, rho2
 
 
@@ -298,9 +298,7 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
     there), whatever is tried first; nearest[j] is left the point's primitive (-1: none)."""
     n_prims = p0.shape[0]
     table = _primitive_table(p0, p1, radii)
-    cx, cy, cz = table[:, _CENTRE].copy(), table[:, _CENTRE + 1].copy(), \
-        table[:, _CENTRE + 2].copy()
-    bound = table[:, _BOUND].copy()
+    cx, cy, cz, bound = table[_CENTRE], table[_CENTRE + 1], table[_CENTRE + 2], table[_BOUND]
     reach2 = (bound + max_distance) ** 2  # the sphere tests below without a sqrt
     d2 = np.empty(n_prims)  # one point's squared distances to the centres
     last = 0
@@ -334,7 +332,7 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
         rho = np.sqrt(rho2)
         # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
         su, sv, sw = du / rho, dv / rho, t + dw / rho
-        nu, nv, nw = du * table[i, _INV_U2], dv * table[i, _INV_V2], dw * table[i, _INV_W2]
+        nu, nv, nw = du * table[_INV_U2, i], dv * table[_INV_V2, i], dw * table[_INV_W2, i]
         nn = np.sqrt(nu * nu + nv * nv + nw * nw)
         nu, nv, nw = nu / nn, nv / nn, nw / nn
         bones[m] = bone_of[i]

@@ -41,7 +41,7 @@ import numpy as np
 from edgemocap._numba import jit
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import LocalPoseModel, pose_scale
-from edgemocap.skeleton.kinematics import KinematicModel, PointSet, _points_one, ancestor_table
+from edgemocap.skeleton.kinematics import KinematicModel, PointSet, _place_on_bone, _points_one, ancestor_table
 from edgemocap.skeleton.pose import N_DOF, pose_limits
 from edgemocap.skeleton.skeleton import Skeleton
 
@@ -203,11 +203,8 @@ def _surface_positions(surf_bone, surf_offset, rot, start, out):
     """World positions of the depth term's surface points (each fixed on its bone) from the
     bone frames `_pose_one` left in rot, start."""
     for j in range(surf_bone.shape[0]):
-        b = surf_bone[j]
-        for k in range(3):
-            out[j, k] = start[b, k] + (rot[b, k, 0] * surf_offset[j, 0]
-                                       + rot[b, k, 1] * surf_offset[j, 1]
-                                       + rot[b, k, 2] * surf_offset[j, 2])
+        _place_on_bone(surf_bone[j], surf_offset[j, 0], surf_offset[j, 1], surf_offset[j, 2],
+                       rot, start, out, j)
 
 
 # `_depth_normal_equations` sums, per bone, sum_j w_j u_j u_j^T (its upper triangle, row by

@@ -146,6 +146,14 @@ def _add_point_jacobian(m, b, weight, px, py, pz, start, axis_world, dof_index, 
 
 
 @jit
+def _place_on_bone(b, ox, oy, oz, rot, start, out, m):
+    """out[m] <- start[b] + rot[b] (ox, oy, oz): a point fixed on bone b at that rest-frame
+    offset, placed by the frames `_pose_one` left in rot, start."""
+    for k in range(3):
+        out[m, k] = start[b, k] + (rot[b, k, 0] * ox + rot[b, k, 1] * oy + rot[b, k, 2] * oz)
+
+
+@jit
 def _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, point_blend,
                 ancestors, points, jac, want_jac, rot, start, end, axis_world):
     """Marker points of one pose (M,3) and, if want_jac, their Jacobian (M,3,36).
@@ -153,22 +161,17 @@ def _points_one(q, parents, offsets, axes, dof_index, point_bone, point_offset, 
     (1 - w) x (the point on point_bone) + w x (the point on the second bone)."""
     _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world)
     n_points = point_bone.shape[0]
-    p2 = np.empty(3)
+    second = np.empty((1, 3))  # a blended point's place on its second bone
     for m in range(n_points):
         b = point_bone[m]
         w = point_blend[m, 1]
         b2 = int(point_blend[m, 0])
-        for k in range(3):
-            points[m, k] = start[b, k] + (
-                rot[b, k, 0] * point_offset[m, 0] + rot[b, k, 1] * point_offset[m, 1]
-                + rot[b, k, 2] * point_offset[m, 2]
-            )
+        _place_on_bone(b, point_offset[m, 0], point_offset[m, 1], point_offset[m, 2], rot,
+                       start, points, m)
         if w > 0.0:
-            for k in range(3):
-                p2[k] = start[b2, k] + (
-                    rot[b2, k, 0] * point_blend[m, 2] + rot[b2, k, 1] * point_blend[m, 3]
-                    + rot[b2, k, 2] * point_blend[m, 4]
-                )
+            _place_on_bone(b2, point_blend[m, 2], point_blend[m, 3], point_blend[m, 4], rot,
+                           start, second, 0)
+        p2 = second[0]
         if want_jac:
             for k in range(3):
                 for j in range(jac.shape[2]):
