@@ -40,6 +40,17 @@ toes in the pose before) was tried: 2.79 / 10.8 / 99.4, 3.65 / 18.9 / 90.1, 3.28
 Nor did pinning the toe end instead of the mid-sole (`sole_points` forward_fraction 1, three
 scenes: 2.69 / 10.5 / 99.4, 3.72 / 19.1 / 90.1, 3.31 / 15.7 / 97.8), or the toe end by its
 height alone (2.77 / 10.5 / 99.4, 3.69 / 18.5 / 90.3, 3.33 / 15.9 / 97.7), help overall.
+Nor a one-sided pin, the lower of heel and toe tip put on the floor (re-chosen on the pose of
+each depth round; the foot bone's 0 and 1.5 lengths forward, the tip past the ball, 2 cm
+drop): 05_02 with perfect markers 5.14 -> 5.10 deg, with the mid-sole's horizontal position
+dropped too 4.71 (the left foot's pitch 27.2 -> 16.1: the tendu's low points are the toes, and
+their median drew the mid-sole forward), but on the tuning treadmill (three seeds) 2.68 ->
+2.75 deg with the mid-sole's horizontal kept, 2.86 with it only while both ends are within 2
+cm (flat), 2.78 within 4 cm with the heel 0.3 lengths back: the walkers' feet pitched worse
+(lfoot.rx 4.35 -> 4.8-5.7 deg), so the mid-sole, pinned, is the better guess of a standing
+foot. The true sole points of the tuning motions in their lowest 30% of frames (drop 0) lie at
+heel +1, mid-sole 0, ball -0.5, tip -1.5 cm in the median: the stance foot is rarely flat on
+the rest skeleton's floor level either way.
 """
 
 from __future__ import annotations

@@ -4,6 +4,13 @@ Each pose is stored canonical: root x/z translation 0 and the root heading (yaw 
 removed, root height and tilt kept; the KNN aligns it to the observed markers by a rotation
 about Y plus a translation. Built by `build_pose_database` (tools/build_pose_database.py,
 `edgemocap build-db`); the bundled copy is `data/posedb.npz`.
+
+Tried and not kept: the database doubled with its mirror images (left and right exchanged,
+each rotation's y and z angles negated; exact on the standard skeleton, whose two sides'
+axis frames are mirror images). Tuning motions, three seeds, treadmill 2.68 / 10.9 -> 2.78 /
+11.3 deg / mm, turning 3.29 / 15.6 -> 3.30 / 15.1: the head's yaw 8.6 -> 9.6 deg worse (the
+subjects' heads are turned a few degrees from their trunks in a way a mirror reverses), the
+left foot's pitch 4.35 -> 4.02 better; and the KNN's cost doubles with the poses.
 """
 
 from __future__ import annotations

@@ -82,16 +82,27 @@ LAMBDA_PRIOR = 20.0
 # lambda_prior 12 / 30: 6.34 / 37.01, 6.26 / 37.29; lambda_smooth 0.5 / 2: 6.27 / 37.00, 6.27 /
 # 36.69 (three seeds at 2: treadmill 6.31 / 37.18 against 6.26 / 36.68); prior.K_GRID (20, 30,
 # 50) / (30, 50): 6.26 / 36.94, 6.37 / 37.05: all kept.
+# lambda_smooth re-chosen with the depth term of up to ten rounds (whose fit to ~960 depth points
+# holds each frame's pose far better than the markers did when 1 was chosen, so the constant-
+# velocity prediction is no longer built from noisy poses). Tuning motions (heldout.TUNING_MOTIONS
+# + TUNING_MOTIONS_2, 120 frames, three seeds; deg / MPJPE mm / mAP %; treadmill, crossing the
+# room, turning 90 deg/s, back start, random builds): 1: 2.68 / 10.9 / 99.3, 3.68 / 19.1 / 90.1,
+# 3.29 / 15.6 / 97.9, 3.54 / 17.2 / 97.6, 3.29 / 17.3 / 98.9; 2: 2.64 / 10.7, 3.51 / 18.4 (two
+# scenes); 4: 2.60 / 10.5 / 99.4, 3.51 / 18.3 / 90.2, 3.20 / 15.0 / 97.9, 3.53 / 18.0 / 97.6,
+# 3.22 / 17.5 / 98.8; 8: 2.58 / 10.2 / 99.4, 3.55 / 18.4 / 90.0, 3.21 / 14.9 / 98.0, 3.48 / 17.5
+# / 97.6, 3.18 / 16.9 / 99.0 (on the treadmill 13 of the 14 motions better than at 1, the dance
+# 05_12 3.96 -> 4.07); 16: 2.57 / 10.1, 3.55 / 18.1 (two scenes): 8, where it levels off.
+# (0.5 on the treadmill: 2.70 / 11.1.)
 PRIOR_SUBSPACE_WEIGHT = 1.0
 LAMBDA_MARKERS = 1.25
-LAMBDA_SMOOTH = 1.0
+LAMBDA_SMOOTH = 8.0
 SIGMA_M = 0.025
 
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 20, 1.25, 1 with sigma 0.025 m for the
-    paper's 0.05, see LAMBDA_PRIOR and SIGMA_M).
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 20, 1.25, 8 with sigma 0.025 m for the
+    paper's 0.05, see LAMBDA_PRIOR, LAMBDA_SMOOTH and SIGMA_M).
     prior_subspace_weight: the prior's pull along the local subspace towards the neighbours'
     mean, relative to probabilistic PCA (`LocalPoseModel.prior_matrix`; 0: the paper's term).
     use_prior / use_smooth switch terms off

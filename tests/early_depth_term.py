@@ -1,12 +1,32 @@
 """The depth term as it was before it grew strong enough to solve some restart cases by
 itself (`edgemocap.depth_term` module doc): few points, weight 320, two rounds of three LM
-linearisations each, no early stop. The restart tests keep it for the case each restart was
-made for, then check the shipped term without the restart."""
+linearisations each, no early stop; and the smoothness weight of that time (1, against 8 now:
+`solver.LAMBDA_SMOOTH`). The restart tests keep them for the case each restart was made for,
+then check the shipped tracker without the restart."""
+
+from dataclasses import replace
 
 from edgemocap.depth_term import DepthTermParams
+
+EARLY_LAMBDA_SMOOTH = 1.0
 
 
 def sparse_depth_term(n_points: int) -> DepthTermParams:
     """That term with n_points depth points (160 and 240 were shipped in turn)."""
     return DepthTermParams(n_points=n_points, weight=320.0, rounds=2, iterations=3,
                            stop_converged=False)
+
+
+def early_params(params):
+    """EstimatorParams `params` with the early smoothness weight."""
+    return replace(params, solver=replace(params.solver, lambda_smooth=EARLY_LAMBDA_SMOOTH))
+
+
+def with_early_smoothness(monkeypatch) -> None:
+    """Trackers built while the patch holds (`Tracker.__init__` makes its EstimatorParams)
+    solve with the early smoothness weight."""
+    from edgemocap import pose_estimator
+
+    shipped = pose_estimator.EstimatorParams
+    monkeypatch.setattr(pose_estimator, "EstimatorParams",
+                        lambda **kwargs: early_params(shipped(**kwargs)))

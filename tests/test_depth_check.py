@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from early_depth_term import sparse_depth_term
+from early_depth_term import sparse_depth_term, with_early_smoothness
 from shared_data import CMU, require_shared
 
 import edgemocap.tracker as tracker_module
@@ -208,10 +208,12 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     frames. The depth check's fifth restart, without the arm markers, brings the right hand
     back; with the first four it stays off (measured, frames 28-57: 98 mm mean with it, three
     restarts kept; 399 mm without, none). That was with the depth term's 240 points, 2 rounds
-    and weight 320 (`early_depth_term`; 91 mm, 3 kept, against 393 now), kept here for the
-    case; the depth term shipped (960 points, weight 480, up to 10 rounds) holds the arm by
-    itself (30 mm with the first four restarts only; 33 with 5 rounds of 3), which the last run
-    checks. The case needs the CMU motion (../shared/mocap)."""
+    and weight 320 and the smoothness weight 1 (`early_depth_term`; 91 mm, 3 kept, against 393
+    now), kept here for the case (with the smoothness weight 8 and that term: 68 against 80
+    mm, the case gone); the tracker shipped (960 points, weight 480, up to 10 rounds,
+    smoothness 8) holds the arm by itself (with the first four restarts only 26 mm; 30 at
+    smoothness 1, 33 with 5 rounds of 3), which the last run checks. The case needs the CMU
+    motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")
     scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
@@ -221,7 +223,10 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     sparse = replace(shipped, depth_term=sparse_depth_term(240))
 
     def run(options=sparse):
-        tracker = Tracker.load(options=options, skeleton=scene.skeleton)
+        with monkeypatch.context() as patch:
+            if options is sparse:
+                with_early_smoothness(patch)
+            tracker = Tracker.load(options=options, skeleton=scene.skeleton)
         errors = tracked_errors(tracker, frames, scene.camera.intrinsics, ("rhand",))
         return np.nanmean(errors[28:58]), tracker.depth_restarts
 

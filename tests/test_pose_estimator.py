@@ -149,7 +149,9 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     """The held-out walk turned in place at 90 deg/s; while the back faces the camera (+Z),
     the markers come mirrored, left labelled right, as the forest gives them (front and back
     look alike in depth). The mirror check follows the turn; without it the tracker takes the
-    mirrored markers at their word and turns the body the wrong way."""
+    mirrored markers at their word and turns the body the wrong way (and may lose a frame:
+    with the smoothness weight 8 the markers it believes can fit no pose near the last one,
+    1 frame of 60, and its new start, the first-frame check (`init_mirror_ratio`), swaps)."""
     from edgemocap.pose_estimator import MIRRORED
     from edgemocap.posedb import apply_heading, canonicalise
     from edgemocap.prior import heading
@@ -171,7 +173,9 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
             if facing_away[f]:
                 pos = pos[MIRRORED]
             r = est.estimate(Markers(pos, np.ones(15, bool), np.ones(15)))
-            assert r.ok
+            assert r.ok or not check
+            if not r.ok:
+                continue
             swaps += r.mirrored
             errors.append(np.linalg.norm(est.solver.positions(r.pose)[:15] - a, axis=1).mean())
         return np.mean(errors), swaps
@@ -180,7 +184,7 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     unchecked, no_swaps = joint_error(False)
     print(f"marker error {1000 * checked:.0f} mm with the mirror check ({swaps} frames swapped), "
           f"{1000 * unchecked:.0f} mm without")
-    assert no_swaps == 0 and swaps >= 0.8 * facing_away.sum()
+    assert no_swaps <= 1 and swaps >= 0.8 * facing_away.sum()
     assert checked < 0.04 and checked < 0.5 * unchecked
 
 
@@ -268,7 +272,8 @@ def test_far_leg_markers_are_left_out_once_the_performer_is_in_view(setup):
     leaves them out; with the performer just walking in (frames_in_view below
     `marker_gate_in_view`) they are used, and skew the KNN's rigid alignment. Measured: mean
     anchor error over those frames 17 mm gated, 48 mm not (60 cm sideways or up: 17 / 20 mm,
-    the solver's Lorentzian ignores them either way)."""
+    the solver's Lorentzian ignores them either way); with the smoothness weight 8 (1 then),
+    whose constant-velocity pull resists the far markers by itself in part, 16 / 33 mm."""
     sk, db_poses, truth, anchors = setup
     kin = PointKinematics(sk, anchor_points(sk))
     legs = [13, 14]
@@ -292,7 +297,7 @@ def test_far_leg_markers_are_left_out_once_the_performer_is_in_view(setup):
     used, none = run(frames_in_view=EstimatorParams().marker_gate_in_view - 1)
     print(f"anchor error over the 8 frames: gated {1000 * gated:.0f} mm, used {1000 * used:.0f} mm")
     assert far == [2] * 8 and none == [0] * 8
-    assert gated < 0.02 and gated < 0.4 * used
+    assert gated < 0.02 and gated < 0.6 * used
 
 
 def test_five_far_markers_at_once_are_still_left_out(setup):
@@ -332,8 +337,14 @@ def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
     flip, the tracked pose follows, and the limb sides (`edgemocap.limb_sides`) then label the
     pixels by that pose, so the flip stays as the legs part (a held-out walk crossing the
     room: 15 frames up to 17 cm off). The bundled walk turned side-on: its lower-leg markers
-    flipped on the frame the legs pass, then given the sides the last pose predicts."""
+    flipped on the frame the legs pass, then given the sides the last pose predicts. The
+    pose follows one flipped frame at the smoothness weight of that time (1,
+    `early_depth_term`); at the shipped 8 it does not (13 mm at most off over the next five
+    frames), so the case is made at 1 and the shipped weight is checked to leave the legs
+    where they are."""
     from importlib import resources
+
+    from early_depth_term import early_params
 
     from edgemocap.body.scene import prepare_motion
     from edgemocap.frames import PART_INDEX
@@ -353,8 +364,8 @@ def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
     cross = 12 + int(np.argmin(apart[12:40]))  # the legs pass each other
     assert apart[cross] < 0.15 and apart[cross + 6] > 0.3
 
-    def track(ratio):
-        est = PoseEstimator(sk, db_poses, params=EstimatorParams(leg_swap_ratio=ratio))
+    def track(ratio, params=early_params):
+        est = PoseEstimator(sk, db_poses, params=params(EstimatorParams(leg_swap_ratio=ratio)))
         rng = np.random.default_rng(3)
         errors, exchanged, pose = [], [], None
         for f in range(cross + 14):
@@ -378,4 +389,6 @@ def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
     assert not off_exchanged.any() and off_errors[cross:cross + 5].min() > 0.08  # followed
     errors, exchanged = track(EstimatorParams().leg_swap_ratio)
     assert exchanged[cross] and exchanged.sum() <= 2
+    assert errors.max() < 0.05, errors.round(3)
+    errors, _ = track(EstimatorParams().leg_swap_ratio, lambda p: p)  # as shipped
     assert errors.max() < 0.05, errors.round(3)
