@@ -68,7 +68,7 @@ from edgemocap.skeleton.skeleton import Skeleton
 # 6.94 / 93.00; 0.018 42.89 / 6.98 / 92.41; at 0.025 lambda_markers 0.9 / 1.7: 42.06 / 41.80,
 # lambda_prior 10 / 30: 41.60 / 42.07, lambda_smooth 2: 41.69. Turning at 90 deg/s 72.7 ->
 # 64.7 mm, crossing the room 68.8 -> 67.7 mm. The KNN keeps the paper's 0.05 (`knn.SIGMA_M`).
-LAMBDA_PRIOR = 20.0
+LAMBDA_PRIOR = 10.0  # 20 until the smoothness weight 8 (below)
 # The prior along its subspace too (`LocalPoseModel.prior_matrix`, `edgemocap.prior` module
 # doc; 0 = the paper's term only, 1 = probabilistic PCA). Tuning motions, treadmill, one seed
 # (angle deg / MPJPE mm / mAP %): 0: 6.47 / 37.27 / 94.29; 0.5: 6.38 / 37.12 / 94.38; 1: 6.29 /
@@ -93,6 +93,11 @@ LAMBDA_PRIOR = 20.0
 # / 97.6, 3.18 / 16.9 / 99.0 (on the treadmill 13 of the 14 motions better than at 1, the dance
 # 05_12 3.96 -> 4.07); 16: 2.57 / 10.1, 3.55 / 18.1 (two scenes): 8, where it levels off.
 # (0.5 on the treadmill: 2.70 / 11.1.)
+# lambda_prior re-chosen with it (the same runs, smoothness 8): 20 (before) as above; on the
+# treadmill 2.5 / 5 / 10 / 40: 2.54 / 9.9, 2.40 / 9.7, 2.40 / 9.7, 2.93 / 11.4; all five
+# scenes at 10: 2.40 / 9.7 / 99.4, 3.50 / 18.3 / 90.1, 3.02 / 13.8 / 98.3, 3.45 / 18.3 / 97.4,
+# 3.09 / 16.3 / 99.1 (the back start's MPJPE 0.8 mm worse, the rest better); at 5: 2.40 / 9.7 /
+# 99.4, 3.67 / 19.2 / 89.9, 3.13 / 14.0 / 98.2, 3.60 / 18.8 / 97.0, 3.22 / 16.7 / 98.9: 10.
 PRIOR_SUBSPACE_WEIGHT = 1.0
 LAMBDA_MARKERS = 1.25
 LAMBDA_SMOOTH = 8.0
@@ -101,7 +106,7 @@ SIGMA_M = 0.025
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 20, 1.25, 8 with sigma 0.025 m for the
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 10, 1.25, 8 with sigma 0.025 m for the
     paper's 0.05, see LAMBDA_PRIOR, LAMBDA_SMOOTH and SIGMA_M).
     prior_subspace_weight: the prior's pull along the local subspace towards the neighbours'
     mean, relative to probabilistic PCA (`LocalPoseModel.prior_matrix`; 0: the paper's term).

@@ -1,14 +1,16 @@
 """The depth term as it was before it grew strong enough to solve some restart cases by
 itself (`edgemocap.depth_term` module doc): few points, weight 320, two rounds of three LM
-linearisations each, no early stop; and the smoothness weight of that time (1, against 8 now:
-`solver.LAMBDA_SMOOTH`). The restart tests keep them for the case each restart was made for,
-then check the shipped tracker without the restart."""
+linearisations each, no early stop; and the solver weights of that time (smoothness 1 and
+prior 20, against 8 and 10 now: `solver.LAMBDA_SMOOTH`, `solver.LAMBDA_PRIOR`). The restart
+tests keep them for the case each restart was made for, then check the shipped tracker
+without the restart."""
 
 from dataclasses import replace
 
 from edgemocap.depth_term import DepthTermParams
 
 EARLY_LAMBDA_SMOOTH = 1.0
+EARLY_LAMBDA_PRIOR = 20.0
 
 
 def sparse_depth_term(n_points: int) -> DepthTermParams:
@@ -18,13 +20,14 @@ def sparse_depth_term(n_points: int) -> DepthTermParams:
 
 
 def early_params(params):
-    """EstimatorParams `params` with the early smoothness weight."""
-    return replace(params, solver=replace(params.solver, lambda_smooth=EARLY_LAMBDA_SMOOTH))
+    """EstimatorParams `params` with the early solver weights."""
+    return replace(params, solver=replace(params.solver, lambda_smooth=EARLY_LAMBDA_SMOOTH,
+                                          lambda_prior=EARLY_LAMBDA_PRIOR))
 
 
-def with_early_smoothness(monkeypatch) -> None:
+def with_early_weights(monkeypatch) -> None:
     """Trackers built while the patch holds (`Tracker.__init__` makes its EstimatorParams)
-    solve with the early smoothness weight."""
+    solve with the early solver weights."""
     from edgemocap import pose_estimator
 
     shipped = pose_estimator.EstimatorParams

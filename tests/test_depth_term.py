@@ -11,6 +11,7 @@ import pytest
 from edgemocap.body.model import BodyModel
 from edgemocap.body.render import Renderer, Room
 from edgemocap.body.scene import prepare_motion, render_scene
+from edgemocap.depth_check import DepthCheckParams
 from edgemocap.depth_term import DepthTermParams, SurfaceMatcher, person_points
 from edgemocap.errors import ConfigError
 from edgemocap.evaluation import frame_camera, run_motion
@@ -164,10 +165,11 @@ def test_while_tracking_the_markers_solve_takes_one_step_before_the_depth_rounds
     rounds. Without the depth term, or without the prior (the IK ablation), the markers'
     solve runs to convergence every frame. With the prior the rounds end at the first whose
     solve converged at its first linearisation (`stop_converged`), else after `rounds`; IK
-    runs them all."""
+    runs them all. The depth check is off: its restarts are solves of their own."""
     scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=4)
     scene = replace(scene, camera=frame_camera(scene))
-    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",), use_prior=prior)
+    options = TrackerOptions(exclude_motions=("cmu/02/02_01.amc",), use_prior=prior,
+                             depth_check=DepthCheckParams(enabled=False))
     options = replace(options, depth_term=replace(options.depth_term, enabled=enabled))
     tracker = Tracker.load(options=options, skeleton=scene.skeleton)
     solve, calls, settled = tracker.estimator.solver.solve, [], []

@@ -304,7 +304,9 @@ def test_five_far_markers_at_once_are_still_left_out(setup):
     """A spinning kick's raised leg labelled arm and shoulder: five markers 60 cm off at once
     for 8 frames. Up to `marker_gate_max` (6) far markers are left out, so the pose stays on
     the walk; with the first choice of 4 all five are kept and pull it off (measured: mean
-    anchor error 20 mm gated, 81 mm kept)."""
+    anchor error 20 mm gated, 81 mm kept; with the prior's weight 10, 20 and 115 mm: kept, the
+    five pull the pose so far in four frames that only three are far from it after, and those
+    three are left out)."""
     sk, db_poses, truth, anchors = setup
     kin = PointKinematics(sk, anchor_points(sk))
     wrong = [PART_INDEX[p] for p in ("l_shoulder", "l_upper_arm", "l_lower_arm",
@@ -327,8 +329,9 @@ def test_five_far_markers_at_once_are_still_left_out(setup):
 
     gated, far = run(EstimatorParams())
     kept, none = run(EstimatorParams(marker_gate_max=4))
-    print(f"five far markers: anchor error {1000 * gated:.0f} mm gated, {1000 * kept:.0f} mm kept")
-    assert far == [5] * 8 and none == [0] * 8
+    print(f"five far markers: anchor error {1000 * gated:.0f} mm gated, {1000 * kept:.0f} mm kept"
+          f" (far markers left out with 4: {none})")
+    assert far == [5] * 8 and none[:4] == [0] * 4
     assert gated < 0.025 and gated < 0.5 * kept
 
 
@@ -338,10 +341,10 @@ def test_lower_legs_labelled_the_other_way_round_are_exchanged_back():
     pixels by that pose, so the flip stays as the legs part (a held-out walk crossing the
     room: 15 frames up to 17 cm off). The bundled walk turned side-on: its lower-leg markers
     flipped on the frame the legs pass, then given the sides the last pose predicts. The
-    pose follows one flipped frame at the smoothness weight of that time (1,
-    `early_depth_term`); at the shipped 8 it does not (13 mm at most off over the next five
-    frames), so the case is made at 1 and the shipped weight is checked to leave the legs
-    where they are."""
+    pose follows one flipped frame at the solver weights of that time (smoothness 1, prior
+    20: `early_depth_term`); at the shipped smoothness 8 it does not (13 mm at most off over
+    the next five frames), so the case is made at the early weights and the shipped ones are
+    checked to leave the legs where they are."""
     from importlib import resources
 
     from early_depth_term import early_params
