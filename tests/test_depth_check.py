@@ -213,8 +213,7 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     against 80 mm, the case gone); the tracker shipped (960 points, weight 480, up to 10
     rounds, smoothness 8, prior 10) holds the arm by itself (with the first four restarts only
     18 mm; 26 at prior 20, 30 at smoothness 1 too, 33 with 5 rounds of 3), which the last run
-    checks. The case needs the CMU
-    motion (../shared/mocap)."""
+    checks. The case needs the CMU motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")
     scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
