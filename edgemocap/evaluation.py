@@ -310,7 +310,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                treadmill: bool = True, feed: str = "forest",
                turn_deg_per_s: float = 0.0, start_heading_deg: float = 0.0,
                intrinsics: CameraIntrinsics | None = None, depth_term: bool = True,
-               build: str = "default") -> RunResult:
+               build: str = "default", prior_weight: float | None = None,
+               smoothness_weight: float | None = None) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
@@ -326,7 +327,8 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     tracking as the product does (`edgemocap.build_estimate`), "fixed" its own kept (no
     estimate), "calibrated" what
     calibration finds on a T-pose of the performer (`calibrated_build`), "true" the rendered
-    one."""
+    one. prior_weight / smoothness_weight: the solver's weights of the prior and smoothness
+    terms (`TrackerOptions`; None: the shipped ones; a new tracker, the condition named so)."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     if build not in BUILDS:
@@ -343,10 +345,14 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         body_shape = calibrated_build(amc, asf, shape, noise, intrinsics)
     elif build == "true":
         body_shape = replace(shape or BodyShape(), height_scale=1.0)
-    if tracker is None or feed != "forest" or build != "default":
+    weights = {name: value for name, value in (("prior_weight", prior_weight),
+                                                ("smoothness_weight", smoothness_weight))
+               if value is not None}
+    if tracker is None or feed != "forest" or build != "default" or weights:
         # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
-                                 limb_sides=feed == "forest", **ABLATIONS[condition])
+                                 limb_sides=feed == "forest", **ABLATIONS[condition],
+                                 **weights)
         options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
         if build == "fixed":
             options = options.with_build_kept()
@@ -389,6 +395,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
             progress(index, len(scene))
     suffix = FEED_SUFFIXES[feed] + ("" if depth_term else ", no depth term")
     suffix += "" if build == "default" else f", {build} build"
+    suffix += "".join(f", {name.replace('_', ' ')} {value:g}" for name, value in weights.items())
     if build == "calibrated" and body_shape is None:
         motion_name += " (calibration failed: default build)"
     return RunResult(motion_name, condition + suffix, len(scene), tracked,

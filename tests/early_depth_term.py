@@ -25,11 +25,7 @@ def early_params(params):
                                           lambda_prior=EARLY_LAMBDA_PRIOR))
 
 
-def with_early_weights(monkeypatch) -> None:
-    """Trackers built while the patch holds (`Tracker.__init__` makes its EstimatorParams)
-    solve with the early solver weights."""
-    from edgemocap import pose_estimator
-
-    shipped = pose_estimator.EstimatorParams
-    monkeypatch.setattr(pose_estimator, "EstimatorParams",
-                        lambda **kwargs: early_params(shipped(**kwargs)))
+def early_options(options):
+    """TrackerOptions `options` with the early solver weights."""
+    return replace(options, prior_weight=EARLY_LAMBDA_PRIOR,
+                   smoothness_weight=EARLY_LAMBDA_SMOOTH)

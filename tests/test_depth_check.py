@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from early_depth_term import sparse_depth_term, with_early_weights
+from early_depth_term import early_options, sparse_depth_term
 from shared_data import CMU, require_shared
 
 import edgemocap.tracker as tracker_module
@@ -220,13 +220,10 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     frames = list(islice(render_scene(scene, "kinect", room_around(scene), seed=0), 60))
     shipped = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
-    sparse = replace(shipped, depth_term=sparse_depth_term(240))
+    sparse = early_options(replace(shipped, depth_term=sparse_depth_term(240)))
 
     def run(options=sparse):
-        with monkeypatch.context() as patch:
-            if options is sparse:
-                with_early_weights(patch)
-            tracker = Tracker.load(options=options, skeleton=scene.skeleton)
+        tracker = Tracker.load(options=options, skeleton=scene.skeleton)
         errors = tracked_errors(tracker, frames, scene.camera.intrinsics, ("rhand",))
         return np.nanmean(errors[28:58]), tracker.depth_restarts
 
