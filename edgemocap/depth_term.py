@@ -138,6 +138,29 @@ The points spread part by part over the forest's labels instead, each part given
 of the 960 (feet and forearms get more than their area's share): treadmill 2.76 / 10.8 / 99.3
 against 2.68 / 10.9 / 99.3, the feet the same (foot DoFs within 0.2 deg), the right upper arm
 1 deg worse (its mislabelled pixels): dropped.
+The weight re-chosen once the solver's smoothness and prior weights had moved (8 and 10, from
+1 and 20: `solver.LAMBDA_SMOOTH`, `solver.LAMBDA_PRIOR`), and the markers' weight with it
+(`solver.LAMBDA_MARKERS`), tuning, three seeds, the five scenes in the order above:
+  480 (before): 2.40 / 9.7 / 99.4, 3.50 / 18.3 / 90.1, 3.02 / 13.8 / 98.3, 3.45 / 18.3 / 97.4,
+    3.09 / 16.3 / 99.1; 720: 2.27 / 9.1 / 99.5, 3.39 / 17.6 / 90.1, 2.89 / 12.6 / 98.4, 3.34 /
+    17.9 / 97.4, 3.04 / 15.9 / 99.1; 1080: 2.20 / 8.8 / 99.5, 3.36 / 17.3 / 90.1, 2.82 / 12.2 /
+    98.4, 3.25 / 16.7 / 97.4, 3.04 / 15.7 / 99.0; 1600: 2.18 / 8.6 / 99.5, 3.41 / 17.6 / 90.0,
+    2.85 / 12.3 / 98.4, 3.25 / 16.5 / 97.5, 3.05 / 15.5 / 99.0; 2400: 2.21 / 8.6 / 99.5, 3.48 /
+    17.7 / 90.0, 2.81 / 11.8 / 98.6, 3.28 / 16.2 / 97.5, 3.10 / 15.5 / 99.1;
+  at 1080, the prior's weight 15: 2.23 / 9.0 / 99.5, 3.34 / 17.7 / 90.0, 2.83 / 12.4 / 98.4,
+    3.12 / 15.9 / 97.6, 3.00 / 15.7 / 99.1; the smoothness weight 12: 2.18 / 8.6 / 99.5, 3.33 /
+    16.9 / 90.1, 2.83 / 12.3 / 98.5, 3.20 / 16.3 / 97.4, 3.00 / 15.5 / 99.1;
+  at 1080, the markers' weight 0.8 (against 1.25): 2.13 / 8.4 / 99.6, 3.27 / 16.7 / 90.1, 2.74 /
+    11.8 / 98.5, 3.07 / 15.4 / 97.5, 2.95 / 15.2 / 99.2; 0.5 (shipped): 2.11 / 8.2 / 99.6, 3.16 /
+    15.7 / 90.3, 2.75 / 12.0 / 98.4, 3.02 / 14.8 / 97.7, 2.95 / 15.1 / 99.2; 0.3: 2.09 / 8.0 /
+    99.7, 3.18 / 15.9 / 90.3, 2.80 / 12.6 / 98.3, 3.06 / 15.5 / 97.4, 2.91 / 14.8 / 99.3.
+The depth alone past 1080 levels off, but the markers' lower weight (every other term stronger
+against them) gains in every scene: the markers, each the blurred mean of a part's pixels, now
+mostly place the body for the first match, and the points hold the angles (against 480 and
+1.25, on the treadmill every one of the 14 motions better; feet pitch 4.6 -> 3.5-3.7 deg, the
+right elbow 3.24 -> 2.58, head yaw 8.08 -> 7.45). (Commands: `edgemocap eval` on the tuning
+motions with DepthTermParams.weight and SolverParams.lambda_markers overridden, a scratch
+wrapper; the solver weights have `--prior-weight` / `--smoothness-weight`.)
 """
 
 from __future__ import annotations
@@ -157,7 +180,7 @@ from edgemocap.solver import SurfacePoints
 @dataclass(frozen=True)
 class DepthTermParams:
     """enabled: fit the depth points after the markers' solve; n_points: depth points per
-    frame; weight: lambda_depth, the term's total weight (the 15 markers weigh 1.25 each);
+    frame; weight: lambda_depth, the term's total weight (the 15 markers weigh 0.5 each);
     sigma_m: the Lorentzian's scale on the point-to-plane distance; max_distance_m: matches
     farther from the surface are left out; rounds: match-and-solve rounds per frame;
     iterations: LM linearisations per round; markers_iterations: at most this many for the
@@ -169,7 +192,7 @@ class DepthTermParams:
 
     enabled: bool = True
     n_points: int = 960
-    weight: float = 480.0
+    weight: float = 1080.0  # 480 until the markers' weight 0.5 (module doc)
     sigma_m: float = 0.02
     max_distance_m: float = 0.15
     rounds: int = 10

@@ -310,8 +310,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                treadmill: bool = True, feed: str = "forest",
                turn_deg_per_s: float = 0.0, start_heading_deg: float = 0.0,
                intrinsics: CameraIntrinsics | None = None, depth_term: bool = True,
-               build: str = "default", prior_weight: float | None = None,
-               smoothness_weight: float | None = None) -> RunResult:
+               build: str = "default", markers_weight: float | None = None,
+               prior_weight: float | None = None, smoothness_weight: float | None = None,
+               depth_weight: float | None = None) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
@@ -327,8 +328,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     tracking as the product does (`edgemocap.build_estimate`), "fixed" its own kept (no
     estimate), "calibrated" what
     calibration finds on a T-pose of the performer (`calibrated_build`), "true" the rendered
-    one. prior_weight / smoothness_weight: the solver's weights of the prior and smoothness
-    terms (`TrackerOptions`; None: the shipped ones; a new tracker, the condition named so)."""
+    one. markers_weight / prior_weight / smoothness_weight / depth_weight: the weights of the
+    solver's terms (`TrackerOptions`, `DepthTermParams.weight`; None: the shipped ones; a new
+    tracker, the condition named so)."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     if build not in BUILDS:
@@ -345,15 +347,19 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         body_shape = calibrated_build(amc, asf, shape, noise, intrinsics)
     elif build == "true":
         body_shape = replace(shape or BodyShape(), height_scale=1.0)
-    weights = {name: value for name, value in (("prior_weight", prior_weight),
-                                                ("smoothness_weight", smoothness_weight))
+    weights = {name: value for name, value in (("markers_weight", markers_weight),
+                                                ("prior_weight", prior_weight),
+                                                ("smoothness_weight", smoothness_weight),
+                                                ("depth_weight", depth_weight))
                if value is not None}
     if tracker is None or feed != "forest" or build != "default" or weights:
         # the true labels as they are: the limb-side step could only move them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
                                  limb_sides=feed == "forest", **ABLATIONS[condition],
-                                 **weights)
-        options = replace(options, depth_term=replace(options.depth_term, enabled=depth_term))
+                                 **{k: v for k, v in weights.items() if k != "depth_weight"})
+        options = replace(options, depth_term=replace(
+            options.depth_term, enabled=depth_term,
+            weight=weights.get("depth_weight", options.depth_term.weight)))
         if build == "fixed":
             options = options.with_build_kept()
         skeleton = scene.skeleton if skeleton_mode == "true" else None

@@ -99,14 +99,17 @@ LAMBDA_PRIOR = 10.0  # 20 until the smoothness weight 8 (below)
 # 3.09 / 16.3 / 99.1 (the back start's MPJPE 0.8 mm worse, the rest better); at 5: 2.40 / 9.7 /
 # 99.4, 3.67 / 19.2 / 89.9, 3.13 / 14.0 / 98.2, 3.60 / 18.8 / 97.0, 3.22 / 16.7 / 98.9: 10.
 PRIOR_SUBSPACE_WEIGHT = 1.0
-LAMBDA_MARKERS = 1.25
+# lambda_markers 1.25 (the 5 of the paper at sigma 0.025) until the depth term's weight was
+# re-chosen at the smoothness 8 and prior 10 above: 0.5 with the depth weight 1080 (`depth_term`
+# module doc has the runs: 0.8 / 0.5 / 0.3 there, 0.5 best in four of the five scenes).
+LAMBDA_MARKERS = 0.5
 LAMBDA_SMOOTH = 8.0
 SIGMA_M = 0.025
 
 
 @dataclass(frozen=True)
 class SolverParams:
-    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 10, 1.25, 8 with sigma 0.025 m for the
+    """lambda_*: the weights of E (paper: 0.2, 5, 1; here 10, 0.5, 8 with sigma 0.025 m for the
     paper's 0.05, see LAMBDA_PRIOR, LAMBDA_SMOOTH and SIGMA_M).
     prior_subspace_weight: the prior's pull along the local subspace towards the neighbours'
     mean, relative to probabilistic PCA (`LocalPoseModel.prior_matrix`; 0: the paper's term).

@@ -32,7 +32,7 @@ from edgemocap.skeleton.joints import camera_joints, joint_indices, transform_po
 from edgemocap.skeleton.kinematics import KinematicModel
 from edgemocap.skeleton.pose import angles_by_bone
 from edgemocap.skeleton.skeleton import Skeleton
-from edgemocap.solver import LAMBDA_PRIOR, LAMBDA_SMOOTH
+from edgemocap.solver import LAMBDA_MARKERS, LAMBDA_PRIOR, LAMBDA_SMOOTH
 
 if TYPE_CHECKING:  # the stages are imported where used
     from edgemocap.forest.kernel import PartProbabilities
@@ -61,8 +61,9 @@ class TrackerOptions:
     3-tree one at 3 and tracks as well (held-out eval: 6.79 vs 6.87 deg, 46.0 vs 46.1 mm; at
     stride 3 it gives 6.54 deg, 45.1 mm for 1.25x the forest time). exclude_motions: database
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
-    switches of the method's energy; prior_weight / smoothness_weight: their weights in it
-    (`solver.LAMBDA_PRIOR`, `solver.LAMBDA_SMOOTH`, where each was chosen). min_person_pixels:
+    switches of the method's energy; markers_weight / prior_weight / smoothness_weight: its
+    weights (`solver.LAMBDA_MARKERS`, `LAMBDA_PRIOR`, `LAMBDA_SMOOTH`, where each was chosen;
+    the depth term's is `depth_term.weight`). min_person_pixels:
     smaller masks are "no person".
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
     depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give leg pixels
@@ -77,6 +78,7 @@ class TrackerOptions:
     exclude_motions: tuple[str, ...] = ()
     use_prior: bool = True
     use_smoothness: bool = True
+    markers_weight: float = LAMBDA_MARKERS
     prior_weight: float = LAMBDA_PRIOR
     smoothness_weight: float = LAMBDA_SMOOTH
     min_person_pixels: int = 1500
@@ -160,7 +162,9 @@ class Tracker:
         self.n_database_poses = int(poses.shape[0])
         params = EstimatorParams(depth_term=options.depth_term)
         solver = replace(params.solver, use_prior=options.use_prior,
-                         use_smooth=options.use_smoothness, lambda_prior=options.prior_weight,
+                         use_smooth=options.use_smoothness,
+                         lambda_markers=options.markers_weight,
+                         lambda_prior=options.prior_weight,
                          lambda_smooth=options.smoothness_weight)
         if body_shape is None and actor is not None:
             body_shape = actor.body_shape(skeleton)

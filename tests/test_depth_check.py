@@ -208,11 +208,12 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     frames. The depth check's fifth restart, without the arm markers, brings the right hand
     back; with the first four it stays off (measured, frames 28-57: 98 mm mean with it, three
     restarts kept; 399 mm without, none). That was with the depth term's 240 points, 2 rounds
-    and weight 320 and the solver weights smoothness 1, prior 20 (`early_depth_term`; 91 mm,
-    3 kept, against 393 now), kept here for the case (with smoothness 8 and that term: 68
-    against 80 mm, the case gone); the tracker shipped (960 points, weight 480, up to 10
-    rounds, smoothness 8, prior 10) holds the arm by itself (with the first four restarts only
-    18 mm; 26 at prior 20, 30 at smoothness 1 too, 33 with 5 rounds of 3), which the last run
+    and weight 320 and the solver weights smoothness 1, prior 20, markers 1.25
+    (`early_depth_term`; 91 mm, 3 kept, against 393 now), kept here for the case (with
+    smoothness 8 and that term: 68 against 80 mm, the case gone); the tracker shipped (960
+    points, weight 1080, up to 10 rounds, smoothness 8, prior 10, markers 0.5) holds the arm by
+    itself (with the first four restarts only 13 mm; 18 at depth weight 480 and markers 1.25,
+    26 at prior 20 too, 30 at smoothness 1 too, 33 with 5 rounds of 3), which the last run
     checks. The case needs the CMU motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")

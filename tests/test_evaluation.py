@@ -265,12 +265,14 @@ def test_eval_command_runs_each_motion_with_several_noise_seeds_and_averages(tmp
 def test_eval_command_renders_random_builds_and_tracks_without_the_depth_term(tmp_path):
     """`--random-builds`: another performer's build than the body model's (so other depth and
     other errors), the same build for a motion and seed every time; `--no-depth-term`: the
-    condition says so; `--prior-weight` / `--smoothness-weight` reach the solver (the shipped
-    values track as without the flags, another prior weight otherwise) and are named."""
+    condition says so; `--markers-weight` / `--prior-weight` / `--smoothness-weight` /
+    `--depth-weight` reach the solver (the shipped values track as without the flags, another
+    value otherwise) and are named."""
     import json
 
     from edgemocap.cli import main
-    from edgemocap.solver import LAMBDA_PRIOR, LAMBDA_SMOOTH
+    from edgemocap.depth_term import DepthTermParams
+    from edgemocap.solver import LAMBDA_MARKERS, LAMBDA_PRIOR, LAMBDA_SMOOTH
 
     def run(*flags):
         out = tmp_path / "_".join(flags or ("plain",))
@@ -286,15 +288,20 @@ def test_eval_command_renders_random_builds_and_tracks_without_the_depth_term(tm
     assert without["condition"] == "all three terms, no depth term"
     assert plain["condition"] == "all three terms"
     assert without["mpjpe_mm"] != plain["mpjpe_mm"]
-    shipped = run("--prior-weight", f"{LAMBDA_PRIOR:g}", "--smoothness-weight",
-                  f"{LAMBDA_SMOOTH:g}")
-    assert shipped["condition"] == (f"all three terms, prior weight {LAMBDA_PRIOR:g}, "
-                                    f"smoothness weight {LAMBDA_SMOOTH:g}")
+    depth_weight = DepthTermParams().weight
+    shipped = run("--markers-weight", f"{LAMBDA_MARKERS:g}", "--prior-weight", f"{LAMBDA_PRIOR:g}",
+                  "--smoothness-weight", f"{LAMBDA_SMOOTH:g}", "--depth-weight",
+                  f"{depth_weight:g}")
+    assert shipped["condition"] == (f"all three terms, markers weight {LAMBDA_MARKERS:g}, "
+                                    f"prior weight {LAMBDA_PRIOR:g}, smoothness weight "
+                                    f"{LAMBDA_SMOOTH:g}, depth weight {depth_weight:g}")
     assert shipped["mpjpe_mm"] == plain["mpjpe_mm"]
     assert shipped["angle_err_deg"] == plain["angle_err_deg"]
     stronger = run("--prior-weight", f"{10 * LAMBDA_PRIOR:g}")
     assert stronger["condition"] == f"all three terms, prior weight {10 * LAMBDA_PRIOR:g}"
     assert stronger["angle_err_deg"] != plain["angle_err_deg"]
+    for flag in ("--markers-weight", "--depth-weight"):  # each reaches its term
+        assert run(flag, "0.01")["angle_err_deg"] != plain["angle_err_deg"], flag
 
 
 def test_mean_rows_average_each_condition_over_its_runs():

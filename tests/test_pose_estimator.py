@@ -149,9 +149,10 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     """The held-out walk turned in place at 90 deg/s; while the back faces the camera (+Z),
     the markers come mirrored, left labelled right, as the forest gives them (front and back
     look alike in depth). The mirror check follows the turn; without it the tracker takes the
-    mirrored markers at their word and turns the body the wrong way (and may lose a frame:
-    with the smoothness weight 8 the markers it believes can fit no pose near the last one,
-    1 frame of 60, and its new start, the first-frame check (`init_mirror_ratio`), swaps)."""
+    mirrored markers at their word and turns the body the wrong way, and loses frames (the
+    markers it believes fit no pose near the last one: 1 frame of 60 at the smoothness weight
+    8, 5 since the markers' weight 0.5), each new start swapped by the first-frame check
+    (`init_mirror_ratio`) alone: without the mirror check a frame is swapped only there."""
     from edgemocap.pose_estimator import MIRRORED
     from edgemocap.posedb import apply_heading, canonicalise
     from edgemocap.prior import heading
@@ -167,24 +168,26 @@ def test_a_performer_turning_their_back_is_followed_through_mirrored_labels(setu
     def joint_error(check):
         est = PoseEstimator(sk, db_poses, params=EstimatorParams(mirror_check=check))
         rng = np.random.default_rng(2)
-        errors, swaps = [], 0
+        errors, swaps, restarts, lost = [], 0, 0, True
         for f, a in enumerate(anchors):
             pos = a + rng.normal(scale=0.01, size=a.shape)
             if facing_away[f]:
                 pos = pos[MIRRORED]
             r = est.estimate(Markers(pos, np.ones(15, bool), np.ones(15)))
             assert r.ok or not check
+            restarts += lost and r.ok  # the first frame, or the first after a lost one
+            lost = not r.ok
             if not r.ok:
                 continue
             swaps += r.mirrored
             errors.append(np.linalg.norm(est.solver.positions(r.pose)[:15] - a, axis=1).mean())
-        return np.mean(errors), swaps
+        return np.mean(errors), swaps, restarts
 
-    checked, swaps = joint_error(True)
-    unchecked, no_swaps = joint_error(False)
+    checked, swaps, _ = joint_error(True)
+    unchecked, no_swaps, starts = joint_error(False)
     print(f"marker error {1000 * checked:.0f} mm with the mirror check ({swaps} frames swapped), "
-          f"{1000 * unchecked:.0f} mm without")
-    assert no_swaps <= 1 and swaps >= 0.8 * facing_away.sum()
+          f"{1000 * unchecked:.0f} mm without ({no_swaps} swapped, {starts} starts)")
+    assert no_swaps <= starts and swaps >= 0.8 * facing_away.sum()
     assert checked < 0.04 and checked < 0.5 * unchecked
 
 

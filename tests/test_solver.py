@@ -88,8 +88,9 @@ def test_recovers_database_pose_from_clean_markers(cmu, n):
     assert np.nanmax(ik.marker_error) < 1e-3
     full = solver.solve(start, markers[n], present, _prior_around(poses, n), max_iterations=30)
     # the prior pulls towards the neighbours' mean along its subspace too, so a marker may sit
-    # a little off (n = 10: 2.6 mm, 0.8 with the paper's term alone); the pose is as recovered
-    assert np.nanmax(full.marker_error) < 3e-3
+    # a little off (n = 10: 3.0 mm at the markers' weight 0.5, 2.6 at 1.25, 0.8 with the
+    # paper's term alone); the pose is as recovered
+    assert np.nanmax(full.marker_error) < 4e-3
     assert np.degrees(np.abs(full.pose[3:] - truth[3:])).mean() < 2.0
     assert np.abs(full.pose[:3] - truth[:3]).max() < 0.01
 

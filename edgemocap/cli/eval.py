@@ -12,8 +12,9 @@ girth, height: `BodyShape.random`, seeded by motion and seed) instead of the bod
 --no-depth-term tracks without the depth term (`edgemocap.depth_term`); --build calibrated
 gives the tracker's body model the build calibration finds on a T-pose of each performer
 (`edgemocap.calibration.build`), --build true the rendered one.
---prior-weight / --smoothness-weight track with other weights of those terms in the solver's
-energy than the shipped ones (how they were chosen: `edgemocap.solver`).
+--markers-weight / --prior-weight / --smoothness-weight / --depth-weight track with other
+weights of those terms in the solver's energy than the shipped ones (how they were chosen:
+`edgemocap.solver`, `edgemocap.depth_term`).
 Prints a Markdown table (the runs, then each condition's mean), writes it and PNG plots to
 --output.
 """
@@ -66,12 +67,18 @@ def add_arguments(parser) -> None:
                              "assumes")
     parser.add_argument("--no-depth-term", action="store_true",
                         help="track without fitting the depth points to the body surface")
+    parser.add_argument("--markers-weight", type=float, default=None, metavar="W",
+                        help="each marker's weight in the solver (default: the shipped one, "
+                             "solver.LAMBDA_MARKERS)")
     parser.add_argument("--prior-weight", type=float, default=None, metavar="W",
                         help="the pose prior's weight in the solver (default: the shipped one, "
                              "solver.LAMBDA_PRIOR)")
     parser.add_argument("--smoothness-weight", type=float, default=None, metavar="W",
                         help="the smoothness term's weight in the solver (default: the shipped "
                              "one, solver.LAMBDA_SMOOTH)")
+    parser.add_argument("--depth-weight", type=float, default=None, metavar="W",
+                        help="the depth term's total weight (default: the shipped one, "
+                             "DepthTermParams.weight)")
     parser.add_argument("--per-frame", action="store_true",
                         help="also write OUTPUT/frames.jsonl: each frame's state, whether the "
                              "whole performer is in the image, MPJPE, worst joint, angle error")
@@ -118,8 +125,10 @@ def run(args) -> int:
                                 treadmill=not args.travel, feed=args.feed,
                                 turn_deg_per_s=args.turn, start_heading_deg=args.start_heading,
                                 intrinsics=CameraIntrinsics.preset(args.camera),
+                                markers_weight=args.markers_weight,
                                 prior_weight=args.prior_weight,
-                                smoothness_weight=args.smoothness_weight)
+                                smoothness_weight=args.smoothness_weight,
+                                depth_weight=args.depth_weight)
             if args.seeds > 1:
                 result.motion = f"{name} (noise seed {seed})"
             results.append(result)
