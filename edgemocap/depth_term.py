@@ -158,9 +158,10 @@ The depth alone past 1080 levels off, but the markers' lower weight (every other
 against them) gains in every scene: the markers, each the blurred mean of a part's pixels, now
 mostly place the body for the first match, and the points hold the angles (against 480 and
 1.25, on the treadmill every one of the 14 motions better; feet pitch 4.6 -> 3.5-3.7 deg, the
-right elbow 3.24 -> 2.58, head yaw 8.08 -> 7.45). (Commands: `edgemocap eval` on the tuning
-motions with DepthTermParams.weight and SolverParams.lambda_markers overridden, a scratch
-wrapper; the solver weights have `--prior-weight` / `--smoothness-weight`.)
+right elbow 3.24 -> 2.58, head yaw 8.08 -> 7.45). (Commands: `edgemocap eval --experiment
+crossval --frames 120 --seeds 3 --motions [tuning] [scene] --depth-weight W --markers-weight W`
+(`--prior-weight`, `--smoothness-weight`); run then through a scratch wrapper setting the
+same fields.)
 """
 
 from __future__ import annotations

@@ -98,10 +98,14 @@ LAMBDA_PRIOR = 10.0  # 20 until the smoothness weight 8 (below)
 # scenes at 10: 2.40 / 9.7 / 99.4, 3.50 / 18.3 / 90.1, 3.02 / 13.8 / 98.3, 3.45 / 18.3 / 97.4,
 # 3.09 / 16.3 / 99.1 (the back start's MPJPE 0.8 mm worse, the rest better); at 5: 2.40 / 9.7 /
 # 99.4, 3.67 / 19.2 / 89.9, 3.13 / 14.0 / 98.2, 3.60 / 18.8 / 97.0, 3.22 / 16.7 / 98.9: 10.
+# Re-checked at the depth weight 1080 and the markers' 0.5 (below; two scenes, treadmill and
+# turning, against 2.11 / 8.2 and 2.75 / 12.0): 5: 2.12 / 8.1, 2.83 / 12.0; 20: 2.24 / 8.7,
+# 2.84 / 12.8: 10 kept.
 PRIOR_SUBSPACE_WEIGHT = 1.0
 # lambda_markers 1.25 (the 5 of the paper at sigma 0.025) until the depth term's weight was
 # re-chosen at the smoothness 8 and prior 10 above: 0.5 with the depth weight 1080 (`depth_term`
-# module doc has the runs: 0.8 / 0.5 / 0.3 there, 0.5 best in four of the five scenes).
+# module doc has the runs: 0.8 / 0.5 / 0.3 there; 0.5 against 0.8 better in four of the five
+# scenes, against 0.3 in three).
 LAMBDA_MARKERS = 0.5
 LAMBDA_SMOOTH = 8.0
 SIGMA_M = 0.025

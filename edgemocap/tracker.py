@@ -63,8 +63,8 @@ class TrackerOptions:
     motions to leave out (evaluation: leave-one-out). use_prior / use_smoothness: the ablation
     switches of the method's energy; markers_weight / prior_weight / smoothness_weight: its
     weights (`solver.LAMBDA_MARKERS`, `LAMBDA_PRIOR`, `LAMBDA_SMOOTH`, where each was chosen;
-    the depth term's is `depth_term.weight`). min_person_pixels:
-    smaller masks are "no person".
+    the depth term's is `depth_term.weight`). min_person_pixels: smaller masks are "no
+    person".
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
     depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give leg pixels
     (and every left/right part's, when the performer is turned away from the camera)
