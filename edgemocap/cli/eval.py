@@ -30,6 +30,12 @@ from edgemocap.errors import BadFileError
 from edgemocap.heldout import BUILDS, FEEDS
 
 DEFAULT_MOCAP = Path(__file__).resolve().parents[3] / "shared" / "mocap"
+# --TERM-weight flags: the solver energy's weights (`run_motion`'s TERM_weight arguments)
+ENERGY_WEIGHTS = (("markers", "each marker's weight in the solver", "solver.LAMBDA_MARKERS"),
+                  ("prior", "the pose prior's weight in the solver", "solver.LAMBDA_PRIOR"),
+                  ("smoothness", "the smoothness term's weight in the solver",
+                   "solver.LAMBDA_SMOOTH"),
+                  ("depth", "the depth term's total weight", "DepthTermParams.weight"))
 
 
 def add_arguments(parser) -> None:
@@ -67,18 +73,9 @@ def add_arguments(parser) -> None:
                              "assumes")
     parser.add_argument("--no-depth-term", action="store_true",
                         help="track without fitting the depth points to the body surface")
-    parser.add_argument("--markers-weight", type=float, default=None, metavar="W",
-                        help="each marker's weight in the solver (default: the shipped one, "
-                             "solver.LAMBDA_MARKERS)")
-    parser.add_argument("--prior-weight", type=float, default=None, metavar="W",
-                        help="the pose prior's weight in the solver (default: the shipped one, "
-                             "solver.LAMBDA_PRIOR)")
-    parser.add_argument("--smoothness-weight", type=float, default=None, metavar="W",
-                        help="the smoothness term's weight in the solver (default: the shipped "
-                             "one, solver.LAMBDA_SMOOTH)")
-    parser.add_argument("--depth-weight", type=float, default=None, metavar="W",
-                        help="the depth term's total weight (default: the shipped one, "
-                             "DepthTermParams.weight)")
+    for term, what, constant in ENERGY_WEIGHTS:
+        parser.add_argument(f"--{term}-weight", type=float, default=None, metavar="W",
+                            help=f"{what} (default: the shipped one, {constant})")
     parser.add_argument("--per-frame", action="store_true",
                         help="also write OUTPUT/frames.jsonl: each frame's state, whether the "
                              "whole performer is in the image, MPJPE, worst joint, angle error")
@@ -125,10 +122,8 @@ def run(args) -> int:
                                 treadmill=not args.travel, feed=args.feed,
                                 turn_deg_per_s=args.turn, start_heading_deg=args.start_heading,
                                 intrinsics=CameraIntrinsics.preset(args.camera),
-                                markers_weight=args.markers_weight,
-                                prior_weight=args.prior_weight,
-                                smoothness_weight=args.smoothness_weight,
-                                depth_weight=args.depth_weight)
+                                **{f"{term}_weight": getattr(args, f"{term}_weight")
+                                   for term, _, _ in ENERGY_WEIGHTS})
             if args.seeds > 1:
                 result.motion = f"{name} (noise seed {seed})"
             results.append(result)
