@@ -699,6 +699,8 @@ class ReferenceSolver:
             return np.concatenate(blocks)
 
         lower, upper = self.solver.lower, self.solver.upper
+        held = lower == upper  # a dof the database never moves (`database_limits`)
+        lower, upper = lower - held * 1e-9, upper + held * 1e-9  # scipy wants lower < upper
         q = np.clip(np.asarray(q0, np.float64).ravel(), lower, upper)
         inside = np.isfinite(lower) & np.isfinite(upper)
         q = np.where(inside, np.clip(q, lower + 1e-10, upper - 1e-10), q)

@@ -135,7 +135,7 @@ from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
 from edgemocap.markerset import LOWER_LEGS_EXCHANGED, MIRRORED, anchor_points, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
-from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF
+from edgemocap.skeleton.pose import BODY_ANGLES, N_DOF, database_limits
 from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.solver import PoseSolver, SolverParams
 
@@ -412,7 +412,7 @@ class PoseEstimator:
             self.db = knn_mod.with_markers(self.db, markers)
         self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
                                  sole_points(skeleton) if self.params.floor_contacts else None,
-                                 self.params.contacts.axes)
+                                 self.params.contacts.axes, self._joint_limits())
         self.surface = SurfaceMatcher(skeleton, self.params.depth_term, body_shape)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
         # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
@@ -423,6 +423,14 @@ class PoseEstimator:
         self._prediction_kinematics = PointKinematics(skeleton, PointSet.join(
             anchors, soles, PointSet(hands, hand_ends)))
         self._predicted = None
+
+    def _joint_limits(self):
+        """The database's (`database_limits`) with the prior; without it (IK, the ablation's
+        markers only) the ASF's: the database's range is what it knows of poses, as the prior
+        is, and IK within it reached poses no one holds (held out, seed 0: 19.1 deg, the
+        femurs and feet 90-170 deg off, against 4.6 within the ASF's)."""
+        return database_limits(self.skeleton, self.db_poses) if self.params.solver.use_prior \
+            else None
 
     def set_build(self, marker_offsets, body_shape) -> None:
         """Another performer's build mid-stream (`edgemocap.build_estimate`): the models

@@ -23,9 +23,11 @@ point costs a 6 x 6 update and no Jacobian of its own (900 points, 3 linearisati
 0.18 ms a solve on this machine, the same poses to 1e-13).
 
 LM: solve (H + mu diag(H)) delta = -g by Cholesky (float64, 36 x 36) over the free dofs (a dof
-at a limit of `pose_limits` whose descent direction points outside is held: projected Newton
-active set), project q + delta onto the limits, accept if E decreases (mu / 3) else mu * 4 and retry; stop
-when the relative decrease is below `tolerance` or the step is tiny. `n_iterations` counts the
+at a joint limit whose descent direction points outside is held: projected Newton active set),
+project q + delta onto the limits, accept if E decreases (mu / 3) else mu * 4 and retry; stop
+when the relative decrease is below `tolerance` or the step is tiny. The limits are the ASF's
+(`pose_limits`); the tracker's are widened to its database's range, where CMU's captures
+leave their ASF's, and hold the dofs the database never moves (`database_limits`). `n_iterations` counts the
 linearisations (Jacobian evaluations). The whole loop is one Numba kernel.
 """
 
@@ -578,10 +580,12 @@ class PoseSolver:
     """The LM solver for one actor (skeleton + marker offsets), built once, reused per frame."""
 
     def __init__(self, skeleton: Skeleton, marker_offsets=None, params: SolverParams | None = None,
-                 extra_points: PointSet | None = None, extra_axes=None):
+                 extra_points: PointSet | None = None, extra_axes=None, limits=None):
         """extra_points: fitted like markers after the 15 anchors (e.g. `sole_points` for floor
         contacts); observed/present then have 15 + len rows. extra_axes: (3,) or (M, 3) weights
-        of their x, y, z residuals (default 1; (0, 1, 0) fits the height only)."""
+        of their x, y, z residuals (default 1; (0, 1, 0) fits the height only). limits: the
+        joint limits (lower, upper), each (36,) (the tracker's: `database_limits`); default
+        the ASF's, `pose_limits(skeleton)`."""
         self.params = params or SolverParams()
         self.skeleton = skeleton
         model = KinematicModel.of(skeleton)
@@ -600,7 +604,7 @@ class PoseSolver:
         self._kin = (model.parents, model.offsets, model.axis_rotations, model.dof_index,
                      self._points.bone, self._points.offset, self._points.blend,
                      ancestor_table(model.parents))
-        lower, upper = pose_limits(skeleton)
+        lower, upper = pose_limits(skeleton) if limits is None else limits
         if not self.params.use_limits:
             lower, upper = np.full(N_DOF, -np.inf), np.full(N_DOF, np.inf)
         self.lower = np.ascontiguousarray(lower, dtype=np.float64)

@@ -11,6 +11,8 @@ from edgemocap.skeleton.pose import (
     POSE_DOFS,
     amc_frame_from_pose,
     angles_by_bone,
+    database_limits,
+    dof_index,
     pose_from_amc,
     pose_limits,
 )
@@ -63,6 +65,38 @@ def test_pose_to_amc_frame_round_trip():
     assert set(angles) >= {"upperback", "lclavicle", "lradius", "lfoot", "rtibia"}
     lo, hi = pose_limits(skel)
     assert np.all(lo[6:] < hi[6:])
+
+
+def test_the_heads_twist_is_limited_as_the_whole_neck_chain():
+    """`pose_from_amc` puts the twist of lowerneck, upperneck and head into head ry, so its
+    limit is the three bones' summed (+-90 deg here), not the head bone's +-30 alone."""
+    skel = Skeleton.from_asf(read_asf(ASF))
+    lo, hi = pose_limits(skel)
+    head = dof_index("head", "ry")
+    chain = [skel.limits_deg[skel.index(b)][skel.dofs[skel.index(b)].index("ry")]
+             for b in ("lowerneck", "upperneck", "head")]
+    assert_allclose(np.degrees([lo[head], hi[head]]), np.sum(chain, axis=0))
+    assert np.degrees(hi[head]) > 30.0 + 1.0
+
+
+def test_database_limits_widen_the_asf_and_hold_what_the_data_never_moves():
+    skel = Skeleton.from_asf(read_asf(ASF))
+    lo, hi = pose_limits(skel)
+    twist, knee = dof_index("lhumerus", "rz"), dof_index("ltibia", "rx")
+    clavicle = dof_index("lclavicle", "ry")
+    poses = np.zeros((3, N_DOF))
+    poses[:, twist] = [0.0, hi[twist] + 0.3, lo[twist] - 0.2]  # captures beyond the ASF
+    poses[:, knee] = [0.1, 0.5, 1.0]  # inside the ASF's range
+    poses[:, clavicle] = 0.02  # never moves
+    poses[:, 3] = [0.0, 1.0, 2.0]  # the root's heading
+    lower, upper = database_limits(skel, poses)
+    assert_allclose([lower[twist], upper[twist]], [lo[twist] - 0.2, hi[twist] + 0.3])
+    assert (lower[knee], upper[knee]) == (lo[knee], hi[knee])
+    assert lower[clavicle] == upper[clavicle] == pytest.approx(0.02)
+    # every other body dof is 0 in all three poses: held there as well
+    assert lower[dof_index("rfemur", "ry")] == upper[dof_index("rfemur", "ry")] == 0.0
+    # the root is never limited, moving or not
+    assert np.all(np.isinf(lower[:6])) and np.all(np.isinf(upper[:6]))
 
 
 @pytest.mark.parametrize("mutate, message", [

@@ -7,7 +7,7 @@ from mocap_fixtures import database, require_cmu, subject
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import fit_local_model
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
-from edgemocap.skeleton.pose import N_DOF
+from edgemocap.skeleton.pose import N_DOF, dof_index
 from edgemocap.skeleton.standard import standard_skeleton
 from edgemocap.solver import PoseSolver, SolverParams, SurfacePoints
 
@@ -115,6 +115,34 @@ def test_converges_with_missing_markers(cmu):
     assert result.energy < e_start
 
 
+def test_the_solver_keeps_to_the_limits_it_is_given(standard):
+    """The tracker's limits (`database_limits`) reach a captured pose the ASF's clip: markers
+    of the left humerus twisted 0.35 rad past the ASF's rz limit are fitted there with the
+    database's range and held at the ASF's limit without it; a dof held (lower = upper)
+    stays put."""
+    sk, asf_solver, kin = standard
+    twist, clavicle = dof_index("lhumerus", "rz"), dof_index("rclavicle", "ry")
+    q = np.zeros(N_DOF)
+    q[:3] = [0.0, 0.95, 0.0]
+    q[twist] = asf_solver.upper[twist] + 0.35
+    q[dof_index("lradius", "rx")] = 1.2  # the elbow bent, so the twist shows in the markers
+    lower, upper = asf_solver.lower.copy(), asf_solver.upper.copy()
+    upper[twist] += 0.5
+    lower[clavicle] = upper[clavicle] = 0.0
+    params = SolverParams(use_prior=False, use_smooth=False)
+    widened = PoseSolver(sk, params=params, limits=(lower, upper))
+    clipped = PoseSolver(sk, params=params)
+    observed, present = kin.positions(q), np.ones(15, dtype=bool)
+    start = q.copy()
+    start[twist] -= 0.5
+    start[clavicle] = 0.0
+    fit = widened.solve(start, observed, present, max_iterations=50)
+    held = clipped.solve(start, observed, present, max_iterations=50)
+    assert abs(fit.pose[twist] - q[twist]) < 0.02
+    assert held.pose[twist] == pytest.approx(asf_solver.upper[twist])
+    assert fit.pose[clavicle] == 0.0
+
+
 def test_limits_and_options(standard):
     sk, solver, kin = standard
     rng = np.random.default_rng(3)
@@ -186,3 +214,20 @@ def test_the_depth_points_normal_matrix_is_their_jacobians(standard):
     expected = (rows * w[:, None]).T @ rows
     np.testing.assert_allclose(h, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
     assert np.abs(expected[:3, 3:]).max() > 0  # translations and rotations coupled: a real check
+
+
+def test_the_tracker_takes_the_databases_limits_with_the_prior_and_the_asfs_without():
+    """`PoseEstimator` widens the limits to its database's range (`database_limits`) only with
+    the prior: IK, the ablation's markers only, keeps the ASF's (within the database's range
+    it reached poses no one holds, 19 deg off held out)."""
+    from edgemocap.skeleton.pose import pose_limits
+    from edgemocap.tracker import Tracker, TrackerOptions
+
+    with_prior = Tracker.load(options=TrackerOptions()).estimator.solver
+    ik = Tracker.load(options=TrackerOptions(use_prior=False, use_smoothness=False))
+    lower, upper = pose_limits(ik.estimator.skeleton)
+    np.testing.assert_array_equal(ik.estimator.solver.lower, lower)
+    np.testing.assert_array_equal(ik.estimator.solver.upper, upper)
+    twist, clavicle = dof_index("lhumerus", "rz"), dof_index("lclavicle", "ry")
+    assert with_prior.upper[twist] > upper[twist] and with_prior.lower[twist] < lower[twist]
+    assert with_prior.lower[clavicle] == with_prior.upper[clavicle]

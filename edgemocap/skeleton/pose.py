@@ -69,8 +69,8 @@ def pose_limits(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
         if bone == "root":
             continue
         chain = FOLDED_CHAINS.get(bone, (bone,))
-        if bone == "head":
-            chain = ("head",)
+        if bone == "head":  # the whole neck chain's twist (`pose_from_amc`)
+            chain = FOLDED_CHAINS["lowerneck"]
         lo = hi = 0.0
         for name in chain:
             if name not in skeleton.names:
@@ -82,6 +82,48 @@ def pose_limits(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
         if lo < hi:
             lower[i], upper[i] = np.radians(lo), np.radians(hi)
     return lower, upper
+
+
+def database_limits(skeleton: Skeleton, poses) -> tuple[np.ndarray, np.ndarray]:
+    """The solver's joint limits: the ASF's (`pose_limits`) widened to the range of the pose
+    database's `poses` (N, 36), and a body dof the database never moves held at its value.
+
+    CMU's captures leave their own ASF limits: in the shipped database the left humerus' rz
+    is outside (-90, 90) deg on 20% of the poses, the right's on 15%, the feet's rz on 11% and
+    17% (their rx and the femurs' up to 3%, the humerus rx up to 12%). The ASF's alone clip
+    the truth there (held out, the first 120 frames: by 2.3 deg on average for the left
+    humerus rz and each foot's rz, 1.4 for the left humerus rx) where the solver cannot reach
+    it. The clavicles are the other way: the captures never move them (every database pose
+    has them at 0; a shrug is in the humerus), so the solver moving them only took up the
+    markers' noise (1.5-2 deg each). Held, their error is 0: 4 of the 30 body dofs the
+    joint-angle error averages over (held out on a treadmill 1.69 deg over the 30, 1.96 over
+    the other 26).
+
+    Tuning motions, three seeds (deg / MPJPE mm / mAP@10cm %: treadmill, crossing the room,
+    turning, back start, random builds):
+      the ASF's limits: 2.11 / 8.2 / 99.6, 3.16 / 15.7 / 90.3, 2.75 / 12.0 / 98.4, 3.02 /
+        14.8 / 97.7, 2.95 / 15.1 / 99.2;
+      none: 1.88 / 7.8 / 99.7, 3.29 / 16.7 / 90.2, 2.60 / 12.1 / 98.4, 3.09 / 16.6 / 97.4,
+        2.84 / 14.9 / 99.3;
+      the ASF's, the head's fixed (its twist is the whole neck chain's, `pose_from_amc`:
+        summed as for the folded chains, not the head bone's +-30 deg alone): 2.04 / 8.1 /
+        99.6, 3.14 / 16.0 / 90.2, 2.69 / 11.9 / 98.4, 3.06 / 15.7 / 97.5, 2.88 / 14.9 / 99.2;
+      widened to the database's range: 1.76 / 7.5 / 99.7, 3.02 / 15.9 / 90.2, 2.36 / 10.9 /
+        98.5, 2.75 / 14.8 / 97.5, 2.69 / 14.5 / 99.3;
+      and the clavicles held (these limits): 1.54 / 7.4 / 99.7, 2.73 / 15.7 / 90.2, 2.16 /
+        11.2 / 98.4, 2.51 / 14.2 / 97.5, 2.41 / 14.6 / 99.3.
+    The database's angles wrapped into the 360 deg around each ASF range's centre first (some
+    captures' humerus and foot angles run to +-1,700 deg, the same rotations) were no better
+    (treadmill 1.76 / 7.5, turning 2.37 / 11.2, widened to the database's range), so the
+    database keeps the captures' own angles, the ones the truth is compared in."""
+    lower, upper = pose_limits(skeleton)
+    poses = np.asarray(poses, dtype=np.float64)
+    low, high = poses.min(axis=0), poses.max(axis=0)
+    lower, upper = np.minimum(lower, low), np.maximum(upper, high)
+    still = high - low < 1e-6
+    still[ROOT_TRANSLATION] = still[ROOT_ROTATION] = False
+    held = 0.5 * (low + high)
+    return np.where(still, held, lower), np.where(still, held, upper)
 
 
 def _local_rotations(amc: AmcMotion, skeleton: Skeleton, bone: str) -> np.ndarray:
