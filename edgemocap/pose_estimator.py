@@ -428,7 +428,7 @@ class PoseEstimator:
         """The database's (`database_limits`) with the prior; without it (IK, the ablation's
         markers only) the ASF's: the database's range is what it knows of poses, as the prior
         is, and IK within it reached poses no one holds (held out, seed 0: 19.1 deg, the
-        femurs and feet 90-170 deg off, against 4.6 within the ASF's)."""
+        femurs and feet 90-170 deg off, against 4.5 within the ASF's: docs/eval)."""
         return database_limits(self.skeleton, self.db_poses) if self.params.solver.use_prior \
             else None
 

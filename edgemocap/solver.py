@@ -25,10 +25,10 @@ point costs a 6 x 6 update and no Jacobian of its own (900 points, 3 linearisati
 LM: solve (H + mu diag(H)) delta = -g by Cholesky (float64, 36 x 36) over the free dofs (a dof
 at a joint limit whose descent direction points outside is held: projected Newton active set),
 project q + delta onto the limits, accept if E decreases (mu / 3) else mu * 4 and retry; stop
-when the relative decrease is below `tolerance` or the step is tiny. The limits are the ASF's
-(`pose_limits`); the tracker's are widened to its database's range, where CMU's captures
-leave their ASF's, and hold the dofs the database never moves (`database_limits`). `n_iterations` counts the
-linearisations (Jacobian evaluations). The whole loop is one Numba kernel.
+when the relative decrease is below `tolerance` or the step is tiny. `n_iterations` counts the
+linearisations (Jacobian evaluations). The whole loop is one Numba kernel. The limits are the
+ASF's (`pose_limits`); the tracker's are widened to its database's range, where CMU's captures
+leave their ASF's, and hold the dofs the database never moves (`database_limits`).
 """
 
 from __future__ import annotations

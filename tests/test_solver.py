@@ -7,9 +7,10 @@ from mocap_fixtures import database, require_cmu, subject
 from edgemocap.markerset import anchor_points
 from edgemocap.prior import fit_local_model
 from edgemocap.skeleton.kinematics import PointKinematics, PointSet
-from edgemocap.skeleton.pose import N_DOF, dof_index
+from edgemocap.skeleton.pose import N_DOF, dof_index, pose_limits
 from edgemocap.skeleton.standard import standard_skeleton
 from edgemocap.solver import PoseSolver, SolverParams, SurfacePoints
+from edgemocap.tracker import Tracker, TrackerOptions
 
 
 @pytest.fixture(scope="module")
@@ -220,9 +221,6 @@ def test_the_tracker_takes_the_databases_limits_with_the_prior_and_the_asfs_with
     """`PoseEstimator` widens the limits to its database's range (`database_limits`) only with
     the prior: IK, the ablation's markers only, keeps the ASF's (within the database's range
     it reached poses no one holds, 19 deg off held out)."""
-    from edgemocap.skeleton.pose import pose_limits
-    from edgemocap.tracker import Tracker, TrackerOptions
-
     with_prior = Tracker.load(options=TrackerOptions()).estimator.solver
     ik = Tracker.load(options=TrackerOptions(use_prior=False, use_smoothness=False))
     lower, upper = pose_limits(ik.estimator.skeleton)
