@@ -396,6 +396,7 @@ class PoseEstimator:
         self.db_poses = np.ascontiguousarray(poses, dtype=np.float64)
         self.root_axis = np.ascontiguousarray(skeleton.axis_rotations[0], dtype=np.float64)
         self.db: knn_mod.KnnDatabase | None = None
+        self._limits = self._joint_limits()  # the build does not change them (`set_build`)
         self._build_models(marker_offsets, body_shape)
         self.k_search = min(max(self.params.k_grid), self.db.n_poses)
         self.reset()
@@ -412,7 +413,7 @@ class PoseEstimator:
             self.db = knn_mod.with_markers(self.db, markers)
         self.solver = PoseSolver(skeleton, marker_offsets, self.params.solver,
                                  sole_points(skeleton) if self.params.floor_contacts else None,
-                                 self.params.contacts.axes, self._joint_limits())
+                                 self.params.contacts.axes, self._limits)
         self.surface = SurfaceMatcher(skeleton, self.params.depth_term, body_shape)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
         # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
