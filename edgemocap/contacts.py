@@ -51,6 +51,30 @@ cm (flat), 2.78 within 4 cm with the heel 0.3 lengths back: the walkers' feet pi
 foot. The true sole points of the tuning motions in their lowest 30% of frames (drop 0) lie at
 heel +1, mid-sole 0, ball -0.5, tip -1.5 cm in the median: the stance foot is rarely flat on
 the rest skeleton's floor level either way.
+Re-tried once the solver held the joints within the database's range (`database_limits`) with
+the markers' weight 0.5 (tuning, three seeds, deg / MPJPE mm / mAP %; treadmill, crossing the
+room, turning, back start, random builds): shipped 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17
+/ 11.2 / 98.5, 2.48 / 14.1 / 97.5, 2.41 / 14.6 / 99.3; without contacts 1.49 / 7.3 / 99.5,
+2.69 / 15.7 / 90.0, 2.10 / 10.6 / 98.6, 2.54 / 15.2 / 97.2, 2.36 / 14.6 / 99.3 (held out on a
+treadmill, seed 0: every motion's angles better, the mean of 7 1.80 -> 1.64 deg; 05_02's left
+foot pitch 15.3 -> 10.2 deg); `axes` (0.25, 0.5, 0.25) 1.53 / 7.3 / 99.7, 2.76 / 16.1 / 90.1,
+2.17 / 11.2 / 98.4, 2.48 / 14.2 / 97.3, 2.40 / 14.6 / 99.3; (0.5, 0.5, 0.5) 1.54 / 7.4 / 99.7,
+2.73 / 15.7 / 90.2, 2.19 / 11.5 / 98.4, 2.49 / 14.1 / 97.5, 2.43 / 14.8 / 99.3. The weight
+hardly matters; contacts or none does, run by run: without them the dances gain (05_04 7.4 ->
+5.4 mm) and the spinning kick 135_07 loses (treadmill seeds 1-2 10.5 / 10.8 -> 18.6 / 24.2 mm,
+from behind seed 0 26 -> 48). In the kick (seed 2) the two trackers agree to within a few mm
+until frame 107, where the forest's right-arm markers go 16-28 cm wrong; with the contacts the
+median residual, over the markers and the standing foot's sole, stays under `lost_residual_m`
+and the pose rides it out, without them tracking is declared lost at frame 113 and the re-
+initialisation from the database lands 30-40 cm off (the left foot 0.8-1.2 m) for the last
+frames. So the contacts' gain there was the loss test's, and with that test loosened to a
+median residual of 0.16 m (`EstimatorParams.lost_residual_m`) no contacts is better in every
+figure of every scene: 1.45 / 6.8 / 99.8, 2.68 / 15.6 / 90.5, 2.09 / 10.5 / 98.6, 2.35 / 12.7 /
+98.2, 2.34 / 14.3 / 99.4. Held out (three seeds, against the contacts and 0.12 re-run):
+treadmill 1.69 / 8.6 / 99.4 -> 1.54 / 7.8 / 99.4, crossing the room 2.77 / 16.5 / 96.6 -> 2.71
+/ 16.4 / 96.8, turning 2.09 / 10.5 / 98.7 -> 2.06 / 10.5 / 98.6, back start 1.78 / 8.8 / 99.5
+-> 1.72 / 8.5 / 99.5 (README). The contacts are off by default since
+(`EstimatorParams.floor_contacts`); this module stays for the option.
 """
 
 from __future__ import annotations

@@ -117,6 +117,19 @@ States: "init" on the first frame and after a loss (start from the best aligned 
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
 "lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
 `lost_residual_m`; `ok` is then False and the next frame re-initialises.
+`lost_residual_m` 0.16 m, not 0.12, since the floor contacts are off (`floor_contacts`): the
+contacts' sole points, fitted well, had kept the median residual down through frames where the
+forest's markers go wrong together (the spinning kick 135_07: right-arm markers 16-28 cm off),
+the pose rode them out; without contacts a 0.12 m residual declared such frames lost and the
+re-initialisation from the database landed 30-40 cm off. Tuning, three seeds (deg / MPJPE mm /
+mAP %; treadmill, crossing the room, turning, back start, random builds): contacts, 0.12 (as
+shipped before) 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17 / 11.2 / 98.5, 2.48 / 14.1 / 97.5,
+2.41 / 14.6 / 99.3; no contacts, 0.12 1.49 / 7.3 / 99.5, 2.69 / 15.7 / 90.0, 2.10 / 10.6 / 98.6,
+2.54 / 15.2 / 97.2, 2.36 / 14.6 / 99.3; no contacts, 0.16 1.45 / 6.8 / 99.8, 2.68 / 15.6 / 90.5,
+2.09 / 10.5 / 98.6, 2.35 / 12.7 / 98.2, 2.34 / 14.3 / 99.4 (every figure of every scene better
+than as shipped before); contacts, 0.16 1.54 / 7.4 / 99.7, 2.75 / 16.1 / 90.5, 2.16 / 11.2 /
+98.5, 2.35 / 12.6 / 98.3, 2.41 / 14.6 / 99.4 (the loss test alone gains crossing the room and
+the back start; the contacts off, the angles everywhere). Held out: README, the history table.
 """
 
 from __future__ import annotations
@@ -172,7 +185,7 @@ class EstimatorParams:
     beta: float = knn_mod.BETA
     sigma_m: float = knn_mod.SIGMA_M
     min_present: int = 6
-    lost_residual_m: float = 0.12
+    lost_residual_m: float = 0.16  # 0.12 with the floor contacts (module doc, "States")
     init_candidates: int = 3
     side_check: bool = True
     side_duplicate_m: float = 0.06
@@ -197,7 +210,9 @@ class EstimatorParams:
     # leg_swap_turned_deg from the camera; 0 = never (module doc, "Lower legs exchanged")
     leg_swap_ratio: float = 0.85
     leg_swap_turned_deg: float = 45.0
-    floor_contacts: bool = True  # fit the soles of feet on the floor (`edgemocap.contacts`)
+    # fit the soles of feet on the floor (`edgemocap.contacts`): off since the joint limits of
+    # `database_limits` (its module doc: a foot on its toes flattened; the dances gain)
+    floor_contacts: bool = False
     contacts: ContactParams = field(default_factory=ContactParams)
     single_thread_blas: bool = True
     solver: SolverParams = field(default_factory=SolverParams)

@@ -95,6 +95,10 @@ LAMBDA_PRIOR = 10.0  # 20 until the smoothness weight 8 (below)
 # / 97.6, 3.18 / 16.9 / 99.0 (on the treadmill 13 of the 14 motions better than at 1, the dance
 # 05_12 3.96 -> 4.07); 16: 2.57 / 10.1, 3.55 / 18.1 (two scenes): 8, where it levels off.
 # (0.5 on the treadmill: 2.70 / 11.1.)
+# Re-tried at the joint limits of `database_limits`, 12 against 8 (tuning, three seeds, the five
+# scenes of LAMBDA_MARKERS below): 1.52 / 7.2 / 99.7, 2.75 / 15.3 / 90.3, 2.35 / 11.6 / 98.2,
+# 2.47 / 13.7 / 97.5, 2.40 / 14.4 / 99.4 against 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17 /
+# 11.2 / 98.5, 2.48 / 14.1 / 97.5, 2.41 / 14.6 / 99.3: turning 0.18 deg worse, 8 kept.
 # lambda_prior re-chosen with it (the same runs, smoothness 8): 20 (before) as above; on the
 # treadmill 2.5 / 5 / 10 / 40: 2.54 / 9.9, 2.40 / 9.7, 2.40 / 9.7, 2.93 / 11.4; all five
 # scenes at 10: 2.40 / 9.7 / 99.4, 3.50 / 18.3 / 90.1, 3.02 / 13.8 / 98.3, 3.45 / 18.3 / 97.4,
@@ -108,6 +112,18 @@ PRIOR_SUBSPACE_WEIGHT = 1.0
 # re-chosen at the smoothness 8 and prior 10 above: 0.5 with the depth weight 1080 (`depth_term`
 # module doc has the runs: 0.8 / 0.5 / 0.3 there; 0.5 against 0.8 better in four of the five
 # scenes, against 0.3 in three).
+# Re-tried at the joint limits of `database_limits` (tuning, three seeds, deg / MPJPE mm / mAP %;
+# treadmill, crossing the room, turning 90 deg/s, back start, random builds): 0.5 (shipped)
+# 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17 / 11.2 / 98.5, 2.48 / 14.1 / 97.5, 2.41 / 14.6 /
+# 99.3; 0.4 1.51 / 7.2 / 99.7, 2.75 / 15.9 / 90.2, 2.12 / 10.6 / 98.6, 2.51 / 14.3 / 97.6, 2.39
+# / 14.5 / 99.3; 0.3 1.51 / 7.1 / 99.8, 2.67 / 15.3 / 90.4, 2.13 / 11.0 / 98.5, 2.49 / 14.4 /
+# 97.5, 2.44 / 15.0 / 99.2; 0.2 1.51 / 7.1 / 99.7, 2.65 / 14.9 / 90.4, 2.20 / 11.2 / 98.4, 2.41
+# / 13.7 / 97.7, 2.41 / 14.6 / 99.3 (the feet's pitch gains most: lfoot.rx 3.52 -> 3.29 at
+# 0.3). 0.4, better in four scenes of five, then held out (three seeds, against 0.5 re-run):
+# treadmill 1.69 / 8.6 -> 1.63 / 8.3, but turning 2.09 / 10.5 -> 2.13 / 10.7, crossing the
+# room 16.5 -> 16.7 mm, random builds with the true build 1.84 -> 1.96 deg (the calibrated
+# 2.04 -> 2.07, the estimated 2.61 / 18.1 -> 2.60 / 17.7): within the noise of such choices,
+# not shipped.
 LAMBDA_MARKERS = 0.5
 LAMBDA_SMOOTH = 8.0
 SIGMA_M = 0.025

@@ -5,7 +5,7 @@ import pytest
 from mocap_fixtures import HELD_OUT, database, motion, require_cmu, subject
 
 from edgemocap.frames import PART_INDEX, Markers
-from edgemocap.markerset import anchor_points
+from edgemocap.markerset import anchor_points, sole_points
 from edgemocap.pose_estimator import EstimatorParams, PoseEstimator
 from edgemocap.skeleton.kinematics import PointKinematics
 from edgemocap.solver import SolverParams
@@ -58,6 +58,21 @@ def test_tracks_held_out_motion(setup):
         solver=SolverParams(use_prior=False, use_smooth=False)))
     ik_angle, _, _, _ = _track(ik, anchors, truth)
     assert angle < ik_angle  # the prior and smoothness terms help (paper, Fig. 9)
+
+
+
+def test_floor_contacts_stay_an_option(setup):
+    """Off by default (`EstimatorParams.floor_contacts`); switched on, the solver fits the two
+    sole points after the 15 anchors, and a stream tracks as before (no floor points given:
+    no foot is in contact, so the soles are left out frame by frame)."""
+    sk, db_poses, truth, anchors = setup
+    assert not EstimatorParams().floor_contacts
+    assert PoseEstimator(sk, db_poses).solver.points.bone.shape[0] == 15
+    est = PoseEstimator(sk, db_poses, params=EstimatorParams(floor_contacts=True))
+    assert est.solver.points.bone.shape[0] == 17
+    angle, marker, _, states = _track(est, anchors, truth)
+    assert states.count("ok") == len(states) - 1
+    assert angle < 6.0 and marker < 0.03, (angle, marker)
 
 
 def test_lost_and_recovery(setup):
@@ -237,7 +252,10 @@ def test_predicted_limbs_run_through_the_solver_points_of_the_last_pose(setup):
     limbs = est.predicted_limbs()
     assert limbs.shape == (len(LIMBS), 2, 3, 3)
     pose = est._history[-1]
-    points = est.solver.positions(pose)  # the 15 anchors, then the 2 soles
+    # the 15 anchors, then the 2 soles (posed apart: the solver fits them only with the floor
+    # contacts, off by default)
+    points = np.concatenate([est.solver.positions(pose),
+                             PointKinematics(sk, sole_points(sk)).positions(pose)])
     lower_leg = limbs[LIMBS.index("lower_leg")]
     np.testing.assert_allclose(lower_leg[0], points[[PART_INDEX["l_upper_leg"],
                                                      PART_INDEX["l_lower_leg"], 15]], atol=1e-9)

@@ -111,7 +111,9 @@ def database_limits(skeleton: Skeleton, poses) -> tuple[np.ndarray, np.ndarray]:
       widened to the database's range: 1.76 / 7.5 / 99.7, 3.02 / 15.9 / 90.2, 2.36 / 10.9 /
         98.5, 2.75 / 14.8 / 97.5, 2.69 / 14.5 / 99.3;
       and the clavicles held (these limits): 1.54 / 7.4 / 99.7, 2.73 / 15.7 / 90.2, 2.16 /
-        11.2 / 98.4, 2.51 / 14.2 / 97.5, 2.41 / 14.6 / 99.3.
+        11.2 / 98.4, 2.51 / 14.2 / 97.5, 2.41 / 14.6 / 99.3 (a scratch copy of the change;
+        the committed code, re-run a session later: 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1,
+        2.17 / 11.2 / 98.5, 2.48 / 14.1 / 97.5, 2.41 / 14.6 / 99.3, twice the same).
     The database's angles wrapped into the 360 deg around each ASF range's centre first (some
     captures' humerus and foot angles run to +-1,700 deg, the same rotations) were no better
     (treadmill 1.76 / 7.5, turning 2.37 / 11.2, widened to the database's range), so the
