@@ -73,8 +73,8 @@ figure of every scene: 1.45 / 6.8 / 99.8, 2.68 / 15.6 / 90.5, 2.09 / 10.5 / 98.6
 98.2, 2.34 / 14.3 / 99.4. Held out (three seeds, against the contacts and 0.12 re-run):
 treadmill 1.69 / 8.6 / 99.4 -> 1.54 / 7.8 / 99.4, crossing the room 2.77 / 16.5 / 96.6 -> 2.71
 / 16.4 / 96.8, turning 2.09 / 10.5 / 98.7 -> 2.06 / 10.5 / 98.6, back start 1.78 / 8.8 / 99.5
--> 1.72 / 8.5 / 99.5 (README). The contacts are off by default since
-(`EstimatorParams.floor_contacts`); this module stays for the option.
+-> 1.72 / 8.5 / 99.5 (README). So the contacts are off by default now
+(`EstimatorParams.floor_contacts`); this module is what switching them on runs.
 """
 
 from __future__ import annotations

@@ -185,7 +185,7 @@ class EstimatorParams:
     beta: float = knn_mod.BETA
     sigma_m: float = knn_mod.SIGMA_M
     min_present: int = 6
-    lost_residual_m: float = 0.16  # 0.12 with the floor contacts (module doc, "States")
+    lost_residual_m: float = 0.16  # 0.12 while the floor contacts were on (module doc, "States")
     init_candidates: int = 3
     side_check: bool = True
     side_duplicate_m: float = 0.06
