@@ -67,13 +67,10 @@ until frame 107, where the forest's right-arm markers go 16-28 cm wrong; with th
 median residual, over the markers and the standing foot's sole, stays under `lost_residual_m`
 and the pose rides it out, without them tracking is declared lost at frame 113 and the re-
 initialisation from the database lands 30-40 cm off (the left foot 0.8-1.2 m) for the last
-frames. So the contacts' gain there was the loss test's, and with that test loosened to a
-median residual of 0.16 m (`EstimatorParams.lost_residual_m`) no contacts is better in every
-figure of every scene: 1.45 / 6.8 / 99.8, 2.68 / 15.6 / 90.5, 2.09 / 10.5 / 98.6, 2.35 / 12.7 /
-98.2, 2.34 / 14.3 / 99.4. Held out (three seeds, against the contacts and 0.12 re-run):
-treadmill 1.69 / 8.6 / 99.4 -> 1.54 / 7.8 / 99.4, crossing the room 2.77 / 16.5 / 96.6 -> 2.71
-/ 16.4 / 96.8, turning 2.09 / 10.5 / 98.7 -> 2.06 / 10.5 / 98.6, back start 1.78 / 8.8 / 99.5
--> 1.72 / 8.5 / 99.5 (README). So the contacts are off by default now
+frames. So the contacts' gain there was the loss test's: with that test loosened to a median
+residual of 0.16 m (`EstimatorParams.lost_residual_m`) no contacts is better in every figure
+of every scene (the runs, tuning and held out: `edgemocap.pose_estimator`, "States"), so
+the contacts are off by default now
 (`EstimatorParams.floor_contacts`); this module is what switching them on runs.
 """
 
