@@ -116,7 +116,10 @@ frame's own KNN search (both read the whole database): held-out walk 02_01 turni
 States: "init" on the first frame and after a loss (start from the best aligned database match,
 no smoothness term), "ok" while tracking (warm start from the previous pose, smoothness on),
 "lost" when fewer than `min_present` markers are seen or the median marker residual exceeds
-`lost_residual_m`; `ok` is then False and the next frame re-initialises.
+`lost_residual_m` (over the 15 markers: with the floor contacts on, their two sole points are
+fitted too and, fitted well, had kept a median over all 17 low through a loss; eight markers
+thrown 0.3-0.6 m off gave 0.41 m over the 15 and 0.08 over the 17,
+tests/test_pose_estimator.py); `ok` is then False and the next frame re-initialises.
 `lost_residual_m` 0.16 m, not 0.12, since the floor contacts are off (`floor_contacts`): the
 contacts' sole points, fitted well, had kept the median residual down through frames where the
 forest's markers go wrong together (the spinning kick 135_07: right-arm markers 16-28 cm off),
@@ -657,7 +660,9 @@ class PoseEstimator:
                 break
         t3 = time.perf_counter()
         timings = {"knn": (t1 - t0) * 1e3, "prior": (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
-        residual = float(np.nanmedian(result.marker_error))
+        # over the 15 markers only: fitted floor-contact soles (`floor_contacts`) would keep the
+        # median low through frames where the markers go wrong together, hiding a loss
+        residual = float(np.nanmedian(result.marker_error[:N_PARTS]))
         self._neighbours = found.indices
         if not np.isfinite(residual) or residual > p.lost_residual_m:
             return self._lost(residual, timings, n_iter, model, found.indices)

@@ -75,6 +75,30 @@ def test_floor_contacts_stay_an_option(setup):
     assert angle < 6.0 and marker < 0.03, (angle, marker)
 
 
+def test_loss_test_reads_the_markers_not_the_soles(setup):
+    """With the floor contacts on, two well-fitted sole points must not hide a loss: the
+    median residual is over the 15 markers. Eight of them thrown 0.3-0.6 m off, both feet
+    over floor points: the 15 markers' median is 0.41 m here, the 17 fitted points' 0.08."""
+    sk, db_poses, truth, anchors = setup
+    est = PoseEstimator(sk, db_poses, params=EstimatorParams(floor_contacts=True))
+    soles = PointKinematics(sk, sole_points(sk))
+    rng = np.random.default_rng(3)
+    for f in range(3):
+        noisy = Markers(anchors[f] + rng.normal(scale=0.015, size=(15, 3)), np.ones(15, bool),
+                        np.ones(15))
+        floor = soles.positions(truth[f]).repeat(est.params.contacts.min_points, axis=0)
+        assert est.estimate(noisy, floor).ok
+    rng = np.random.default_rng(0)
+    thrown = anchors[3] + rng.normal(scale=0.015, size=(15, 3))
+    bad = rng.choice(15, 8, replace=False)
+    away = rng.normal(size=(8, 3))
+    thrown[bad] += away / np.linalg.norm(away, axis=1, keepdims=True) * rng.uniform(0.3, 0.6,
+                                                                                    (8, 1))
+    floor = soles.positions(truth[3]).repeat(est.params.contacts.min_points, axis=0)
+    r = est.estimate(Markers(thrown, np.ones(15, bool), np.ones(15)), floor)
+    assert r.state == "lost" and r.residual_m > est.params.lost_residual_m, r.residual_m
+
+
 def test_lost_and_recovery(setup):
     sk, db_poses, _, anchors = setup
     est = PoseEstimator(sk, db_poses)
