@@ -745,7 +745,10 @@ def throughput_pass(tracker, scene, frames, rounds: int = 3) -> dict:
     """Frames per second of wall time tracking the sequence on one thread (`Tracker.process`)
     and pipelined on two (`edgemocap.pipeline.track_frames`), the two alternated `rounds`
     times in the same run (each after the same untimed warm-up); the medians and their ratio.
-    The poses are the same either way (tests/test_tracking_pipeline.py)."""
+    The poses are the same either way (tests/test_tracking_pipeline.py). Both write each pose
+    a frame late through the look-ahead, as the daemon does (`edgemocap.lookahead`, ~1% of a
+    frame's work)."""
+    from edgemocap.lookahead import lookahead_results
     from edgemocap.pipeline import pipelining_supported, track_frames
 
     intr = scene.camera.intrinsics
@@ -762,7 +765,8 @@ def throughput_pass(tracker, scene, frames, rounds: int = 3) -> dict:
                 pass
             tracker.reset()
             t0 = time.perf_counter()
-            for _result in track_frames(tracker, depth_frames, mode == "pipelined"):
+            for _result in lookahead_results(tracker, track_frames(tracker, depth_frames,
+                                                                   mode == "pipelined")):
                 pass
             fps[mode].append(len(depth_frames) / (time.perf_counter() - t0))
     one = float(np.median(fps["one_thread"]))

@@ -101,6 +101,9 @@ class TrackerConfig:
     # (`edgemocap.build_estimate`), and again for a person back after this long out of view
     estimate_build: bool = field(default=True, metadata=_limits())
     new_performer_after_s: float = field(default=2.0, metadata=_limits(lo=0.0, hi=3600.0))
+    # each pose written a frame late, averaged with its neighbours (`edgemocap.lookahead`);
+    # 0: written as soon as it is tracked, a frame sooner, a little less smooth
+    lookahead_frames: int = field(default=1, metadata=_limits(lo=0, hi=1))
 
 
 @dataclass(frozen=True)

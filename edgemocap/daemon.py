@@ -20,7 +20,9 @@ Policies:
   away is closed and reopened with exponential back-off (`max_reconnects` > 0 bounds the
   attempts in a row, then the daemon stops with an error).
 - Every frame the worker takes gives exactly one result to every sink, so outputs can be
-  matched by frame index.
+  matched by frame index. With `[tracker] lookahead_frames = 1` (the default) each result is
+  written a frame late, its pose averaged with its neighbours' (`edgemocap.lookahead`); the
+  one held goes out as it is when no frame came for 0.1 s, and at the end.
 - A source whose `frames()` returns (the end of a recording) ends the run once the queued
   frames are done. SIGINT / SIGTERM set the stop event; sinks are closed (files finalised).
 - A status line (fps, latency, drops, faults, tracking state) is logged every
@@ -50,6 +52,7 @@ from edgemocap.config import (
 )
 from edgemocap.errors import SourceError
 from edgemocap.frames import DepthFrame, PoseResult
+from edgemocap.lookahead import Lookahead
 
 log = logging.getLogger("edgemocap.daemon")
 
@@ -427,6 +430,16 @@ class Daemon:
                 (frame, captured_at), labelled = entry
                 yield captured_at, self._pose(tracker, frame, labelled)
 
+    def _write(self, captured_at: float, result: PoseResult) -> None:
+        """One result to every sink, counted; latency from its frame's capture."""
+        self._write_sinks(result)
+        with self._lock:
+            self.stats.frames_processed += 1
+            self.stats.frames_ok += bool(result.ok)
+            self.stats.last_state = result.state if result.ok else (
+                result.state if result.state != "ok" else "lost")
+            self.stats.latency_ms.append((time.monotonic() - captured_at) * 1000.0)
+
     def _write_sinks(self, result: PoseResult) -> None:
         for sink in self.sinks:
             try:
@@ -514,25 +527,28 @@ class Daemon:
         self._capture_thread.start()
         next_status = time.monotonic() + self.settings.status_interval_s
         results = self._results(tracker, self._pipelined(tracker))
+        # each pose written a frame late, averaged with its neighbours (`edgemocap.lookahead`);
+        # a tracker without `with_pose` (a test's stand-in) writes them as tracked
+        lookahead = (Lookahead(tracker) if self.config.tracker.lookahead_frames
+                     and hasattr(tracker, "with_pose") else None)
         try:
             for entry in results:
                 now = time.monotonic()
                 if now >= next_status:
                     log.info(self.status_line())
                     next_status = now + self.settings.status_interval_s
-                if entry is None:
+                if entry is None:  # no frame for a while: the held pose goes out as it is
+                    for captured_at, result in lookahead.flush() if lookahead else ():
+                        self._write(captured_at, result)
                     continue
-                captured_at, result = entry
-                self._write_sinks(result)
-                with self._lock:
-                    self.stats.frames_processed += 1
-                    self.stats.frames_ok += bool(result.ok)
-                    self.stats.last_state = result.state if result.ok else (
-                        result.state if result.state != "ok" else "lost")
-                    self.stats.latency_ms.append((time.monotonic() - captured_at) * 1000.0)
+                for captured_at, result in (lookahead.push(entry[1], entry[0]) if lookahead
+                                            else [entry]):
+                    self._write(captured_at, result)
         finally:
             self.stop_event.set()
             results.close()  # stops the labelling thread, if any
+            for captured_at, result in lookahead.flush() if lookahead else ():
+                self._write(captured_at, result)  # the last pose too: nothing is lost
             if self._capture_thread is not None:
                 self._capture_thread.join(timeout=5.0)
                 if self._capture_thread.is_alive():

@@ -31,6 +31,7 @@ from edgemocap.body.render import Camera, Room, room_from_camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene, tpose_pose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.heldout import BUILDS, FEEDS
+from edgemocap.lookahead import Lookahead
 from edgemocap.markerset import anchor_points
 from edgemocap.posedb import apply_heading, canonicalise
 from edgemocap.skeleton.joints import JOINT_NAMES, transform_points
@@ -312,7 +313,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                intrinsics: CameraIntrinsics | None = None, depth_term: bool = True,
                build: str = "default", markers_weight: float | None = None,
                prior_weight: float | None = None, smoothness_weight: float | None = None,
-               depth_weight: float | None = None) -> RunResult:
+               depth_weight: float | None = None, lookahead: int = 1) -> RunResult:
     """Render one motion and track it. skeleton_mode: "true" (the subject's own skeleton) or
     "standard" (uncalibrated). The motion is left out of the database (leave-one-out).
     treadmill: remove the horizontal travel (`on_treadmill`) so the camera keeps it in view.
@@ -330,7 +331,9 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     calibration finds on a T-pose of the performer (`calibrated_build`), "true" the rendered
     one. markers_weight / prior_weight / smoothness_weight / depth_weight: the weights of the
     solver's terms (`TrackerOptions`, `DepthTermParams.weight`; None: the shipped ones; a new
-    tracker, the condition named so)."""
+    tracker, the condition named so). lookahead: 1 scores the poses as the product writes
+    them, each averaged with its neighbours a frame late (`edgemocap.lookahead`); 0 as tracked
+    (the condition named so)."""
     if feed not in FEEDS:
         raise ValueError(f"feed must be one of {', '.join(FEEDS)}, got {feed!r}")
     if build not in BUILDS:
@@ -376,12 +379,21 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     angle_err, joint_err, in_view, states = [], [], [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
-    for index, (depth, labels, truth, t) in enumerate(render_scene(scene, noise, room_around(scene),
-                                                                    seed=seed)):
-        if feed != "forest":
-            anchors = true_anchors.positions(np.asarray(truth["pose"]))
-            tracker.show(labels, transform_points(camera_from_world, anchors))
-        result = tracker.process(DepthFrame(depth, intrinsics, index, t))
+    smoother = Lookahead(tracker) if lookahead else None
+
+    def tracked_frames():
+        # (truth, result) per frame, in order; each result as written (`edgemocap.lookahead`)
+        for index, (depth, labels, truth, t) in enumerate(render_scene(
+                scene, noise, room_around(scene), seed=seed)):
+            if feed != "forest":
+                anchors = true_anchors.positions(np.asarray(truth["pose"]))
+                tracker.show(labels, transform_points(camera_from_world, anchors))
+            result = tracker.process(DepthFrame(depth, intrinsics, index, t))
+            yield from (smoother.push(result, truth) if smoother else [(truth, result)])
+        if smoother:
+            yield from smoother.flush()
+
+    for index, (truth, result) in enumerate(tracked_frames()):
         in_view.append(wholly_in_view(truth["joints"], intrinsics))
         states.append(result.state)
         for k in timings:
@@ -400,6 +412,7 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
         if progress:
             progress(index, len(scene))
     suffix = FEED_SUFFIXES[feed] + ("" if depth_term else ", no depth term")
+    suffix += "" if lookahead else ", no look-ahead"
     suffix += "" if build == "default" else f", {build} build"
     suffix += "".join(f", {name.replace('_', ' ')} {value:g}" for name, value in weights.items())
     if build == "calibrated" and body_shape is None:

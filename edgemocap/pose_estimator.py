@@ -133,6 +133,9 @@ shipped before) 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17 / 11.2 / 98.5, 2.48 
 than as shipped before); contacts, 0.16 1.54 / 7.4 / 99.7, 2.75 / 16.1 / 90.5, 2.16 / 11.2 /
 98.5, 2.35 / 12.6 / 98.3, 2.41 / 14.6 / 99.4 (the loss test alone gains crossing the room and
 the back start; the contacts off, the angles everywhere). Held out: README, the history table.
+Those runs took the median over the soles too; over the 15 markers alone, contacts on, 0.16:
+1.54 / 7.4 / 99.7, 2.74 / 16.0 / 90.5, 2.17 / 11.2 / 98.5, 2.36 / 12.6 / 98.3, 2.41 / 14.6 /
+99.4, the same within 0.01 deg / 0.1 mm / 0.1 point: 0.16 serves both.
 """
 
 from __future__ import annotations

@@ -633,6 +633,14 @@ class Tracker:
                           markers=obs.markers_camera, world_from_camera=world_from_camera,
                           timings_ms=timings, state=estimate.state)
 
+    def with_pose(self, result: PoseResult, pose: np.ndarray) -> PoseResult:
+        """`result` with another pose (`edgemocap.lookahead`): its joints and angles worked
+        out again from it; the frame, markers, camera, timings and state kept."""
+        joints = camera_joints(self._kinematics, pose, invert_rigid(result.world_from_camera),
+                               self._joint_bones)
+        return replace(result, pose=pose, joints=joints,
+                       angles_deg=angles_by_bone(pose, self.skeleton))
+
 
 def skeleton_height(skeleton: Skeleton) -> float:
     from edgemocap.calibration.fit import standing_height

@@ -251,3 +251,85 @@ def test_daemon_cli_reports_config_errors(tmp_path, capsys):
     assert main(["daemon", "--config", str(bad)]) == 1
     err = capsys.readouterr().err
     assert "queue_size" in err and "bad.toml:4" in err and "Traceback" not in err
+
+
+class SmoothableTracker(FakeTracker):
+    """FakeTracker with `with_pose`, so the daemon's look-ahead (`edgemocap.lookahead`) runs."""
+
+    def with_pose(self, result, pose):
+        from dataclasses import replace
+
+        return replace(result, pose=pose, joints={"root": pose[:3].copy()})
+
+
+class PausingSource(ListSource):
+    """Frames 0-4, a pause of `pause_s` (the camera stalls), then the rest; `captured` holds
+    which frames had been handed over when each pose was written."""
+
+    def __init__(self, frames, pause_s):
+        super().__init__(frames, live=False)
+        self.pause_s = pause_s
+        self.handed = 0
+
+    def frames(self):
+        for i, frame in enumerate(self._frames):
+            if i == 5:
+                time.sleep(self.pause_s)
+            self.handed = i + 1
+            yield frame
+
+
+class SpySink:
+    name = "spy"
+
+    def __init__(self, source):
+        self.source, self.written = source, []
+
+    def open(self):
+        pass
+
+    def write(self, result):
+        self.written.append((result.frame, self.source.handed, result.joints["root"][2]))
+
+    def close(self):
+        pass
+
+
+def test_lookahead_writes_every_pose_a_frame_late_and_the_held_one_when_the_camera_stalls(
+        tmp_path, skeleton):
+    """Each pose averaged with its neighbours ((1, 2, 1) / 4: the fake's root z is index /
+    100, a straight line, so the average is the same value; its x, the depth, is checked on a
+    bent line below); the pose held when no frame comes for 0.1 s goes out then, not after the
+    pause; the last at the end; `lookahead_frames = 0` writes each as it is tracked."""
+    frames = [DepthFrame(np.full((6, 8), 1.5 + 0.01 * i * i, np.float32), INTR, i, i / 30.0)
+              for i in range(10)]
+    for lookahead in (1, 0):
+        cfg = parse_daemon_config({"source": {"spec": "replay:/unused"},
+                                   "tracker": {"lookahead_frames": lookahead},
+                                   "daemon": {"status_interval_s": 0.05}})
+        source = PausingSource(frames, pause_s=0.6)
+        spy = SpySink(source)
+        tracker = SmoothableTracker(skeleton)
+        stats = Daemon(cfg, tracker_factory=lambda _cfg, t=tracker: t,
+                       source_factory=lambda s=source: s,
+                       sink_factory=lambda *_a, s=spy: [s]).run()
+        assert stats.frames_processed == stats.frames_ok == 10
+        assert [f for f, _, _ in spy.written] == list(range(10))
+        handed_when_4_written = spy.written[4][1]
+        assert handed_when_4_written == 5  # during the pause, before frame 5 came
+        assert [z for _, _, z in spy.written] == pytest.approx([i / 100 for i in range(10)])
+    # the x of the written poses, the fake's depth 1.5 + 0.01 i^2: averaged it is 0.005 higher
+    # inside (frame 5 too: its frame before went out during the pause, as tracked), the ends
+    # and frame 4 (held through the pause) as tracked
+    cfg = parse_daemon_config({"source": {"spec": "replay:/unused"},
+                               "sinks": {"jsonl": {"path": str(tmp_path / "poses.jsonl")}},
+                               "daemon": {"status_interval_s": 0.05}})
+    Daemon(cfg, tracker_factory=lambda _cfg: SmoothableTracker(skeleton),
+           source_factory=lambda: PausingSource(frames, pause_s=0.6)).run()
+    x = [r["joints"]["root"][0] for r in jsonl(tmp_path)]
+    tracked = [1.5 + 0.01 * i * i for i in range(10)]
+    assert x[0] == pytest.approx(tracked[0], abs=1e-5)
+    assert x[4] == pytest.approx(tracked[4], abs=1e-5) and x[9] == pytest.approx(tracked[9],
+                                                                                 abs=1e-5)
+    for i in (1, 2, 3, 5, 6, 7, 8):
+        assert x[i] == pytest.approx(tracked[i] + 0.005, abs=1e-5), i

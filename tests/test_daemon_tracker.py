@@ -6,6 +6,8 @@ from dataclasses import replace
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from edgemocap.body.scene import prepare_motion, render_scene
 from edgemocap.bvh import read_bvh
 from edgemocap.config import load_daemon_config
@@ -34,14 +36,31 @@ def test_daemon_runs_real_tracker_on_replay(tmp_path, caplog):
         assert ("pipeline: frames labelled" in caplog.text) == (pipeline == "true")
         poses[pipeline] = [{k: v for k, v in r.items() if k != "ms"} for r in lines]
     assert poses["true"] == poses["false"]
+    # with `lookahead_frames = 0` each pose is written as tracked; the default writes each
+    # (1, 2, 1) / 4 of its neighbours' and its own (`edgemocap.lookahead`), the ends as tracked
+    raw = [{k: v for k, v in r.items() if k != "ms"} for r in _run_daemon(tmp_path, rec, "true",
+                                                                        lookahead=0)]
+    smooth = poses["true"]
+    assert [r["frame"] for r in raw] == [r["frame"] for r in smooth]
+    assert smooth[0] == raw[0] and smooth[-1] == raw[-1]
+    inside = [t for t in range(1, 14) if raw[t - 1]["ok"] and raw[t]["ok"] and raw[t + 1]["ok"]
+              and raw[t]["state"] == raw[t + 1]["state"] == "ok"]
+    assert len(inside) >= 8
+    for t in inside:
+        a, b, c = (np.array(raw[i]["angles"]["lfemur"]) for i in (t - 1, t, t + 1))
+        assert np.allclose(smooth[t]["angles"]["lfemur"], (a + 2 * b + c) / 4, atol=1e-3)
+        assert smooth[t]["joints"] != raw[t]["joints"]
 
 
-def _run_daemon(tmp_path, rec, pipeline):
+def _run_daemon(tmp_path, rec, pipeline, lookahead=1):
     config = tmp_path / "daemon.toml"
     config.write_text(f"""
 [source]
 spec = "replay:{rec}"
 realtime = false
+
+[tracker]
+lookahead_frames = {lookahead}
 
 [sinks.jsonl]
 path = "{tmp_path / 'poses.jsonl'}"

@@ -465,3 +465,19 @@ def test_eval_per_frame_records_and_per_dof_errors_add_up_to_the_run(tmp_path):
     dofs = row["dof_angle_err_deg"]
     assert len(dofs) == 30 and "lfemur.rx" in dofs
     assert np.mean(list(dofs.values())) == pytest.approx(row["angle_err_deg"], abs=1e-3)
+
+
+def test_the_poses_are_scored_as_written_a_frame_late_or_as_tracked():
+    """`run_motion` scores what the product writes (`edgemocap.lookahead`, one frame late,
+    averaged with the neighbours) unless lookahead=0; the same frames either way, the first
+    and last poses untouched, the averaged ones nearer the truth on the walk."""
+    amc, asf = DATA / "demo_walk.amc", DATA / "demo_subject.asf"
+    runs = {la: run_motion(amc, asf, max_frames=30, motion_name="02/02_01.amc", lookahead=la)
+            for la in (1, 0)}
+    written, tracked = runs[1], runs[0]
+    assert tracked.condition == "all three terms, no look-ahead"
+    assert written.condition == "all three terms"
+    assert written.frames == tracked.frames == 30 and written.tracked == tracked.tracked == 30
+    assert np.array_equal(written.angle_err_deg[[0, -1]], tracked.angle_err_deg[[0, -1]])
+    assert not np.allclose(written.angle_err_deg[1:-1], tracked.angle_err_deg[1:-1])
+    assert np.nanmean(written.angle_err_deg) < np.nanmean(tracked.angle_err_deg)

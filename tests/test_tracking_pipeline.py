@@ -108,3 +108,13 @@ def test_the_pipeline_tracks_exactly_as_one_thread(tmp_path):
             assert all(np.array_equal(a.joints[n], b.joints[n]) for n in a.joints)
         assert set(b.timings_ms) == set(a.timings_ms)
         assert b.timings_ms["total"] >= b.timings_ms["segment"] + b.timings_ms["forest"]
+    # a pose given back (`Tracker.with_pose`, as `edgemocap.lookahead` does): the same joints
+    # and angles as tracked; another pose moves them
+    tracked = two[3]
+    again = tracker.with_pose(tracked, tracked.pose)
+    assert again.joints == tracked.joints and again.angles_deg == tracked.angles_deg
+    bent = tracked.pose.copy()
+    bent[3:] += 0.05
+    other = tracker.with_pose(tracked, bent)
+    assert other.joints["lhand"] != tracked.joints["lhand"] and other.frame == tracked.frame
+    assert other.angles_deg["lfemur"] != tracked.angles_deg["lfemur"]

@@ -31,6 +31,7 @@ def run(args) -> int:
     from edgemocap.evaluation import frame_camera, on_treadmill, wrap_deg
     from edgemocap.frames import DepthFrame
     from edgemocap.heldout import HELD_OUT_MOTIONS
+    from edgemocap.lookahead import lookahead_results
     from edgemocap.pipeline import track_frames
     from edgemocap.recording import RecordingWriter, check_output_folder
     from edgemocap.sinks.bvh_file import BvhFileSink
@@ -75,8 +76,9 @@ def run(args) -> int:
         t_track = time.perf_counter()
         # the next frame labelled on a second thread while this one is posed, as the daemon
         # does (`edgemocap.pipeline`): the same poses, more frames per second
-        for result, (_depth, _labels, truth, _t) in zip(track_frames(tracker, depth_frames),
-                                                        frames):
+        # and each pose written a frame late, averaged with its neighbours (`edgemocap.lookahead`)
+        for result in lookahead_results(tracker, track_frames(tracker, depth_frames)):
+            truth = frames[result.frame][2]
             bvh.write(result)
             jsonl.write(result)
             totals.append(result.timings_ms["total"])

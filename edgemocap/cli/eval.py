@@ -12,6 +12,7 @@ girth, height: `BodyShape.random`, seeded by motion and seed) instead of the bod
 --no-depth-term tracks without the depth term (`edgemocap.depth_term`); --build calibrated
 gives the tracker's body model the build calibration finds on a T-pose of each performer
 (`edgemocap.calibration.build`), --build true the rendered one.
+--lookahead 0 scores the poses as tracked, not as written a frame late (`edgemocap.lookahead`).
 --markers-weight / --prior-weight / --smoothness-weight / --depth-weight track with other
 weights of those terms in the solver's energy than the shipped ones (how they were chosen:
 `edgemocap.solver`, `edgemocap.depth_term`).
@@ -79,6 +80,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--per-frame", action="store_true",
                         help="also write OUTPUT/frames.jsonl: each frame's state, whether the "
                              "whole performer is in the image, MPJPE, worst joint, angle error")
+    parser.add_argument("--lookahead", type=int, choices=(0, 1), default=1, metavar="FRAMES",
+                        help="score the poses as written a frame late, each averaged with its "
+                             "neighbours (1, the default, as `track` writes them), or as "
+                             "tracked (0; `edgemocap.lookahead`)")
     parser.add_argument("--start-heading", type=float, default=0.0, metavar="DEG",
                         help="turn each performer by this much at the first frame (180: their "
                              "back to the camera), the camera framed as without it")
@@ -122,6 +127,7 @@ def run(args) -> int:
                                 treadmill=not args.travel, feed=args.feed,
                                 turn_deg_per_s=args.turn, start_heading_deg=args.start_heading,
                                 intrinsics=CameraIntrinsics.preset(args.camera),
+                                lookahead=args.lookahead,
                                 **{f"{term}_weight": getattr(args, f"{term}_weight")
                                    for term, _, _ in ENERGY_WEIGHTS})
             if args.seeds > 1:

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true",
                         help="replay at the recording's pace (default: as fast as possible)")
     parser.add_argument("--loop", action="store_true", help="replay: start again at the end")
+    parser.add_argument("--lookahead", type=int, choices=(0, 1), default=1, metavar="FRAMES",
+                        help="1 (default): write each pose a frame late, averaged with its "
+                             "neighbours; 0: as soon as it is tracked (a frame less latency)")
     parser.add_argument("--forest", default=None, help="forest .npz (default: bundled)")
     parser.add_argument("--database", default=None, help="pose database .npz (default: bundled)")
     parser.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
@@ -84,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         source=SourceConfig(args.source, args.profile, realtime=args.realtime, loop=args.loop),
         tracker=TrackerConfig(Path(args.actor) if args.actor else None,
                               Path(args.forest) if args.forest else None,
-                              Path(args.database) if args.database else None),
+                              Path(args.database) if args.database else None,
+                              lookahead_frames=args.lookahead),
         sinks=sinks,
         daemon=DaemonSettings(status_interval_s=5.0, max_reconnects=3, log_level=args.log_level),
     )
