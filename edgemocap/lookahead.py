@@ -74,7 +74,7 @@ class Lookahead:
         self.tracker = tracker
         self._before: PoseResult | None = None  # the last result released, as tracked
         self._held: tuple | None = None  # (tag, result) waiting for its next frame
-        self.smoothed = 0  # results released smoothed, for the status line and tests
+        self.smoothed = 0  # how many results were released averaged (tests, tools)
 
     def push(self, result: PoseResult, tag=None) -> list[tuple]:
         out = []
@@ -87,9 +87,6 @@ class Lookahead:
         if self._held is None:
             return []
         return [self._release(None)]
-
-    def reset(self) -> None:
-        self._before = self._held = None
 
     def _release(self, after: PoseResult | None) -> tuple:
         tag, result = self._held

@@ -61,7 +61,14 @@ class SegmentationParams:
     floor_min_points: int = 120  # inliers needed to accept a floor
     floor_ransac_iterations: int = 80
     floor_reuse_fraction: float = 0.7  # reuse previous plane if it keeps this share of inliers
-    floor_margin_m: float = 0.05  # points closer to the floor than this are floor
+    # points closer to the floor than this are floor. Probed at 0.03 (tuning motions, three
+    # seeds, the tracker with its look-ahead; deg / MPJPE mm / mAP %, 0.05 -> 0.03): treadmill
+    # 1.32 / 6.8 / 99.8 both (the feet's four DoFs 0.1-0.3 deg better, the humerus twists
+    # worse), crossing the room 2.50 / 15.3 / 90.6 -> 2.49 / 16.1 / 90.5, turning 1.94 / 10.5 /
+    # 98.7 -> 1.91 / 10.6 / 98.6, back start 2.20 / 12.6 -> 2.10 / 12.2, random builds 2.22 /
+    # 14.2 -> 2.14 / 13.6: mixed, and a real Kinect's depth steps at 3-4 m (about 2.5-4.5 cm, which
+    # the Kinect-like renders do not model) would lift floor pixels over 3 cm: kept at 0.05
+    floor_margin_m: float = 0.05
     # depth step that still connects neighbouring grid cells: loose enough that sensor noise at
     # 3-4 m (2 cm) and self-occlusion steps (an arm before the torso) do not split the person,
     # tight enough to keep a second person 0.5 m or more behind apart
