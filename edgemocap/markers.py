@@ -104,6 +104,16 @@ NO_FLOOR_MIN_CONFIDENCE_M2 = np.array([0.0] * 13 + [0.01, 0.01])
 # 6.55 / 37.8 / 94.0 and 8.49 / 62.9 / 86.6 without the torso: the torso stays out. Lower
 # arms out too: treadmill 38.2, turning 59.7, but travel 68.5 (63.3) and back start 65.4 (62.9).
 USE_VOTES = np.array([k != PART_INDEX["torso"] for k in range(N_PARTS)], np.bool_)
+# Tried: the legs' markers from the pixels with a vote alone (about 74% of a lower leg's pixels
+# have none, their leaves' offsets spread too far: the knee, the foot; pushed back, they draw
+# the marker 3-10 cm below the part's centroid, motion by motion). The marker metric gains
+# (`tools/eval_forest.py --tracked --frames 120`, median / 90th pct cm, missing %: held out
+# 3.3 / 9.4 / 0.7 -> 3.1 / 7.8 / 2.0; tuning 3.7 / 11.9 / 0.8 -> 3.5 / 10.6 / 2.4; the lower
+# arms too: tuning 10.0, missing 4.9), but tracking loses, the marker offsets re-measured
+# (`tools/measure_marker_bias.py`; tuning, three seeds, with the look-ahead, deg / mm / %):
+# treadmill 1.32 / 6.8 / 99.8 -> 1.41 / 7.3 / 99.8, crossing the room 2.50 / 15.3 / 90.6 ->
+# 3.04 / 15.8 / 90.4. The pushed-back pixels' bias is steady enough for the offsets to absorb;
+# fewer pixels and more missing legs cost the solver more.
 _NO_VOTES = np.zeros((0, N_PARTS, 3), np.float32)
 _CUTOFF_SIGMAS = 3.0
 
