@@ -112,8 +112,10 @@ USE_VOTES = np.array([k != PART_INDEX["torso"] for k in range(N_PARTS)], np.bool
 # arms too: tuning 10.0, missing 4.9), but tracking loses, the marker offsets re-measured
 # (`tools/measure_marker_bias.py`; tuning, three seeds, with the look-ahead, deg / mm / %):
 # treadmill 1.32 / 6.8 / 99.8 -> 1.41 / 7.3 / 99.8, crossing the room 2.50 / 15.3 / 90.6 ->
-# 3.04 / 15.8 / 90.4. The pushed-back pixels' bias is steady enough for the offsets to absorb;
-# fewer pixels and more missing legs cost the solver more.
+# 3.04 / 15.8 / 90.4. With the lower arms too and every pixel used where the voters lack the
+# support (held out 3.2 / 8.1 / 0.7): treadmill 1.46 / 7.5 / 99.7, crossing the room 2.51 /
+# 15.9 / 90.5. The pushed-back pixels' bias is steady enough for the offsets to absorb; the
+# markers from fewer pixels, and more missing legs, cost the solver more.
 _NO_VOTES = np.zeros((0, N_PARTS, 3), np.float32)
 _CUTOFF_SIGMAS = 3.0
 
