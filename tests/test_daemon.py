@@ -203,18 +203,31 @@ def test_status_line_is_logged(tmp_path, skeleton, caplog):
         assert key in status[-1]
 
 
-def test_sigterm_stops_the_daemon_and_finalises_files(tmp_path, skeleton):
+@pytest.mark.parametrize("tracker_kind", ["plain", "with_pose"])
+def test_sigterm_stops_the_daemon_and_finalises_files(tmp_path, skeleton, tracker_kind):
+    """Also with the look-ahead running (a tracker with `with_pose`): the pose it holds when
+    the stop comes is written too, so the BVH has a row for every frame processed."""
     cfg = config(tmp_path, sinks={"bvh": {"path": str(tmp_path / "poses.bvh")}})
     endless = (f for i in range(10**9) for f in depth_frames(1))
-    daemon = Daemon(cfg, tracker_factory=lambda _cfg: FakeTracker(skeleton),
+    kind = FakeTracker if tracker_kind == "plain" else SmoothableTracker
+    daemon = Daemon(cfg, tracker_factory=lambda _cfg: kind(skeleton),
                     source_factory=lambda: ListSource(endless, live=True, delay_s=0.005))
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def terminate_once_running():
+        # after some frames, not after a fixed time: the first frame may load compiled code
+        # (the BVH sink's kinematics) for longer than a timer would wait
+        deadline = time.monotonic() + 20.0
+        while daemon.stats.frames_processed < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
     try:
         daemon.install_signal_handlers()
-        threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        threading.Thread(target=terminate_once_running, daemon=True).start()
         t0 = time.monotonic()
         stats = daemon.run()
-        assert time.monotonic() - t0 < 5.0
+        assert time.monotonic() - t0 < 25.0
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -307,7 +320,7 @@ def test_lookahead_writes_every_pose_a_frame_late_and_the_held_one_when_the_came
         cfg = parse_daemon_config({"source": {"spec": "replay:/unused"},
                                    "tracker": {"lookahead_frames": lookahead},
                                    "daemon": {"status_interval_s": 0.05}})
-        source = PausingSource(frames, pause_s=0.6)
+        source = PausingSource(frames, pause_s=1.0)
         spy = SpySink(source)
         tracker = SmoothableTracker(skeleton)
         stats = Daemon(cfg, tracker_factory=lambda _cfg, t=tracker: t,
@@ -325,7 +338,7 @@ def test_lookahead_writes_every_pose_a_frame_late_and_the_held_one_when_the_came
                                "sinks": {"jsonl": {"path": str(tmp_path / "poses.jsonl")}},
                                "daemon": {"status_interval_s": 0.05}})
     Daemon(cfg, tracker_factory=lambda _cfg: SmoothableTracker(skeleton),
-           source_factory=lambda: PausingSource(frames, pause_s=0.6)).run()
+           source_factory=lambda: PausingSource(frames, pause_s=1.0)).run()
     x = [r["joints"]["root"][0] for r in jsonl(tmp_path)]
     tracked = [1.5 + 0.01 * i * i for i in range(10)]
     assert x[0] == pytest.approx(tracked[0], abs=1e-5)
