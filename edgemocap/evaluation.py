@@ -31,7 +31,7 @@ from edgemocap.body.render import Camera, Room, room_from_camera
 from edgemocap.body.scene import MotionScene, prepare_motion, render_scene, tpose_pose
 from edgemocap.frames import BODY_PARTS, CameraIntrinsics, DepthFrame, Markers
 from edgemocap.heldout import BUILDS, FEEDS
-from edgemocap.lookahead import Lookahead
+from edgemocap.lookahead import lookahead_results
 from edgemocap.markerset import anchor_points
 from edgemocap.posedb import apply_heading, canonicalise
 from edgemocap.skeleton.joints import JOINT_NAMES, transform_points
@@ -379,21 +379,19 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
     angle_err, joint_err, in_view, states = [], [], [], []
     timings = {k: [] for k in (*STAGES, "total")}
     tracked = 0
-    smoother = Lookahead(tracker) if lookahead else None
+    truths = []  # by frame index: a result comes out a frame late through the look-ahead
 
-    def tracked_frames():
-        # (truth, result) per frame, in order; each result as written (`edgemocap.lookahead`)
+    def results_as_tracked():
         for index, (depth, labels, truth, t) in enumerate(render_scene(
                 scene, noise, room_around(scene), seed=seed)):
+            truths.append(truth)
             if feed != "forest":
                 anchors = true_anchors.positions(np.asarray(truth["pose"]))
                 tracker.show(labels, transform_points(camera_from_world, anchors))
-            result = tracker.process(DepthFrame(depth, intrinsics, index, t))
-            yield from (smoother.push(result, truth) if smoother else [(truth, result)])
-        if smoother:
-            yield from smoother.flush()
+            yield tracker.process(DepthFrame(depth, intrinsics, index, t))
 
-    for index, (truth, result) in enumerate(tracked_frames()):
+    for index, result in enumerate(lookahead_results(tracker, results_as_tracked(), lookahead)):
+        truth = truths[result.frame]
         in_view.append(wholly_in_view(truth["joints"], intrinsics))
         states.append(result.state)
         for k in timings:

@@ -624,18 +624,16 @@ class Tracker:
             return PoseResult(frame.index, frame.timestamp_s, False, markers=obs.markers_camera,
                               world_from_camera=world_from_camera, timings_ms=timings,
                               state=estimate.state)
-        camera_from_world = invert_rigid(world_from_camera)
-        joints = camera_joints(self._kinematics, estimate.pose, camera_from_world,
-                               self._joint_bones)
-        return PoseResult(frame.index, frame.timestamp_s, True, pose=estimate.pose,
-                          joints=joints,
-                          angles_deg=angles_by_bone(estimate.pose, self.skeleton),
-                          markers=obs.markers_camera, world_from_camera=world_from_camera,
-                          timings_ms=timings, state=estimate.state)
+        return self.with_pose(PoseResult(frame.index, frame.timestamp_s, True,
+                                         markers=obs.markers_camera,
+                                         world_from_camera=world_from_camera,
+                                         timings_ms=timings, state=estimate.state),
+                              estimate.pose)
 
     def with_pose(self, result: PoseResult, pose: np.ndarray) -> PoseResult:
-        """`result` with another pose (`edgemocap.lookahead`): its joints and angles worked
-        out again from it; the frame, markers, camera, timings and state kept."""
+        """`result` with `pose` and the joints and angles worked out from it; the frame,
+        markers, camera, timings and state kept (each tracked result is made this way, and
+        `edgemocap.lookahead` gives its averaged poses back through it)."""
         joints = camera_joints(self._kinematics, pose, invert_rigid(result.world_from_camera),
                                self._joint_bones)
         return replace(result, pose=pose, joints=joints,

@@ -1,6 +1,7 @@
 """Daemon mechanics with a deterministic tracker double: warm-up order, the bounded
 latest-frame queue, end of stream, status lines, signals, config-built sources and sinks."""
 
+import dataclasses
 import json
 import logging
 import os
@@ -270,9 +271,7 @@ class SmoothableTracker(FakeTracker):
     """FakeTracker with `with_pose`, so the daemon's look-ahead (`edgemocap.lookahead`) runs."""
 
     def with_pose(self, result, pose):
-        from dataclasses import replace
-
-        return replace(result, pose=pose, joints={"root": pose[:3].copy()})
+        return dataclasses.replace(result, pose=pose, joints={"root": pose[:3].copy()})
 
 
 class PausingSource(ListSource):
