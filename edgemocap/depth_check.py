@@ -114,7 +114,7 @@ builds 30.47 in all four; in those runs only two motions changed at all (run 127
 treadmill 53.70 -> 44.76 at 5, 16_14 turning 23.73 -> 13.45), every other run the same to the
 last digit: the swap is kept rarely, and only where it fits better. Starting back to the
 camera and turning at 45 deg/s, off / 5: 30.77 -> 29.68. Held out, 05_02 seed 0: 83 -> 24 mm;
-three seeds in the README. The probe's restart starts from the best database match alone
+three seeds in docs/results.md. The probe's restart starts from the best database match alone
 (`PoseEstimator.restart`'s init_candidates=1, against three for the check's restarts): the
 tuning figures above (treadmill, turning, back start turning at 45 deg/s) the same to the last
 digit, and the restart 4.09 -> 3.49 ms median (timed alternately on the bench walk's 51 probes).

@@ -1,6 +1,6 @@
 """Plain data passed between pipeline stages.
 
-Conventions (see README "Conventions"):
+Conventions (see README "Outputs and conventions"):
 - Camera frame: OpenCV, x right, y down, z forward, metres.
 - World frame: right-handed, Y up, metres; the floor at y = 0 when a floor was found.
 - Depth: metres along the optical axis (z, not ray length), float32, 0.0 = no measurement.

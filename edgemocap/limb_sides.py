@@ -22,7 +22,7 @@ the room, turning at 90 deg/s, starting from behind turning at 45 deg/s: lower l
 3.82 / 17.3 / 98.3, 4.95 / 28.9 / 88.8, 4.57 / 24.8 / 96.3, 4.98 / 27.8 / 95.7; upper legs too
 3.81 / 17.2 / 98.3, 4.92 / 28.4 / 88.8, 4.54 / 24.8 / 96.3, 4.91 / 26.9 / 96.0 (the tracked
 r_upper_leg marker was swapped in 4.2% of held-out frames, 1.1% now, `tools/eval_forest.py
---tracked`); held out (README), every scene's MPJPE 0.2-0.5 mm better.
+--tracked`); held out (docs/results.md), every scene's MPJPE 0.2-0.5 mm better.
 Not kept, one seed: margin 0.05 / 0.15 m for them (treadmill 17.4 / 17.3 mm, back start 26.1 /
 27.1, against 17.2 / 26.2 at 0.10); the waist halves too (17.4 on the treadmill); the arms
 too (three seeds: treadmill 3.88 deg / 17.6 mm; with a 0.15 m margin 3.87 / 17.5, the other

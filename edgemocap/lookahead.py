@@ -22,7 +22,7 @@ against 1.79 pooled over frames, measured at an earlier stage). What is left is 
 per motion and DoF (the head's yaw, the feet), which no filter removes. Run through the
 product (`edgemocap eval`, tuning, three seeds; deg / MPJPE mm / mAP@10cm %): on a treadmill
 1.45 / 6.8 / 99.8 -> 1.32 / 6.8 / 99.8, crossing the room 2.68 / 15.6 / 90.5 -> 2.50 / 15.3 /
-90.6 (the other scenes: the README's history table).
+90.6 (the other scenes: the history table of docs/results.md).
 
 The cost is latency: a pose leaves one frame later (33 ms at 30 fps). The work is small: a
 `push` took 0.13 ms against 12.1 ms for the frame's `Tracker.process` (medians, the bundled walk,

@@ -50,7 +50,7 @@ class ViewRanges:
     # whole ones a little worse (tuning, 40 frames: 77.5 -> 77.1%, p90 14.7 -> 15.3 cm), and
     # tracked the tuning motions worse in all four scenes, crossing the room too (one seed:
     # 17.2 / 31.0 / 25.7 / 27.3 -> 18.2 / 31.2 / 26.6 / 29.8 mm), as a first such retrain had
-    # (README, issue 4).
+    # (docs/results.md, issue 4).
     edge_fraction: float = 0.0
     edge_offset_m: tuple[float, float] = (-0.3, 0.1)
 
