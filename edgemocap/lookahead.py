@@ -19,7 +19,10 @@ over the 30 body DoFs, the mean of the 42 runs): as tracked 1.445, (1, 2, 1) / 4
 tracked 1.541, (1, 2, 1) / 4 1.422, the 3-frame mean 1.431, Savitzky-Golay 1.455. Causal filters
 of the output (exponential at 0.5 / 0.7, Holt's) were all worse than none (held out, 1.83-2.11
 against 1.79 pooled over frames, measured at an earlier stage). What is left is mostly a bias
-per motion and DoF (the head's yaw, the feet), which no filter removes. Run through the
+per motion and DoF (the head's yaw, the feet), which no filter removes. Weights chosen per
+DoF among these 3-frame kernels on the tuning runs (the spine, neck and twists then take the
+plain mean, the knees (1, 4, 1) / 6): held out 1.422 -> 1.411, the head's yaw 4.81 -> 4.78:
+not worth a table per DoF. Run through the
 product (`edgemocap eval`, tuning, three seeds; deg / MPJPE mm / mAP@10cm %): on a treadmill
 1.45 / 6.8 / 99.8 -> 1.32 / 6.8 / 99.8, crossing the room 2.68 / 15.6 / 90.5 -> 2.50 / 15.3 /
 90.6 (the other scenes: the history table of docs/results.md).

@@ -394,6 +394,14 @@ def smooth_probabilities(parts: PartProbabilities, workspace: ForestWorkspace,
     (held out, tools/eval_forest.py --frames 120: 79.5 -> 80.0%) but tracked the tuning
     motions worse (edgemocap eval, one seed, MPJPE: treadmill 17.2 -> 17.7, turning 25.7 ->
     25.9, back start 27.3 -> 29.3 mm; crossing the room 31.0 -> 30.9), so one pass.
+    Re-checked with the depth term and the look-ahead (session 31, a scratch copy): single
+    frames held out 80.2 -> 80.6% over 40 frames a motion, 79.5 -> 80.0% over 120 (a third
+    pass 80.1%); tracked, the tuning motions, three seeds, the marker table re-measured for it
+    (deg / mm / %; treadmill, crossing the room, turning, back start, random builds): 1.32 /
+    6.8 / 99.8 -> 1.32 / 6.7 / 99.8, 2.50 / 15.3 / 90.6 -> 2.46 / 14.9 / 90.7, 1.94 / 10.5 /
+    98.7 -> 2.03 / 10.8 / 98.6, 2.20 / 12.6 / 98.3 -> 2.39 / 12.9 / 98.2, 2.22 / 14.2 / 99.5 ->
+    2.30 / 14.7 / 99.4 (with the table as shipped: treadmill 1.35 / 6.9, turning 2.02 /
+    11.5): worse in three scenes of five, still one pass.
     parts must come from `classify_pixels` with this workspace (its probe and
     grid); the result is a view into the workspace, valid until its next use.
     """
