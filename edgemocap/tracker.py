@@ -30,7 +30,7 @@ from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import camera_joints, joint_indices, transform_points
 from edgemocap.skeleton.kinematics import KinematicModel
-from edgemocap.skeleton.pose import angles_by_bone
+from edgemocap.skeleton.pose import angle_layout, angles_by_bone
 from edgemocap.skeleton.skeleton import Skeleton
 from edgemocap.solver import LAMBDA_MARKERS, LAMBDA_PRIOR, LAMBDA_SMOOTH
 
@@ -150,6 +150,7 @@ class Tracker:
         self.skeleton = skeleton
         self._kinematics = KinematicModel.of(skeleton)  # for the output joints, per frame
         self._joint_bones = joint_indices(skeleton)
+        self._angle_layout = angle_layout(skeleton)  # for the output angles, per frame
         self.forest = forest
         self.options = options
         self.actor = actor
@@ -637,7 +638,7 @@ class Tracker:
         joints = camera_joints(self._kinematics, pose, invert_rigid(result.world_from_camera),
                                self._joint_bones)
         return replace(result, pose=pose, joints=joints,
-                       angles_deg=angles_by_bone(pose, self.skeleton))
+                       angles_deg=angles_by_bone(pose, self.skeleton, self._angle_layout))
 
 
 def skeleton_height(skeleton: Skeleton) -> float:

@@ -122,3 +122,22 @@ def test_batched_points_match_single():
         p, j = kin.positions_and_jacobian(q[n])
         assert_allclose(batch[n], p)
         assert_allclose(jac[n], j)
+
+
+def test_serial_and_parallel_kernels_give_the_same_bits():
+    # few poses take the serial twins of the parallel kernels (kinematics.PARALLEL_MIN_POSES):
+    # a frame's single pose must come out exactly as the database's batch does
+    from edgemocap.skeleton import kinematics
+
+    skel = standard_skeleton()
+    model = KinematicModel.of(skel)
+    kin = PointKinematics(skel, anchor_points(skel))
+    q = random_poses(np.random.default_rng(11), kinematics.PARALLEL_MIN_POSES)
+    batch_fk = forward_kinematics(model, q)  # parallel
+    batch_pts, batch_jac = kin.positions_and_jacobian(q)
+    for n in (0, 17, kinematics.PARALLEL_MIN_POSES - 1):
+        one = forward_kinematics(model, q[n])  # serial
+        assert np.array_equal(one.bone_end, batch_fk.bone_end[n])
+        assert np.array_equal(one.bone_rotation, batch_fk.bone_rotation[n])
+        pts, jac = kin.positions_and_jacobian(q[n])
+        assert np.array_equal(pts, batch_pts[n]) and np.array_equal(jac, batch_jac[n])

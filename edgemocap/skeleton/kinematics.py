@@ -115,11 +115,31 @@ def _pose_one(q, parents, offsets, axes, dof_index, rot, start, end, axis_world)
             )
 
 
+# Fewer poses than this go to the serial twin of a parallel kernel: waking numba's thread team
+# (a futex wake per parallel region, `_numba.configure_openmp`) costs more than one pose's
+# work. One pose, called in a loop (timeit): `forward_kinematics` 89 -> 5 us, the markers'
+# `PointKinematics.positions` likewise; `Tracker.with_pose` (a written frame's joints and
+# angles) 190 -> 27 us with the angles' layout kept too. A frame makes several such calls
+# (the joints written, twice with the look-ahead; the prediction; the markers' error; the BVH
+# and VMC sinks); tracking the bundled walk, the two settings alternated in one process (10
+# runs each): frames a second x1.005 on one thread, x1.025 pipelined (paired medians), the
+# same output to the bit (JSONL and BVH of a 60-frame recording).
+PARALLEL_MIN_POSES = 64
+
+
 @pjit
 def _forward_kinematics(poses, parents, offsets, axes, dof_index, rot, start, end):
     n_bones = parents.shape[0]
     for n in prange(poses.shape[0]):
         axis_world = np.empty((n_bones, 3, 3))
+        _pose_one(poses[n], parents, offsets, axes, dof_index, rot[n], start[n], end[n],
+                  axis_world)
+
+
+@jit
+def _forward_kinematics_serial(poses, parents, offsets, axes, dof_index, rot, start, end):
+    axis_world = np.empty((parents.shape[0], 3, 3))
+    for n in range(poses.shape[0]):
         _pose_one(poses[n], parents, offsets, axes, dof_index, rot[n], start[n], end[n],
                   axis_world)
 
@@ -201,6 +221,20 @@ def _marker_points(poses, parents, offsets, axes, dof_index, point_bone, point_o
                     axis_world)
 
 
+@jit
+def _marker_points_serial(poses, parents, offsets, axes, dof_index, point_bone, point_offset,
+                          point_blend, ancestors, points, jac, want_jac):
+    n_bones = parents.shape[0]
+    rot = np.empty((n_bones, 3, 3))
+    start = np.empty((n_bones, 3))
+    end = np.empty((n_bones, 3))
+    axis_world = np.empty((n_bones, 3, 3))
+    for n in range(poses.shape[0]):
+        _points_one(poses[n], parents, offsets, axes, dof_index, point_bone, point_offset,
+                    point_blend, ancestors, points[n], jac[n], want_jac, rot, start, end,
+                    axis_world)
+
+
 def _as_poses(poses) -> tuple[np.ndarray, bool]:
     poses = np.asarray(poses, dtype=np.float64)
     single = poses.ndim == 1
@@ -218,8 +252,9 @@ def forward_kinematics(skeleton: Skeleton | KinematicModel, poses) -> FKResult:
     rot = np.empty((n, b, 3, 3))
     start = np.empty((n, b, 3))
     end = np.empty((n, b, 3))
-    _forward_kinematics(poses, model.parents, model.offsets, model.axis_rotations,
-                        model.dof_index, rot, start, end)
+    kernel = _forward_kinematics if n >= PARALLEL_MIN_POSES else _forward_kinematics_serial
+    kernel(poses, model.parents, model.offsets, model.axis_rotations, model.dof_index, rot, start,
+           end)
     if single:
         return FKResult(start[0], end[0], rot[0])
     return FKResult(start, end, rot)
@@ -296,9 +331,9 @@ class PointKinematics:
 
     def _run(self, poses, out, jac, want_jac):
         m = self.model
-        _marker_points(poses, m.parents, m.offsets, m.axis_rotations, m.dof_index,
-                       self.points.bone, self.points.offset, self.points.blend, self.ancestors,
-                       out, jac, want_jac)
+        kernel = _marker_points if poses.shape[0] >= PARALLEL_MIN_POSES else _marker_points_serial
+        kernel(poses, m.parents, m.offsets, m.axis_rotations, m.dof_index, self.points.bone,
+               self.points.offset, self.points.blend, self.ancestors, out, jac, want_jac)
 
 
 def rest_bone_ends(skeleton: Skeleton) -> np.ndarray:
@@ -314,8 +349,10 @@ def warmup() -> None:
     dofs = np.array([[3, 4, 5], [6, 7, 8]], dtype=np.int32)
     poses = np.zeros((2, N_DOF))
     rot = np.empty((2, 2, 3, 3)); start = np.empty((2, 2, 3)); end = np.empty((2, 2, 3))  # noqa: E702
-    _forward_kinematics(poses, parents, offsets, axes, dofs, rot, start, end)
     anc = ancestor_table(parents)
     pts = np.empty((2, 1, 3)); jac = np.empty((2, 1, 3, N_DOF))  # noqa: E702
-    _marker_points(poses, parents, offsets, axes, dofs, np.array([1], dtype=np.int32),
-                   np.zeros((1, 3)), np.array([[0.0, 0.5, 0.0, 0.0, 0.1]]), anc, pts, jac, True)
+    for fk, points in ((_forward_kinematics, _marker_points),
+                       (_forward_kinematics_serial, _marker_points_serial)):
+        fk(poses, parents, offsets, axes, dofs, rot, start, end)
+        points(poses, parents, offsets, axes, dofs, np.array([1], dtype=np.int32),
+               np.zeros((1, 3)), np.array([[0.0, 0.5, 0.0, 0.0, 0.1]]), anc, pts, jac, True)

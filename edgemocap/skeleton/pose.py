@@ -197,21 +197,29 @@ def _metres_per_unit(skeleton: Skeleton) -> float:
     return CMU_METRES_PER_UNIT
 
 
-def angles_by_bone(q: np.ndarray, skeleton: Skeleton) -> dict[str, list[float]]:
+def angle_layout(skeleton: Skeleton) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """What `angles_by_bone` lists, worked out once per skeleton: (bone, the pose-vector index
+    of each of its ASF rotation dofs in ASF order, -1 for one the pose vector holds fixed)."""
+    by_bone: dict[str, dict[str, int]] = {}
+    for i, (bone, dof) in enumerate(POSE_DOFS):
+        if dof in _AXIS:
+            by_bone.setdefault(bone, {})[dof] = i
+    return tuple((bone, tuple(index.get(d, -1) for d in skeleton.dofs[skeleton.index(bone)]
+                              if d in _AXIS))
+                 for bone, index in by_bone.items())
+
+
+def angles_by_bone(q: np.ndarray, skeleton: Skeleton,
+                   layout: tuple | None = None) -> dict[str, list[float]]:
     """{bone: values in degrees in that bone's ASF dof order} for one pose (JSONL `angles`).
 
     Every bone of the pose vector with rotation dofs is listed; a dof of the ASF that the pose
     vector holds fixed is 0. The root lists its rotation only (translation is in `joints`).
+    layout: `angle_layout(skeleton)`, for a caller that makes many (the tracker, per frame).
     """
-    out: dict[str, list[float]] = {}
-    by_bone: dict[str, dict[str, float]] = {}
-    for i, (bone, dof) in enumerate(POSE_DOFS):
-        if dof in _AXIS:
-            by_bone.setdefault(bone, {})[dof] = float(np.degrees(q[i]))
-    for bone, values in by_bone.items():
-        dofs = skeleton.dofs[skeleton.index(bone)]
-        out[bone] = [values.get(d, 0.0) for d in dofs if d in _AXIS]
-    return out
+    degrees = np.degrees(np.asarray(q, dtype=np.float64)).tolist()
+    return {bone: [degrees[i] if i >= 0 else 0.0 for i in index]
+            for bone, index in (layout or angle_layout(skeleton))}
 
 
 def amc_frame_from_pose(q: np.ndarray, skeleton: Skeleton) -> dict[str, list[float]]:
