@@ -247,6 +247,10 @@ def _prepare(p0, p1, radii, axes, rot, trans, fx, fy, cx, cy, width, height,
         box[i, 0], box[i, 1], box[i, 2], box[i, 3] = u0, u1, v0, v1
 
 
+# Parallel over rows, also for the depth check's 160 x 120 image (`edgemocap.depth_check`): a
+# serial twin took a call there 160 -> 87 us (in the frame loop, the bundled walk) but moved
+# the tracker's throughput x1.03 on one thread and x0.95 pipelined (8 alternated runs each,
+# paired medians, session 31): within this box's noise either way, so one kernel.
 @pjit
 def _raster(xn, yn, bg_depth, bg_labels, mat, org, hlen, zmin, box, prim_labels, n_prim,
             depth, labels):

@@ -147,7 +147,11 @@ def _classify_chunk(img, i0, i1, rows, cols, heights, nodes, info, offsets, heig
                     roots, leaves, scale, background, clip, leaf_part, leaf_offsets, twin,
                     with_votes, out, votes, vote_count):
     """Pixels i0:i1, one tree at a time: the chunk's pixels share that tree's hot nodes in cache
-    (measured ~14% faster than all trees per pixel), and out[i0:i1] stays in L1."""
+    (measured ~14% faster than all trees per pixel), and out[i0:i1] stays in L1. Walking 4, 8
+    or 16 pixels in lockstep (their node loads overlapping) was 1.15-1.25x slower, the same
+    output (the bundled walk's frames, session 31): the walk is bound by the features'
+    arithmetic and branches, not by memory latency (this kernel serial 4.98 ms, on two
+    threads 2.51)."""
     n_parts = out.shape[1]
     for i in range(i0, i1):
         for k in range(n_parts):
