@@ -52,7 +52,8 @@ class DepthAIProfile:
     median_filter: str = field(default="KERNEL_7x7", metadata=_limits(choices=DEPTHAI_MEDIAN))
     # subpixel disparity (DepthAI's 3 fractional bits): without it an OAK-D at 640x400 resolves
     # depth at 3 m in 27 cm steps and tracking falls apart (the bundled walk rendered so:
-    # 76 mm MPJPE against 28 mm with it; tests/test_evaluation.py, docs/results.md, "Other depth cameras")
+    # 76 mm MPJPE against 28 mm with it; tests/test_evaluation.py, docs/results.md, "Other depth
+    # cameras")
     subpixel: bool = field(default=True, metadata=_limits())
     left_right_check: bool = field(default=True, metadata=_limits())
     extended_disparity: bool = field(default=False, metadata=_limits())

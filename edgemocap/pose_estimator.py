@@ -30,8 +30,9 @@ side edges 37.6 / 58.9 / 61.4 / 59.2 (6.51 / 8.22 / 8.21 / 8.19 deg; mAP better 
 after 30 frames 37.8 / 64.4 / 66.1 / 59.0. Held out (7 motions x 3 seeds, `edgemocap eval
 --seeds 3`): crossing the room without 78.8 mm, the gate on every tracked frame 93.7 (two walks
 entering the view kept a poor first pose: 02_01 108 -> 271, 16_16 75 -> 194 mm in single
-runs), after 10 frames clear of the edges 78.0; all four scenes with it (docs/results.md) 33.0 / 52.2 /
-78.8 / 63.2 -> 32.6 / 49.6 / 78.0 / 62.1 mm, angles and mAP better in all four too.
+runs), after 10 frames clear of the edges 78.0; all four scenes with it (docs/results.md)
+33.0 / 52.2 / 78.8 / 63.2 -> 32.6 / 49.6 / 78.0 / 62.1 mm, angles and mAP better in all four
+too.
 `marker_gate_max` 6, not 4 as first chosen (before the depth check): in a spinning kick
 (tuning 135_07 turning) five markers go wrong at once as the leg comes up (the raised leg
 labelled arm and shoulder), all five were kept, the pose followed them and was 200-340 mm off
@@ -39,8 +40,8 @@ for ten frames. Tuning, three seeds (deg / mm / %, treadmill / crossing the room
 back start), 4 -> 6: 3.87 / 18.0 / 98.1 -> 3.85 / 17.7 / 98.2, 5.05 / 30.3 / 88.4 -> 5.05 /
 30.3 / 88.5, 4.74 / 27.2 / 95.8 -> 4.65 / 26.0 / 96.1, 5.03 / 28.3 / 95.6 -> 5.02 / 28.0 /
 95.7; no limit at all (15) the same but the back start 27.9 / 95.8; 5 (one seed) half way.
-Held out (three seeds, docs/results.md's history table, ten rows) the same to the last digit: no held-out run has
-five or six far markers at once.
+Held out (three seeds, docs/results.md's history table, ten rows) the same to the last digit:
+no held-out run has five or six far markers at once.
 Re-tried with it, not kept: `marker_gate_m` 0.20 (one seed all four better, 31.6 / 26.2 / 27.8
 -> 30.7 / 25.4 / 26.7 mm crossing the room / turning / back start; three seeds mixed: 17.7 ->
 18.1 treadmill, 26.0 -> 26.9 turning, 30.3 -> 29.7 and 28.0 -> 27.3 the others); 0.15 (one seed,
@@ -132,7 +133,8 @@ shipped before) 1.54 / 7.4 / 99.7, 2.79 / 16.2 / 90.1, 2.17 / 11.2 / 98.5, 2.48 
 2.09 / 10.5 / 98.6, 2.35 / 12.7 / 98.2, 2.34 / 14.3 / 99.4 (every figure of every scene better
 than as shipped before); contacts, 0.16 1.54 / 7.4 / 99.7, 2.75 / 16.1 / 90.5, 2.16 / 11.2 /
 98.5, 2.35 / 12.6 / 98.3, 2.41 / 14.6 / 99.4 (the loss test alone gains crossing the room and
-the back start; the contacts off, the angles everywhere). Held out: docs/results.md, the history table.
+the back start; the contacts off, the angles everywhere). Held out: docs/results.md, the
+history table.
 Those runs took the median over the soles too; over the 15 markers alone, contacts on, 0.16:
 1.54 / 7.4 / 99.7, 2.74 / 16.0 / 90.5, 2.17 / 11.2 / 98.5, 2.36 / 12.6 / 98.3, 2.41 / 14.6 /
 99.4, the same within 0.01 deg / 0.1 mm / 0.1 point: 0.16 serves both.

@@ -346,7 +346,8 @@ class Tracker:
         that the body covers many more pixels, so the grid's spacing on the body and the
         forest's work stay about as on the training camera. An OAK-D at its full 1280x800
         (882 px) gets stride 7: 14.5 against 20.1 ms per frame at stride 4, 31.5 against 31.7 mm
-        on the bundled walk (docs/results.md, "Other depth cameras"); 640x480 and 640x400 cameras keep 4."""
+        on the bundled walk (docs/results.md, "Other depth cameras"); 640x480 and 640x400
+        cameras keep 4."""
         return max(self.options.stride,
                    round(self.options.stride * float(intrinsics.fx) / self.forest.focal_px[0]))
 

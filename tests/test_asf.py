@@ -64,7 +64,8 @@ def test_pose_to_amc_frame_round_trip():
     # write it as a one-frame AMC and read it back
     angles = angles_by_bone(q, skel)
     assert set(angles) >= {"upperback", "lclavicle", "lradius", "lfoot", "rtibia"}
-    assert angles["lclavicle"] == [float(np.degrees(q[dof_index("lclavicle", d)])) for d in ("ry", "rz")]
+    assert angles["lclavicle"] == [float(np.degrees(q[dof_index("lclavicle", d)]))
+                                   for d in ("ry", "rz")]
     assert angles_by_bone(q, skel, angle_layout(skel)) == angles  # the tracker's per-frame form
     lo, hi = pose_limits(skel)
     assert np.all(lo[6:] < hi[6:])

@@ -1,7 +1,7 @@
 """The paper's cross-validation and ablation on one held-out CMU walk (slow: --runslow).
 
-Bounds are loose against the measured figures (docs/eval/results.md: 16_16 MPJPE 4 mm), so a regression in
-any stage (forest, markers, KNN, prior, solver) fails it, noise does not.
+Bounds are loose against the measured figures (docs/eval/results.md: 16_16 MPJPE 4 mm), so a
+regression in any stage (forest, markers, KNN, prior, solver) fails it, noise does not.
 """
 
 import pytest
