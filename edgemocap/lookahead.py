@@ -39,8 +39,9 @@ from __future__ import annotations
 import numpy as np
 
 from edgemocap.frames import PoseResult
+from edgemocap.skeleton.pose import ROOT_TRANSLATION
 
-ANGLES_FROM = 3  # pose DoFs from here on are angles (radians): the root translation comes first
+ANGLES_FROM = ROOT_TRANSLATION.stop  # pose DoFs from here on are angles (radians)
 
 
 def _wrap(d: np.ndarray) -> np.ndarray:
