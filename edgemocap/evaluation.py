@@ -70,10 +70,8 @@ class TruthFedTracker(Tracker):
             parts.probs[on_body, part[on_body]] = 1.0
         return parts
 
-    def _markers_from_parts(self, frame, depth, seg, parts, previous, timings,
-                            predicted_limbs=None, all_limbs=False):
-        obs = super()._markers_from_parts(frame, depth, seg, parts, previous, timings,
-                                          predicted_limbs, all_limbs)
+    def _markers_from_parts(self, frame, depth, seg, *args, **kwargs):
+        obs = super()._markers_from_parts(frame, depth, seg, *args, **kwargs)
         if self.feed != "anchors":
             return obs
         present = np.ones(len(BODY_PARTS), dtype=bool)
@@ -356,9 +354,11 @@ def run_motion(amc: Path, asf: Path, condition: str = "all three terms",
                                                 ("depth_weight", depth_weight))
                if value is not None}
     if tracker is None or feed != "forest" or build != "default" or weights:
-        # the true labels as they are: the limb-side step could only move them off the truth
+        # the true labels as they are: the limb-side and limb-segment steps could only move
+        # them off the truth
         options = TrackerOptions(exclude_motions=(f"cmu/{motion_name}",),
-                                 limb_sides=feed == "forest", **ABLATIONS[condition],
+                                 limb_sides=feed == "forest", limb_segments=feed == "forest",
+                                 **ABLATIONS[condition],
                                  **{k: v for k, v in weights.items() if k != "depth_weight"})
         options = replace(options, depth_term=replace(
             options.depth_term, enabled=depth_term,

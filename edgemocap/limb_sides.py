@@ -101,6 +101,38 @@ def _segment_distance(px, py, pz, a, b):
 
 
 @jit
+def too_weak(probs, i, a, b, min_probability):
+    """True when pixel i's probabilities of parts a and b together are below min_probability
+    (or none): nothing to move."""
+    total = probs[i, a] + probs[i, b]
+    return total < min_probability or total <= 0.0
+
+
+@jit
+def back_project(depth, row, col, fx, fy, cx, cy):
+    """The pixel's camera-frame point (x, y, z)."""
+    z = depth[row, col]
+    return (col - cx) * z / fx, (row - cy) * z / fy, z
+
+
+@jit
+def give_to_nearer(probs, i, a, b, d_a, d_b, margin, reach):
+    """Pixel i's probabilities of parts a and b, both to a when the pixel is clearly nearer a's
+    limb (`d_a + margin < d_b`) and within reach of it, or both to b the other way round; the
+    mass moved (0 when it is near neither or both). Also `limb_segments`'s step."""
+    p_a, p_b = probs[i, a], probs[i, b]
+    if d_a + margin < d_b and d_a < reach:
+        probs[i, a] = p_a + p_b
+        probs[i, b] = 0.0
+        return p_b
+    if d_b + margin < d_a and d_b < reach:
+        probs[i, b] = p_a + p_b
+        probs[i, a] = 0.0
+        return p_a
+    return 0.0
+
+
+@jit
 def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, reach,
             min_probability, left, right):
     moved = 0.0
@@ -109,24 +141,15 @@ def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, r
         px = py = 0.0
         for k in range(n_limbs):
             lk, rk = left[k], right[k]
-            p_left, p_right = probs[i, lk], probs[i, rk]
-            if p_left + p_right < min_probability or p_left + p_right <= 0.0:
+            if too_weak(probs, i, lk, rk, min_probability):
                 continue
             if z < 0.0:
-                z = depth[rows[i], cols[i]]
-                px, py = (cols[i] - cx) * z / fx, (rows[i] - cy) * z / fy
+                px, py, z = back_project(depth, rows[i], cols[i], fx, fy, cx, cy)
             d_left = min(_segment_distance(px, py, z, limbs[k, 0, 0], limbs[k, 0, 1]),
                          _segment_distance(px, py, z, limbs[k, 0, 1], limbs[k, 0, 2]))
             d_right = min(_segment_distance(px, py, z, limbs[k, 1, 0], limbs[k, 1, 1]),
                           _segment_distance(px, py, z, limbs[k, 1, 1], limbs[k, 1, 2]))
-            if d_left + margins[k] < d_right and d_left < reach:
-                probs[i, lk] = p_left + p_right
-                probs[i, rk] = 0.0
-                moved += p_right
-            elif d_right + margins[k] < d_left and d_right < reach:
-                probs[i, rk] = p_left + p_right
-                probs[i, lk] = 0.0
-                moved += p_left
+            moved += give_to_nearer(probs, i, lk, rk, d_left, d_right, margins[k], reach)
     return moved
 
 

@@ -321,6 +321,46 @@ def _limb_rows() -> np.ndarray:
 
 
 _LIMB_ROWS = _limb_rows()
+# rows of `_prediction` after the hands: per side (left, right) the joints of `_JOINT_BONES`
+_JOINTS_FROM = N_PARTS + 4
+# the limbs' joints (`_joint_points`), for the limb segments (`edgemocap.limb_segments`)
+_JOINT_BONES = ("femur", "tibia", "foot", "toes_end", "humerus", "radius", "wrist")
+
+
+def _joint_rows() -> np.ndarray:
+    """(2, 2, 4) rows of `_prediction` along each chain of `limb_segments.CHAINS`, per side."""
+    n = len(_JOINT_BONES)
+    leg = [[_JOINTS_FROM + n * s + k for k in range(4)] for s in range(2)]
+    arm = [[_JOINTS_FROM + n * s + k for k in range(4, 7)] + [_HANDS[side]]
+           for s, side in enumerate("lr")]
+    return np.array([leg, arm])
+
+
+_JOINT_ROWS = _joint_rows()
+
+
+def _joint_points(skeleton: Skeleton) -> PointSet:
+    """The points of `_JOINT_BONES` per side: a bone's start; the toes' end (the foot's
+    where the skeleton has no toes); the wrist's start, or the radius's end without one."""
+    bones, offsets = [], []
+
+    def end_of(bone):
+        b = skeleton.index(bone)
+        bones.append(b)
+        offsets.append(skeleton.lengths[b] * skeleton.directions[b])
+
+    for side in "lr":
+        for name in _JOINT_BONES:
+            if name == "toes_end":
+                end_of(side + ("toes" if side + "toes" in skeleton.names else "foot"))
+            elif name == "wrist" and side + "wrist" not in skeleton.names:
+                end_of(side + "radius")
+            else:
+                bones.append(skeleton.index(side + name))
+                offsets.append(np.zeros(3))
+    return PointSet(np.array(bones, np.int32), np.array(offsets, np.float64))
+
+
 # each part's index on the other side (central parts map to themselves)
 _LATERAL = MIRRORED != np.arange(len(BODY_PARTS))
 
@@ -439,13 +479,14 @@ class PoseEstimator:
                                  self.params.contacts.axes, self._limits)
         self.surface = SurfaceMatcher(skeleton, self.params.depth_term, body_shape)
         # where this frame's markers, soles and limbs should be: the 15 marker anchors, the
-        # 2 sole points and the 2 hands on the last pose, posed once per pose (`_prediction`)
+        # 2 sole points, the 2 hands and the limbs' joints on the last pose, posed once per
+        # pose (`_prediction`)
         anchors, soles = anchor_points(skeleton, marker_offsets), sole_points(skeleton)
         hands = np.array([next(skeleton.index(side + b) for b in _HAND_BONES
                                if side + b in skeleton.names) for side in "lr"], dtype=np.int32)
         hand_ends = skeleton.lengths[hands, None] * skeleton.directions[hands]
         self._prediction_kinematics = PointKinematics(skeleton, PointSet.join(
-            anchors, soles, PointSet(hands, hand_ends)))
+            anchors, soles, PointSet(hands, hand_ends), _joint_points(skeleton)))
         self._predicted = None
 
     def _joint_limits(self):
@@ -503,10 +544,10 @@ class PoseEstimator:
                              init_candidates=init_candidates)
 
     def _prediction(self) -> np.ndarray:
-        """(19, 3) world marker anchors, sole points (left, right) and hands (left, right) on
-        the last tracked pose; posed on first use after each new pose (the tracker's limb
-        sides, then the mirror and side checks and the contacts of `estimate`, read it in one
-        frame). Only while tracking."""
+        """(33, 3) world marker anchors, sole points (left, right), hands (left, right) and
+        the limbs' joints (`_JOINT_ROWS`) on the last tracked pose; posed on first use after
+        each new pose (the tracker's limb sides and segments, then the mirror and side checks
+        and the contacts of `estimate`, read it in one frame). Only while tracking."""
         if self._predicted is None:
             self._predicted = self._prediction_kinematics.positions(self._history[-1])
         return self._predicted
@@ -518,6 +559,14 @@ class PoseEstimator:
         if not self.tracking:
             return None
         return self._prediction()[_LIMB_ROWS]
+
+    def predicted_segments(self) -> np.ndarray | None:
+        """(2, 2, 4, 3) world joints along each chain of `limb_segments.CHAINS` (leg, arm)
+        and side (left, right) on the last tracked pose: hip, knee, ankle, toe end; shoulder,
+        elbow, wrist, hand end. None when not tracking."""
+        if not self.tracking:
+            return None
+        return self._prediction()[_JOINT_ROWS]
 
     def predicted_heading(self) -> float | None:
         """The last tracked pose's heading (radians about +Y; 0 faces the camera, whose side of

@@ -1,6 +1,7 @@
 """The tracker: one depth frame in, one pose out. Wires the stages; does no I/O.
 
-    segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_limb_sides]
+    segment_person -> classify_pixels (forest) -> [smooth_probabilities, assign_limb_sides,
+    assign_limb_segments]
     -> find_markers (mean-shift) -> camera-to-world
     -> PoseEstimator (KNN + local PCA prior + LM) -> [depth check: the pose rendered against
     the depth image, restarted when it disagrees] -> PoseResult (joints in the camera frame)
@@ -68,7 +69,9 @@ class TrackerOptions:
     smooth_labels: average each pixel's part probabilities with its grid neighbours at the same
     depth before mean-shift (`smooth_probabilities`). limb_sides: while tracking, give leg pixels
     (and every left/right part's, when the performer is turned away from the camera)
-    to the side the previous pose puts them on (`edgemocap.limb_sides`). depth_check: check
+    to the side the previous pose puts them on (`edgemocap.limb_sides`). limb_segments: then
+    give a leg or arm pixel clearly nearer one of the previous pose's two segments of that
+    limb (upper, lower) to that segment's part (`edgemocap.limb_segments`). depth_check: check
     each tracked pose against the depth image (`edgemocap.depth_check`). depth_term: fit the
     person's depth points to the body surface in the solve (`edgemocap.depth_term`).
     build_estimate: a tracker given no build estimates the performer's girth from the first
@@ -84,6 +87,7 @@ class TrackerOptions:
     min_person_pixels: int = 1500
     smooth_labels: bool = True
     limb_sides: bool = True
+    limb_segments: bool = True
     # every tracked pose rendered and compared with the depth image; restarted when it
     # disagrees and a restart agrees better (`edgemocap.depth_check`)
     depth_check: DepthCheckParams = DepthCheckParams()
@@ -310,7 +314,7 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, depth_check, depth_term, limb_sides, markers, segmentation
+        from edgemocap import contacts, depth_check, depth_term, limb_segments, limb_sides, markers, segmentation
         from edgemocap import forest as forest_pkg
         from edgemocap.body import render
         from edgemocap.skeleton import kinematics
@@ -321,6 +325,7 @@ class Tracker:
         depth_term.warmup()
         contacts.warmup()
         limb_sides.warmup()
+        limb_segments.warmup()
         segmentation.warmup()
         # the loaded forests' leaf dtype only (the others would cost seconds of a first run)
         tpose = self._tpose_forest or None
@@ -426,15 +431,19 @@ class Tracker:
             self._markers = None
             return Observation(labelled.depth, seg, None, None, None)
         limbs = self.estimator.predicted_limbs() if self.options.limb_sides else None
+        joints = self.estimator.predicted_segments() if self.options.limb_segments else None
         all_limbs = False
+        camera_from_world = invert_rigid(seg.world_from_camera)
         if limbs is not None:  # world -> this frame's camera
             from edgemocap.limb_sides import turned_away
 
-            limbs = transform_points(invert_rigid(seg.world_from_camera), limbs)
+            limbs = transform_points(camera_from_world, limbs)
             all_limbs = turned_away(self.estimator.predicted_heading())
+        if joints is not None:
+            joints = transform_points(camera_from_world, joints)
         obs = self._markers_from_parts(labelled.frame, labelled.depth, seg, labelled.parts,
                                        self._markers, timings, predicted_limbs=limbs,
-                                       all_limbs=all_limbs)
+                                       all_limbs=all_limbs, predicted_joints=joints)
         self._markers = obs.markers_camera
         return obs
 
@@ -469,16 +478,22 @@ class Tracker:
         return self._markers_from_parts(frame, depth, seg, parts, previous, timings)
 
     def _markers_from_parts(self, frame, depth, seg, parts, previous, timings,
-                            predicted_limbs=None, all_limbs: bool = False) -> Observation:
+                            predicted_limbs=None, all_limbs: bool = False,
+                            predicted_joints=None) -> Observation:
         """predicted_limbs: (6, 2, 3, 3) camera-frame limb points of the previous pose, or None;
         all_limbs: relabel every left/right part, not only the legs (`edgemocap.limb_sides`,
-        `EVERY_FRAME`). The limb sides count as forest time."""
+        `EVERY_FRAME`); predicted_joints: (2, 2, 4, 3) camera-frame joints along the legs and
+        arms of the previous pose, or None (`edgemocap.limb_segments`, after the sides). Both
+        count as forest time."""
+        from edgemocap.limb_segments import assign_limb_segments
         from edgemocap.limb_sides import assign_limb_sides
         from edgemocap.markers import find_markers
 
         t1 = time.perf_counter()
         if predicted_limbs is not None:
             assign_limb_sides(parts, depth, frame.intrinsics, predicted_limbs, all_limbs)
+        if predicted_joints is not None:
+            assign_limb_segments(parts, depth, frame.intrinsics, predicted_joints)
         t2 = time.perf_counter()
         timings["forest"] = timings.get("forest", 0.0) + (t2 - t1) * 1e3
         # without a floor in view the legs are often cut off: weak lower-leg modes are dropped

@@ -214,14 +214,18 @@ def test_arms_labelled_wrong_side_on_are_restarted_without_their_markers(monkeyp
     points, weight 1080, up to 10 rounds, smoothness 8, prior 10, markers 0.5) holds the arm by
     itself (with the first four restarts only 13 mm; 18 at depth weight 480 and markers 1.25,
     26 at prior 20 too, 30 at smoothness 1 too, 33 with 5 rounds of 3), which the last run
-    checks. The case needs the CMU motion (../shared/mocap)."""
+    checks. The early configuration runs without the limb segments (`edgemocap.limb_segments`),
+    which also hold the arm: with them, 74 mm with the fifth restart, 70 without (without them
+105 and 404 mm, four restarts kept); as shipped, with them, 16 mm (13 before them). The case
+    needs the CMU motion (../shared/mocap)."""
     amc = require_shared(CMU / "127" / "127_31.amc")
     asf = require_shared(CMU / "127" / "127.asf")
     scene = prepare_motion(amc, asf, fps=30.0, max_frames=120)  # framed as eval frames it
     scene = replace(scene, camera=frame_camera(scene, min_depth=2.6))
     frames = list(islice(render_scene(scene, "kinect", room_around(scene), seed=0), 60))
     shipped = TrackerOptions(exclude_motions=("cmu/127/127_31.amc",))
-    sparse = early_options(replace(shipped, depth_term=sparse_depth_term(240)))
+    sparse = early_options(replace(shipped, depth_term=sparse_depth_term(240),
+                                   limb_segments=False))
 
     def run(options=sparse):
         tracker = Tracker.load(options=options, skeleton=scene.skeleton)

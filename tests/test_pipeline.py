@@ -315,14 +315,61 @@ def _lower_leg_side_accuracy(tracker, walk_scene, walk_frames):
 
 
 def test_tracked_legs_give_lower_leg_pixels_their_side(tracker, walk_scene, walk_frames):
-    with_sides = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
-    tracker.options = replace(tracker.options, limb_sides=False)
+    # the sides alone: the limb segments' step moves probability between a side's two leg
+    # parts, which can change which side's lower leg is larger
+    shipped = tracker.options
+    tracker.options = replace(shipped, limb_segments=False)
     try:
+        with_sides = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
+        tracker.options = replace(shipped, limb_sides=False, limb_segments=False)
         forest_only = _lower_leg_side_accuracy(tracker, walk_scene, walk_frames)
     finally:
-        tracker.options = replace(tracker.options, limb_sides=True)
+        tracker.options = shipped
     print(f"lower-leg pixels on the right side: {forest_only:.3f} -> {with_sides:.3f}")
     assert with_sides > forest_only + 0.03
+
+
+def _leg_segment_accuracy(tracker, scene, frames):
+    """Share of the true upper- and lower-leg pixels whose larger probability of their side's
+    two leg parts is the right one."""
+    from edgemocap.frames import PART_INDEX
+
+    segments = np.array([[PART_INDEX[f"{s}_upper_leg"], PART_INDEX[f"{s}_lower_leg"]]
+                         for s in "lr"])
+    tracker.reset()
+    right = total = 0
+    for i, (depth, labels, _truth, t) in enumerate(frames):
+        tracker.process(DepthFrame(depth, scene.camera.intrinsics, i, t))
+        parts = tracker.last_observation.parts  # labelled before this frame was posed
+        if parts is None or i == 0:
+            continue
+        true_part = labels[parts.rows, parts.cols].astype(int) - 1
+        for pair in segments:
+            on_leg = np.flatnonzero(np.isin(true_part, pair))
+            guess = pair[np.argmax(parts.probs[on_leg][:, pair], axis=1)]
+            right += int(np.sum(guess == true_part[on_leg]))
+            total += on_leg.size
+    return right / total
+
+
+def test_tracked_legs_give_thigh_and_shin_pixels_their_part(tracker):
+    """The bundled walk turning in place at 90 deg/s (the forest's knee boundary wanders most
+    seen from the side; facing the camera it is right for 96-97% of the leg pixels either way).
+    Measured: 91.7% -> 95.9% of the leg pixels on the right segment."""
+    from edgemocap.evaluation import turning
+
+    scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=86)
+    scene = turning(replace(scene, camera=frame_camera(scene)), 90.0)
+    frames = list(render_scene(scene, "kinect", seed=3))
+    with_segments = _leg_segment_accuracy(tracker, scene, frames)
+    shipped = tracker.options
+    tracker.options = replace(shipped, limb_segments=False)
+    try:
+        forest_only = _leg_segment_accuracy(tracker, scene, frames)
+    finally:
+        tracker.options = shipped
+    print(f"leg pixels given the right segment: {forest_only:.3f} -> {with_segments:.3f}")
+    assert with_segments > forest_only + 0.02
 
 
 def test_an_oak_recording_renders_and_tracks_from_the_command_line(tmp_path):

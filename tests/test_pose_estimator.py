@@ -294,6 +294,32 @@ def test_predicted_limbs_run_through_the_solver_points_of_the_last_pose(setup):
     assert np.isfinite(est.predicted_heading())
 
 
+def test_predicted_segments_run_through_the_limbs_joints_of_the_last_pose(setup):
+    """`predicted_segments`: per leg hip, knee, ankle and the toes' end; per arm shoulder,
+    elbow, wrist and the hand point of `predicted_limbs`."""
+    from edgemocap.limb_segments import CHAINS
+    from edgemocap.limb_sides import LIMBS
+    from edgemocap.skeleton.kinematics import forward_kinematics
+
+    sk, db_poses, truth, anchors = setup
+    est = PoseEstimator(sk, db_poses)
+    assert est.predicted_segments() is None
+    for a in anchors[:3]:
+        est.estimate(Markers(a, np.ones(15, bool), np.ones(15)))
+    joints = est.predicted_segments()
+    assert joints.shape == (len(CHAINS), 2, 4, 3)
+    fk = forward_kinematics(sk, est._history[-1])
+    start, end = fk.bone_start.reshape(-1, 3), fk.bone_end.reshape(-1, 3)
+    for s, side in enumerate("lr"):
+        leg = [start[sk.index(side + b)] for b in ("femur", "tibia", "foot")]
+        np.testing.assert_allclose(joints[0, s], leg + [end[sk.index(side + "toes")]],
+                                   atol=1e-9)
+        arm = [start[sk.index(side + b)] for b in ("humerus", "radius", "wrist")]
+        np.testing.assert_allclose(joints[1, s, :3], arm, atol=1e-9)
+    hands = est.predicted_limbs()[LIMBS.index("lower_arm"), :, 2]
+    np.testing.assert_allclose(joints[1, :, 3], hands, atol=1e-9)
+
+
 def test_far_markers_are_left_out_only_when_few():
     from edgemocap.pose_estimator import drop_far_markers
 

@@ -11,10 +11,11 @@ overall and by view: the performer facing the camera (within 45 deg), side-on, o
 side right ("either side": a left part taken for its right twin counts): in depth front and
 back look alike, so side-on and behind is where the forest's left and right fail.
 The labels are the tracker's (forest, then `smooth_probabilities`); --no-smooth gives the
-forest's own; --tracked those of a tracked stream (then also `limb_sides`).
+forest's own; --tracked those of a tracked stream (then also `limb_sides` and
+`limb_segments`).
 Usage: python tools/eval_forest.py [--forest F] [--frames N] [--mocap DIR] [--tpose]
        [--motions heldout|tuning] [--no-smooth] [--cut-legs] [--at-edge]
-       [--tracked [--no-limb-sides]]
+       [--tracked [--no-limb-sides] [--no-limb-segments]]
        [--true-labels [--no-votes]]
        [--camera kinect|xtion|oak-d|oak-d-lite] [--noise kinect|stereo|...]
 """
@@ -101,6 +102,9 @@ def main(argv=None):
                          "stages alone, 10 fps")
     ap.add_argument("--no-limb-sides", action="store_true",
                     help="with --tracked: without the limb sides (TrackerOptions.limb_sides off)")
+    ap.add_argument("--no-limb-segments", action="store_true",
+                    help="with --tracked: without the limb segments (TrackerOptions."
+                         "limb_segments off)")
     ap.add_argument("--true-labels", action="store_true",
                     help="markers from the rendered labels (one-hot, same pixels, same "
                          "mean-shift, the forest's votes where the pixel's trees vote for its "
@@ -110,7 +114,8 @@ def main(argv=None):
                     help="with --true-labels: surface modes pushed back, without votes")
     add_render_camera_arguments(ap)
     args = ap.parse_args(argv)
-    options = TrackerOptions(smooth_labels=not args.no_smooth, limb_sides=not args.no_limb_sides)
+    options = TrackerOptions(smooth_labels=not args.no_smooth, limb_sides=not args.no_limb_sides,
+                             limb_segments=not args.no_limb_segments)
     tracker = Tracker.load(forest_path=args.forest, options=options)
     tracker.warmup()
     correct = total = 0
