@@ -314,7 +314,15 @@ class Tracker:
 
     def warmup(self) -> None:
         """Compile every kernel before a camera opens (numba caches it on disk)."""
-        from edgemocap import contacts, depth_check, depth_term, limb_segments, limb_sides, markers, segmentation
+        from edgemocap import (
+            contacts,
+            depth_check,
+            depth_term,
+            limb_segments,
+            limb_sides,
+            markers,
+            segmentation,
+        )
         from edgemocap import forest as forest_pkg
         from edgemocap.body import render
         from edgemocap.skeleton import kinematics
