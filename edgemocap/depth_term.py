@@ -8,14 +8,15 @@ The depth term adds to the solver's energy (`edgemocap.solver`, `SurfacePoints`)
     E_depth(q) = (lambda_depth / D) sum_j log(1 + (n_j . (s_j(q) - p_j))^2 / (2 sigma_d^2))
 
 over D depth points p_j of the person (an even spread over the segmentation mask), each matched
-to the nearest point s_j of the body model's surface (`edgemocap.body.model`) at the pose the
-markers gave, n_j the surface normal there: point-to-plane ICP, the point free to slide along
-the surface. A match is a point fixed on its bone, so s_j(q) moves with the pose as a marker
-anchor does and the solver's Jacobian serves it; after a solve the points are matched again at
-the new pose (`rounds`). The Lorentzian keeps a depth point the model does not explain (a wrong
-segmentation, a loose sleeve) from pulling hard. Matches farther than `max_distance_m` from the
-surface are left out: the markers, the prior and the depth check (`edgemocap.depth_check`) put
-the body near its pixels; ICP only refines.
+to the point s_j of the body model's surface (`edgemocap.body.model`) where the camera's ray
+through p_j enters it, at the pose the markers gave (or, with no entry near p_j, the nearest
+surface point; "Along the camera's ray" below), n_j the surface normal there: point-to-plane
+ICP, the point free to slide along the surface. A match is a point fixed on its bone, so
+s_j(q) moves with the pose as a marker anchor does and the solver's Jacobian serves it; after a
+solve the points are matched again at the new pose (`rounds`). The Lorentzian keeps a depth
+point the model does not explain (a wrong segmentation, a loose sleeve) from pulling hard.
+Matches farther than `max_distance_m` from the surface are left out: the markers, the prior
+and the depth check (`edgemocap.depth_check`) put the body near its pixels; ICP only refines.
 
 The body model is the actor's skeleton with the build calibration measured (`BodyModel`,
 `edgemocap.calibration.build`; without an actor file, or one without radii, the model's
@@ -162,11 +163,51 @@ right elbow 3.24 -> 2.58, head yaw 8.08 -> 7.45). (Commands: `edgemocap eval --e
 crossval --frames 120 --seeds 3 --motions [tuning] [scene] --depth-weight W --markers-weight W`
 (`--prior-weight`, `--smoothness-weight`); run then through a scratch wrapper setting the
 same fields.)
+
+Along the camera's ray. A depth camera's noise moves a point along its ray, not along the
+surface normal. Matched to the nearest surface point (radially from the primitive's axis, as
+first built), a point pushed into a small curved primitive lands on another side of it, or on
+another primitive, while one pushed out lands near where it came from: on average the data
+look outside the body (the bundled walk's frame, points moved 15 mm along their rays either
+way: -6.5 mm, tests/test_depth_term.py), and the fit swells the body towards the camera. The
+feet, the smallest primitives, seen end on, took it as pitch. Held out, noise seed 0, the
+signed error of the feet's pitch (lfoot.rx / rfoot.rx, deg, toes up < 0) was -1.70 / -1.79 on
+02_01, -1.63 / -2.24 on 16_16, -1.62 / -2.65 on 16_08, -1.35 / -1.47 on 16_02; the same with
+perfect markers (`--feed anchors`: -2.15 / -1.83, -1.40 / -1.87, -2.45 / -2.34, -1.34 /
+-1.37), and with them but without the prior (IK: -1.95 / -1.32 on 02_01, -1.59 / -2.74 on
+16_08, -1.37 / -1.35 on 16_02); gone without the depth term (IK, perfect markers: -0.49 ..
++0.07) or without the sensor's Gaussian noise (-0.13 .. +0.29; its holes alone: the same),
+so the depth term's matching. The floor's cut (points within `floor_margin_m` of the floor are
+the floor's, so the noise decides which of a foot's lowest points are kept) added a little
+(margin 2 / 5 / 8 cm: 02_01 -1.60 / -1.81, -1.95 / -1.32, -1.83 / -1.68; 16_02 -1.02 / -1.13,
+-1.37 / -1.35, -3.38 / -4.21); matches left out below 6 or 8 cm, or where the ray grazes the
+surface, did not help. In one frame (held out 16_02) the depth energy over the feet's pitch
+had its minimum 0.85-1.05 deg toes up with the noise and at the truth without it; left out,
+the points on the toes' end cap (the data there 4-7 mm outside on average) took it to -0.3 ..
++0.15.
+Now a point is matched where the camera's ray through it first enters a primitive within
+`ray_gate_m` of it (`_first_entry`: the surface a camera would see there), and only without
+such an entry to the nearest surface point: at the pose a frame was rendered from, a point
+moved along its ray lands on the surface point it came from, its residual as far one way as
+the other (tests/test_depth_term.py). Tuning, treadmill, one noise seed, deg / MPJPE mm /
+mAP@10cm % (`edgemocap eval --experiment crossval --frames 120 --motions [tuning]`): matched
+from the axes 1.31 / 6.55 / 99.89 (markers only: 7.06 / 23.2; markers + prior 1.51 / 7.6);
+along the ray, the primitive the axes' match chose, no gate 1.18 / 6.02 / 99.67 (markers only
+4.12 / 12.4, markers + prior 1.20 / 5.9; every motion better but 127_31, 12.4 -> 24.4 mm,
+started with the legs wrong), gate 3 cm 1.15 / 5.51 / 99.86; the first entry of any
+primitive, gate 3 cm 1.08 / 5.01 / 99.66 (13 of 14 motions better again, 127_31 22 mm: its
+first frames again), gate 2 cm 1.05 / 4.29 / 99.87, every motion better than from the axes
+(127_31 7.5 mm), shipped; three seeds 1.08 / 4.58 / 99.84. With perfect markers and no prior
+the held-out feet's pitch error is halved (02_01 -0.71 / -0.55, 16_08 -0.70 / -1.47, 16_02
+-0.90 / -0.94; the primitive the axes chose, no gate). A match costs about 1.8x (960 points,
+0.24 against 0.135 ms: `_camera_in_primitives` works out the camera in each primitive's frame
+once, and the radial search is skipped where the ray finds an entry).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -189,7 +230,10 @@ class DepthTermParams:
     solves, and IK without the prior, keep the solver's `max_iterations`); stop_converged:
     end the rounds early once a round's solve converges at its first linearisation (the pose
     barely moved, so the next match would be the same: `rounds` is then a cap; with the
-    prior on: IK, the ablation without it, runs every round)."""
+    prior on: IK, the ablation without it, runs every round); ray_gate_m: a point is matched
+    where its camera ray enters the nearest primitive when that is within this distance of it,
+    else from the primitive's axis as before (0: always from the axis; module doc, "along the
+    camera's ray")."""
 
     enabled: bool = True
     n_points: int = 960
@@ -200,6 +244,7 @@ class DepthTermParams:
     iterations: int = 2
     markers_iterations: int = 1
     stop_converged: bool = True
+    ray_gate_m: float = 0.02
 
     def __post_init__(self):
         if min(self.n_points, self.rounds, self.iterations, self.markers_iterations) < 1:
@@ -209,6 +254,16 @@ class DepthTermParams:
             raise ConfigError("depth_term.weight must be >= 0")
         if self.sigma_m <= 0 or self.max_distance_m <= 0:
             raise ConfigError("depth_term.sigma_m and max_distance_m must be > 0")
+        if not self.ray_gate_m >= 0:
+            raise ConfigError("depth_term.ray_gate_m must be >= 0")
+
+
+class DepthPoints(NamedTuple):
+    """The person's depth points of one frame for the depth term: points (D, 3) and the camera
+    centre (3,) they were seen from, both in the world frame."""
+
+    points: np.ndarray
+    camera: np.ndarray
 
 
 @jit
@@ -306,12 +361,97 @@ def _ray_distance(points, j, p0, axes, table, i):
 
 
 @jit
-def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone_of, nearest,
-                   bones, offsets, targets, normals):
+def _camera_in_primitives(camera, p0, axes):
+    """(n_prims, 3) the camera's centre in each primitive's (u, v, w) frame from its p0: worked
+    out once a match, so a point's ray costs its own coordinates only (`_camera_ray_hit`)."""
+    n_prims = p0.shape[0]
+    out = np.empty((n_prims, 3))
+    for i in range(n_prims):
+        for a in range(3):
+            out[i, a] = (axes[i, a, 0] * (camera[0] - p0[i, 0]) + axes[i, a, 1]
+                         * (camera[1] - p0[i, 1]) + axes[i, a, 2] * (camera[2] - p0[i, 2]))
+    return out
+
+
+@jit
+def _camera_ray_hit(y0, y1, y2, camera_uvw, table, i):
+    """Where the camera's ray through a point first enters primitive i: (lam, su, sv, sw), lam
+    the ray's parameter there (0 at the camera, 1 at the point; inf: the ray misses) and (su,
+    sv, sw) the surface point, both the point (y0, y1, y2) and the surface point in the
+    primitive's (u, v, w) frame from its p0 (camera_uvw: `_camera_in_primitives`). Scaled by
+    its radii (u / ru, v / rv, w / rc) the primitive is a capsule of radius 1 whose axis runs
+    from 0 to length / rc along w: the entry is the least root over its cylinder and its two
+    end spheres."""
+    ru = 1.0 / np.sqrt(table[_INV_U2, i])
+    rv = 1.0 / np.sqrt(table[_INV_V2, i])
+    rc = 1.0 / np.sqrt(table[_INV_W2, i])
+    top = table[_LENGTH, i] / rc
+    c0, c1, c2 = camera_uvw[i, 0] / ru, camera_uvw[i, 1] / rv, camera_uvw[i, 2] / rc
+    d0, d1, d2 = y0 / ru - c0, y1 / rv - c1, y2 / rc - c2
+    lam = np.inf
+    a = d0 * d0 + d1 * d1
+    if a > 1e-18:  # the cylinder, entered between the end spheres' centres
+        b = c0 * d0 + c1 * d1
+        disc = b * b - a * (c0 * c0 + c1 * c1 - 1.0)
+        if disc >= 0.0:
+            root = (-b - np.sqrt(disc)) / a
+            if 0.0 <= c2 + root * d2 <= top:
+                lam = root
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    for centre in (0.0, top):  # an end sphere, entered beyond its end of the cylinder
+        e2 = c2 - centre
+        b = c0 * d0 + c1 * d1 + e2 * d2
+        disc = b * b - dd * (c0 * c0 + c1 * c1 + e2 * e2 - 1.0)
+        if disc >= 0.0:
+            root = (-b - np.sqrt(disc)) / dd
+            z = c2 + root * d2
+            if root < lam and ((centre == 0.0 and z <= 0.0) or (centre > 0.0 and z >= top)):
+                lam = root
+    if lam == np.inf:
+        return lam, 0.0, 0.0, 0.0
+    return lam, (c0 + lam * d0) * ru, (c1 + lam * d1) * rv, (c2 + lam * d2) * rc
+
+
+@jit
+def _first_entry(points, j, camera, camera_uvw, p0, axes, table, d2, ray_gate):
+    """The camera's ray through point j: where it first enters a primitive within ray_gate of
+    the point (|lam - 1| times the camera's distance), as (primitive, su, sv, sw) in that
+    primitive's frame from its p0 (`_camera_ray_hit`); (-1, 0, 0, 0) if it enters none there.
+    d2: the point's squared distances to the primitives' bounding-sphere centres. Only a
+    primitive whose axis the point is within its larger radius + ray_gate of can have such an
+    entry, so the others are not tried."""
+    seen = np.sqrt((points[j, 0] - camera[0]) ** 2 + (points[j, 1] - camera[1]) ** 2
+                   + (points[j, 2] - camera[2]) ** 2)
+    first = np.inf
+    found, su, sv, sw = -1, 0.0, 0.0, 0.0
+    for k in range(p0.shape[0]):
+        if d2[k] > (table[_BOUND, k] + ray_gate) ** 2:
+            continue
+        y0 = y1 = y2 = 0.0
+        for a in range(3):
+            y0 += axes[k, 0, a] * (points[j, a] - p0[k, a])
+            y1 += axes[k, 1, a] * (points[j, a] - p0[k, a])
+            y2 += axes[k, 2, a] * (points[j, a] - p0[k, a])
+        along = y2 - min(max(y2, 0.0), table[_LENGTH, k])
+        reach = table[_BOUND, k] - 0.5 * table[_LENGTH, k] + ray_gate  # larger radius + gate
+        if y0 * y0 + y1 * y1 + along * along > reach * reach:
+            continue
+        lam, hu, hv, hw = _camera_ray_hit(y0, y1, y2, camera_uvw, table, k)
+        if lam < first and abs(lam - 1.0) * seen <= ray_gate:
+            first, found, su, sv, sw = lam, k, hu, hv, hw
+    return found, su, sv, sw
+
+
+@jit
+def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, camera, ray_gate,
+                   bone_of, nearest, bones, offsets, targets, normals):
     """Each point's nearest primitive surface point (the distance approximated along the ray
     from the capsule's axis, `_from_axis`): its bone, its rest-frame offset from the bone
     start, the unit normal there (world). The n points within max_distance are written to the
     first n rows of bones, offsets, targets (the point itself) and normals, in order; returns n.
+    With ray_gate > 0 the surface point is instead where the camera's ray through the point
+    (from `camera`, in the points' frame) first enters a primitive within ray_gate of the
+    point, when one does (`DepthTermParams.ray_gate_m`): the surface a camera would see there.
 
     A primitive lies within its bounding sphere (centre the axis' midpoint, radius half its
     length + its larger radius), so a point at distance d from that sphere is at least d from
@@ -325,37 +465,47 @@ def _match_surface(points, p0, p1, radii, axes, t_p0, t_axes, max_distance, bone
     cx, cy, cz, bound = table[_CENTRE], table[_CENTRE + 1], table[_CENTRE + 2], table[_BOUND]
     reach2 = (bound + max_distance) ** 2  # the sphere tests below without a sqrt
     d2 = np.empty(n_prims)  # one point's squared distances to the centres
+    camera_uvw = _camera_in_primitives(camera, p0, axes) if ray_gate > 0.0 else np.zeros((1, 3))
     last = 0
     n_kept = 0
     for j in range(points.shape[0]):
         x, y, z = points[j, 0], points[j, 1], points[j, 2]
         for i in range(n_prims):  # branch-free: the compiler vectorises it
             d2[i] = (x - cx[i]) ** 2 + (y - cy[i]) ** 2 + (z - cz[i]) ** 2
-        best = np.inf
-        best_i = -1
-        if nearest[j] >= 0:
-            last = nearest[j]
-        for n in range(n_prims):
-            i = last if n == 0 else (n - 1 if n <= last else n)  # `last` first, then in order
-            # |x - c| - bound > best <=> |x - c|^2 > (best + bound)^2, both sides >= 0
-            if d2[i] > reach2[i] or d2[i] > (best + bound[i]) ** 2:
+        i = -1
+        if ray_gate > 0.0:  # the visible surface on the camera's ray (module doc)
+            i, su, sv, sw = _first_entry(points, j, camera, camera_uvw, p0, axes, table, d2,
+                                         ray_gate)
+        if i >= 0:
+            nearest[j] = last = i
+            t = min(max(sw, 0.0), table[_LENGTH, i])
+            du, dv, dw = su, sv, sw - t  # from the axis, as `_from_axis` gives them
+        else:  # the nearest surface point, found along the ray from the axis
+            best = np.inf
+            best_i = -1
+            if nearest[j] >= 0:
+                last = nearest[j]
+            for n in range(n_prims):
+                i = last if n == 0 else (n - 1 if n <= last else n)  # `last` first, then in order
+                # |x - c| - bound > best <=> |x - c|^2 > (best + bound)^2, both sides >= 0
+                if d2[i] > reach2[i] or d2[i] > (best + bound[i]) ** 2:
+                    continue
+                dist = _ray_distance(points, j, p0, axes, table, i)
+                if dist < best or (dist == best and i < best_i):
+                    best = dist
+                    best_i = i
+            nearest[j] = best_i
+            if best_i >= 0:
+                last = best_i
+            if best_i < 0 or best > max_distance:
                 continue
-            dist = _ray_distance(points, j, p0, axes, table, i)
-            if dist < best or (dist == best and i < best_i):
-                best = dist
-                best_i = i
-        nearest[j] = best_i
-        if best_i >= 0:
-            last = best_i
-        if best_i < 0 or best > max_distance:
-            continue
-        i = best_i
+            i = best_i
+            du, dv, dw, t, rho2 = _from_axis(points, j, p0, axes, table, i)
+            rho = np.sqrt(rho2)
+            # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
+            su, sv, sw = du / rho, dv / rho, t + dw / rho
         m = n_kept
         n_kept += 1
-        du, dv, dw, t, rho2 = _from_axis(points, j, p0, axes, table, i)
-        rho = np.sqrt(rho2)
-        # the surface point on the ray from the axis, in the primitive's (u, v, w) frame
-        su, sv, sw = du / rho, dv / rho, t + dw / rho
         nu, nv, nw = du * table[_INV_U2, i], dv * table[_INV_V2, i], dw * table[_INV_W2, i]
         nn = np.sqrt(nu * nu + nv * nv + nw * nw)
         nu, nv, nw = nu / nn, nv / nn, nw / nn
@@ -380,11 +530,14 @@ class SurfaceMatcher:
         self.body = BodyModel(skeleton, shape)
 
     def match(self, pose: np.ndarray, points: np.ndarray,
-              nearest: np.ndarray | None = None) -> SurfacePoints:
+              nearest: np.ndarray | None = None,
+              camera: np.ndarray | None = None) -> SurfacePoints:
         """The `SurfacePoints` of depth points (D, 3) on the surface at `pose` (36,), both in
         the same frame; points far from the surface are left out. nearest: (D,) int32, each
         point's primitive in the previous match of the same points (-1 unknown), updated in
-        place: the next round's match then tries it first (the same matches, found sooner)."""
+        place: the next round's match then tries it first (the same matches, found sooner).
+        camera: (3,) the camera centre the points were seen from, in their frame: each point
+        is then matched along its ray (`DepthTermParams.ray_gate_m`); None: from the axes."""
         prims = self.body.primitives(pose)
         t = self.body.templates
         points = np.ascontiguousarray(points, dtype=np.float64)
@@ -393,9 +546,11 @@ class SurfaceMatcher:
         offsets, targets, normals = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         if nearest is None:
             nearest = np.full(n, -1, np.int32)
+        gate = self.params.ray_gate_m if camera is not None else 0.0
+        camera = np.zeros(3) if camera is None else np.asarray(camera, dtype=np.float64)
         n_kept = _match_surface(points, prims.p0, prims.p1, prims.radii, prims.axes, t.p0,
-                                t.axes, self.params.max_distance_m, t.bone, nearest, bones,
-                                offsets, targets, normals)
+                                t.axes, self.params.max_distance_m, camera, gate, t.bone,
+                                nearest, bones, offsets, targets, normals)
         return SurfacePoints(bones[:n_kept], offsets[:n_kept], targets[:n_kept],
                              normals[:n_kept], self.params.weight / max(n_kept, 1),
                              self.params.sigma_m)
@@ -409,6 +564,7 @@ def warmup() -> None:
     axes = np.eye(3)[None].copy()
     one = np.zeros((1, 3))
     _match_surface(np.array([[0.1, 0.0, 0.5]]), one, np.array([[0.0, 0.0, 1.0]]),
-                   np.full((1, 2), 0.05), axes, one, axes, 0.15, np.zeros(1, np.int32),
+                   np.full((1, 2), 0.05), axes, one, axes, 0.15, np.zeros(3), 0.03,
+                   np.zeros(1, np.int32),
                    np.full(1, -1, np.int32), np.zeros(1, np.int32), np.zeros((1, 3)),
                    np.zeros((1, 3)), np.zeros((1, 3)))

@@ -151,7 +151,7 @@ import numpy as np
 from edgemocap import knn as knn_mod
 from edgemocap import prior as prior_mod
 from edgemocap.contacts import ContactParams, foot_contacts
-from edgemocap.depth_term import DepthTermParams, SurfaceMatcher
+from edgemocap.depth_term import DepthPoints, DepthTermParams, SurfaceMatcher
 from edgemocap.frames import BODY_PARTS, N_PARTS, PART_INDEX, Markers
 from edgemocap.markerset import LOWER_LEGS_EXCHANGED, MIRRORED, anchor_points, sole_points
 from edgemocap.prior import fit_local_model, heading, transform_root
@@ -531,7 +531,7 @@ class PoseEstimator:
         self._last_pose = np.array(state.last_pose, dtype=np.float64)
 
     def restart(self, markers: Markers, swapped: bool = False,
-                depth_points: np.ndarray | None = None,
+                depth_points: DepthPoints | None = None,
                 init_candidates: int | None = None) -> EstimateResult:
         """Forget the history and initialise from `markers`, as labelled or with every
         left/right pair swapped (`swapped`), without the mirror choice of `estimate`'s
@@ -581,7 +581,7 @@ class PoseEstimator:
 
     def estimate(self, markers: Markers, floor_points: np.ndarray | None = None,
                  frames_in_view: int = 0, choose_mirror: bool = True,
-                 depth_points: np.ndarray | None = None,
+                 depth_points: DepthPoints | None = None,
                  init_candidates: int | None = None) -> EstimateResult:
         """The world pose for one frame of world-frame markers. floor_points: the person's
         lowest world points (`contacts.low_points`), for the floor contacts while tracking.
@@ -589,10 +589,10 @@ class PoseEstimator:
         of the image's side edges (`Tracker`; the far-marker gate waits for
         `marker_gate_in_view`). choose_mirror: on initialisation, search the swapped markers
         too (`init_mirror_ratio`); False takes them as given (`restart`). depth_points: the
-        person's world points (`depth_term.person_points`), fitted to the body surface after
-        the markers' solve when `EstimatorParams.depth_term` is enabled. init_candidates: on
-        initialisation, this many database matches as first poses instead of
-        `EstimatorParams.init_candidates`."""
+        person's world points (`depth_term.person_points`) with the camera's centre
+        (`DepthPoints`), fitted to the body surface after the markers' solve when
+        `EstimatorParams.depth_term` is enabled. init_candidates: on initialisation, this many
+        database matches as first poses instead of `EstimatorParams.init_candidates`."""
         p = self.params
         positions = np.asarray(markers.positions, dtype=np.float64)
         present = np.asarray(markers.present, dtype=bool) & np.isfinite(positions).all(axis=1)
@@ -672,9 +672,12 @@ class PoseEstimator:
             present = np.concatenate([present, on_floor])
         observed = _turned(positions - origin, c, s)
         term = p.depth_term
-        local_points = None
-        if term.enabled and depth_points is not None and len(depth_points):
-            local_points = _turned(np.asarray(depth_points, dtype=np.float64) - origin, c, s)
+        local_points = local_camera = None
+        if term.enabled and depth_points is not None and len(depth_points.points):
+            local_points = _turned(np.asarray(depth_points.points, dtype=np.float64) - origin,
+                                   c, s)
+            local_camera = _turned(np.asarray(depth_points.camera, dtype=np.float64) - origin,
+                                   c, s)
         rounds = term.rounds if local_points is not None else 0
         prev_a = prev_b = None
         prior_on = p.solver.use_prior and p.solver.lambda_prior > 0
@@ -702,7 +705,7 @@ class PoseEstimator:
         # 3.99 -> 4.77 deg, 20.0 -> 29.1 mm; `depth_term` module doc)
         nearest = np.full(len(local_points), -1, np.int32) if rounds else None
         for _round in range(rounds):  # match at the pose so far, solve, match again
-            surface = self.surface.match(result.pose, local_points, nearest)
+            surface = self.surface.match(result.pose, local_points, nearest, local_camera)
             result = self.solver.solve(result.pose, observed, present, model, prev_a, prev_b,
                                        max_iterations=term.iterations, surface=surface)
             n_iter += result.n_iterations

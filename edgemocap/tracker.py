@@ -26,7 +26,7 @@ import numpy as np
 from edgemocap.build_estimate import BuildEstimateParams, GirthEstimator
 from edgemocap.contacts import low_points
 from edgemocap.depth_check import DepthCheckParams, lower_legs_swapped, restart_markers
-from edgemocap.depth_term import DepthTermParams, person_points
+from edgemocap.depth_term import DepthPoints, DepthTermParams, person_points
 from edgemocap.errors import BadFileError, TrackingError
 from edgemocap.frames import DepthFrame, Markers, PoseResult
 from edgemocap.skeleton.joints import camera_joints, joint_indices, transform_points
@@ -626,9 +626,9 @@ class Tracker:
         depth_points = None
         if self.estimator.params.depth_term.enabled:  # for the depth term (`depth_term`)
             seg = obs.segmentation
-            depth_points = transform_points(world_from_camera, person_points(
+            depth_points = DepthPoints(transform_points(world_from_camera, person_points(
                 obs.depth, seg.mask, frame.intrinsics, self.estimator.params.depth_term.n_points,
-                seg.bbox))
+                seg.bbox)), world_from_camera[:3, 3].copy())
         t_points = (time.perf_counter() - t_points) * 1e3
         estimate = self.estimator.estimate(obs.markers_world, floor_points,
                                            labelled.frames_in_view, depth_points=depth_points)

@@ -53,12 +53,14 @@ def test_params_are_checked():
         DepthTermParams(sigma_m=0.0)
     with pytest.raises(ConfigError, match="markers_iterations"):
         DepthTermParams(markers_iterations=0)
+    with pytest.raises(ConfigError, match="ray_gate_m"):
+        DepthTermParams(ray_gate_m=-0.01)
 
 
 @pytest.fixture(scope="module")
 def walk_frame():
-    """Frame 10 of the bundled walk rendered with the default body: pose, depth, mask, camera,
-    and the person's points in the world frame."""
+    """Frame 10 of the bundled walk rendered with the default body: skeleton, pose, the
+    person's points in the world frame and the camera's centre there."""
     scene = prepare_motion(WALK, SUBJECT, fps=30.0, max_frames=12)
     camera = frame_camera(scene)
     scene = replace(scene, camera=camera)
@@ -67,13 +69,13 @@ def walk_frame():
                                                           .primitives(pose))
     points = transform_points(camera.world_from_camera,
                               person_points(depth, labels > 0, camera.intrinsics, 400))
-    return scene.skeleton, pose, points
+    return scene.skeleton, pose, points, camera.world_from_camera[:3, 3]
 
 
 def test_rendered_points_match_the_surface_they_came_from(walk_frame):
     """At the pose a frame was rendered from, every person pixel lies on the model's surface:
     matched at distance ~0, and the matched points, posed on their bones, are the pixels."""
-    skeleton, pose, points = walk_frame
+    skeleton, pose, points, _camera = walk_frame
     surface = SurfaceMatcher(skeleton).match(pose, points)
     assert len(surface.bone) == len(points)  # none far from the surface
     np.testing.assert_allclose(np.linalg.norm(surface.normal, axis=1), 1.0, atol=1e-9)
@@ -83,6 +85,71 @@ def test_rendered_points_match_the_surface_they_came_from(walk_frame):
     assert surface.weight == pytest.approx(DepthTermParams().weight / len(points))
 
 
+def test_a_camera_ray_enters_a_primitive_where_a_march_along_it_does():
+    """`_camera_ray_hit` on random scaled capsules against a fine march along the ray: the
+    same first point inside the primitive (the march's step is 0.2 mm), the same misses."""
+    from edgemocap.depth_term import _camera_in_primitives, _camera_ray_hit, _primitive_table
+
+    rng = np.random.default_rng(7)
+    hits = 0
+    for _ in range(150):
+        p0 = rng.normal(size=(1, 3))
+        w = rng.normal(size=3)
+        w /= np.linalg.norm(w)
+        length = rng.uniform(0.01, 0.4)
+        ru, rv = rng.uniform(0.02, 0.08, 2)
+        u = np.cross(w, rng.normal(size=3))
+        u /= np.linalg.norm(u)
+        axes = np.stack([u, np.cross(w, u), w])[None].copy()
+        table = _primitive_table(p0, p0 + length * w, np.array([[ru, rv]]))
+        middle = p0[0] + 0.5 * length * w
+        camera = middle + rng.normal(size=3) * 3.0
+        point = middle + rng.normal(size=3) * 0.04
+        y0, y1, y2 = axes[0] @ (point - p0[0])
+        lam, su, sv, sw = _camera_ray_hit(y0, y1, y2, _camera_in_primitives(camera, p0, axes),
+                                          table, 0)
+        steps = np.linspace(0.0, 1.5, 1 + int(1.5 * np.linalg.norm(point - camera) / 2e-4))
+        ray = camera + steps[:, None] * (point - camera)
+        local = (ray - p0[0]) @ axes[0].T
+        along = np.clip(local[:, 2], 0.0, length)
+        inside = np.flatnonzero(local[:, 0] ** 2 / ru ** 2 + local[:, 1] ** 2 / rv ** 2
+                                + (local[:, 2] - along) ** 2 / min(ru, rv) ** 2 <= 1.0)
+        if len(inside) == 0:
+            assert lam == np.inf
+            continue
+        hits += 1
+        entry = p0[0] + axes[0].T @ np.array([su, sv, sw])
+        assert np.linalg.norm(entry - ray[inside[0]]) < 3e-4
+        assert lam == pytest.approx(steps[inside[0]], abs=3e-4 / np.linalg.norm(point - camera))
+    assert 40 < hits < 150  # both cases seen
+
+
+def test_matched_along_the_camera_ray_sensor_noise_leaves_no_bias(walk_frame):
+    """A depth camera's noise moves a point along its ray. Matched along the ray, the points
+    moved 15 mm away and the same points moved 15 mm nearer land on the surface point they
+    came from, their residuals opposite: no bias. Matched from the primitives' axes, on the
+    curved surfaces the two do not cancel (the data look outside the body by millimetres on
+    average), the bias that held the feet's pitch off by 1-2 degrees."""
+    skeleton, pose, points, camera = walk_frame
+    ray = (points - camera) / np.linalg.norm(points - camera, axis=1, keepdims=True)
+    matcher = SurfaceMatcher(skeleton)
+
+    def residuals(shift, seen_from):
+        surface = matcher.match(pose, points + shift * ray, camera=seen_from)
+        assert len(surface.bone) == len(points)
+        posed = PointKinematics(skeleton, PointSet(surface.bone, surface.offset)).positions(pose)
+        return np.einsum("ij,ij->i", surface.normal, posed - surface.target), posed
+
+    away, posed_away = residuals(0.015, camera)
+    near, posed_near = residuals(-0.015, camera)
+    for posed in (posed_away, posed_near):
+        assert np.percentile(np.linalg.norm(posed - points, axis=1), 99) < 1e-3
+    np.testing.assert_allclose(away, -near, atol=1e-4)
+    assert away.mean() > 0.005  # the points moved into the body: a pull outwards
+    from_axes = residuals(0.015, None)[0] + residuals(-0.015, None)[0]
+    assert from_axes.mean() < -0.002
+
+
 def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     """`_match_surface` skips primitives whose bounding sphere is farther than the best match
     so far: every point's primitive must still be the nearest of all of them (by the same ray
@@ -90,7 +157,7 @@ def test_the_match_skips_far_primitives_without_changing_a_match(walk_frame):
     primitive a point tries first (`nearest`, the round before's: here random ones)."""
     from edgemocap.depth_term import _primitive_table, _ray_distance
 
-    skeleton, pose, points = walk_frame
+    skeleton, pose, points, _camera = walk_frame
     rng = np.random.default_rng(3)
     points = np.concatenate([points, points + rng.normal(scale=0.06, size=points.shape),
                              points[:50] + rng.normal(scale=0.4, size=(50, 3))])
@@ -121,7 +188,7 @@ def test_the_depth_term_finds_a_knee_the_markers_do_not_show(walk_frame):
     shins point: started with both knees bent 20 degrees more, the markers alone leave them
     there; the depth points bring them back (the feet, without a prior or markers, are free to
     turn about the shin, so only the knees are asserted)."""
-    skeleton, pose, points = walk_frame
+    skeleton, pose, points, _camera = walk_frame
     solver = PoseSolver(skeleton, params=SolverParams(use_prior=False, use_smooth=False))
     kin = PointKinematics(skeleton, anchor_points(skeleton))
     observed = kin.positions(pose)

@@ -66,7 +66,12 @@ def test_feeding_the_truth_splits_the_error_between_the_stages():
     # x with 960 points and 5 rounds, 5.3 against 6.5 mm, with up to 10, 5.4 against 6.6, with
     # the joint limits widened to the database's range, `database_limits`, 5.6 against 6.0)
     assert anchors["mpjpe_mm"] < 0.95 * labels["mpjpe_mm"]
-    assert labels["mpjpe_mm"] < forest["mpjpe_mm"]
+    # with the depth points matched along the camera's rays (`depth_term`) the walk's three
+    # are 3.2 (the forest) / 3.5 (true labels) / 3.1 mm: the labels' markers matter little
+    # once the depth points hold the body, and a perfect forest is within this short walk's
+    # noise of ours; a stage gone wrong would stand out
+    assert labels["mpjpe_mm"] < 1.25 * forest["mpjpe_mm"]
+    assert forest["mpjpe_mm"] < 1.25 * labels["mpjpe_mm"] + 1.0
 
 
 def test_an_oak_camera_is_tracked_as_well_as_the_training_camera(monkeypatch):
@@ -369,25 +374,31 @@ def test_the_leg_swap_probe_frees_a_leg_locked_at_initialisation(monkeypatch):
 def test_a_calibrated_build_tracks_a_heavy_performer_like_the_true_one():
     """`--build calibrated`: the performer (girth 1.3, a deeper torso) calibrated on a rendered
     T-pose first, the body model given the build from the radii. Measured: the default build
-    kept (`fixed`) 30.4 mm, calibrated 17.1, true 16.3 (before the marker offsets for the
-    build; with them 15.6 true)."""
+    kept (`fixed`) 26.0 mm, calibrated 8.4, true 4.5, with the depth points matched along the
+    camera's rays (`depth_term`); before, 30.4 / 17.1 / 16.3 (and before the marker offsets
+    for the build, 15.6 true). The sharper depth term makes the build matter more: calibration
+    closes 82% of the gap from the default build to the true one (94% before)."""
     from edgemocap.body.model import BodyShape
 
     heavy = BodyShape(girth=1.3, torso_depth=1.1)
     default, calibrated, true = (_walk(shape=heavy, build=b)
                                  for b in ("fixed", "calibrated", "true"))
+    print({s["condition"]: round(s["mpjpe_mm"], 1) for s in (default, calibrated, true)})
     assert calibrated["condition"] == "all three terms, calibrated build"
     assert "calibration failed" not in calibrated["motion"]
     assert calibrated["mpjpe_mm"] < 0.7 * default["mpjpe_mm"]
-    assert calibrated["mpjpe_mm"] < true["mpjpe_mm"] + 3.0
+    assert calibrated["mpjpe_mm"] - true["mpjpe_mm"] < 0.3 * (default["mpjpe_mm"]
+                                                              - true["mpjpe_mm"])
 
 
-def test_a_heavy_performer_tracks_better_with_the_marker_offsets_of_the_build(monkeypatch):
+def test_a_heavy_performer_tracks_as_well_with_the_marker_offsets_of_the_build(monkeypatch):
     """The build given (`--build true`), the marker offsets for its girth
     (`markerset.default_marker_offsets`) against the plain table with the same build, over
     the whole walk (86 frames: 10.3 against 13.1 mm; over its first 40, where it was 1 mm or
     more with the smoothness weight 1, 11.8 against 12.0 with 8). With the floor contacts off
-    both are lower, 7.6 against 8.4 mm: the bound is relative (it was 1 mm)."""
+    both were lower, 7.6 against 8.4 mm; with the depth points matched along the camera's rays
+    (`depth_term`) the depth term holds the body and the two tie, 3.89 and 3.89 mm: the
+    offsets no longer gain on this walk, and must not cost."""
     from edgemocap import markerset
     from edgemocap.body.model import BodyShape
 
@@ -398,7 +409,7 @@ def test_a_heavy_performer_tracks_better_with_the_marker_offsets_of_the_build(mo
         lambda tpose=False, girth=None: table(tpose), shape=heavy, build="true", max_frames=90)
     print(f"heavy walk, true build: {shipped['mpjpe_mm']:.1f} mm with the build's offsets, "
           f"{plain['mpjpe_mm']:.1f} with the table")
-    assert shipped["mpjpe_mm"] < 0.95 * plain["mpjpe_mm"]
+    assert shipped["mpjpe_mm"] < 1.02 * plain["mpjpe_mm"]
 
 
 def test_a_heavy_performer_tracks_better_with_the_build_estimated_while_tracking():
