@@ -199,7 +199,11 @@ primitive, gate 3 cm 1.08 / 5.01 / 99.66 (13 of 14 motions better again, 127_31 
 first frames again), gate 2 cm 1.05 / 4.29 / 99.87, every motion better than from the axes
 (127_31 7.5 mm), shipped; three seeds 1.08 / 4.58 / 99.84. With perfect markers and no prior
 the held-out feet's pitch error is halved (02_01 -0.71 / -0.55, 16_08 -0.70 / -1.47, 16_02
--0.90 / -0.94; the primitive the axes chose, no gate). A match costs about 1.8x (960 points,
+-0.90 / -0.94; the primitive the axes chose, no gate); as shipped (the forest's markers, seed
+0) the feet's pitch bias went -1.70 / -1.79 -> -0.53 / -0.75 on 02_01, -1.63 / -2.24 -> -0.73
+/ -1.13 on 16_16, -1.62 / -2.65 -> -0.83 / -1.39 on 16_08, -1.35 / -1.47 -> -0.48 / -0.57 on
+16_02 (what is left: the points whose ray entry is past the gate, matched as before, and the
+floor's cut). A match costs about 1.8x (960 points,
 0.24 against 0.135 ms: `_camera_in_primitives` works out the camera in each primitive's frame
 once, and the radial search is skipped where the ray finds an entry).
 """
