@@ -203,7 +203,11 @@ the held-out feet's pitch error is halved (02_01 -0.71 / -0.55, 16_08 -0.70 / -1
 0) the feet's pitch bias went -1.70 / -1.79 -> -0.53 / -0.75 on 02_01, -1.63 / -2.24 -> -0.73
 / -1.13 on 16_16, -1.62 / -2.65 -> -0.83 / -1.39 on 16_08, -1.35 / -1.47 -> -0.48 / -0.57 on
 16_02 (what is left: the points whose ray entry is past the gate, matched as before, and the
-floor's cut). A match costs about 1.8x (960 points,
+floor's cut). Probed on top, not shipped: matches whose surface point lies under 6.5 cm (the
+floor's margin + 1.5 cm, where the noise decides what the cut keeps) left out, tuning, one
+seed, treadmill 1.05 / 4.29 / 99.87 -> 1.21 / 4.64 / 99.86, the feet worse (right foot's
+pitch 2.19 -> 4.04 deg): the feet need their lowest points. (The tuning run of the shipped
+code reproduced the one before the match's speed-ups to the digit.) A match costs about 1.8x (960 points,
 0.24 against 0.135 ms: `_camera_in_primitives` works out the camera in each primitive's frame
 once, and the radial search is skipped where the ray finds an entry).
 """
