@@ -206,7 +206,17 @@ the held-out feet's pitch error is halved (02_01 -0.71 / -0.55, 16_08 -0.70 / -1
 floor's cut). Probed on top, not shipped: matches whose surface point lies under 6.5 cm (the
 floor's margin + 1.5 cm, where the noise decides what the cut keeps) left out, tuning, one
 seed, treadmill 1.05 / 4.29 / 99.87 -> 1.21 / 4.64 / 99.86, the feet worse (right foot's
-pitch 2.19 -> 4.04 deg): the feet need their lowest points. (The tuning run of the shipped
+pitch 2.19 -> 4.04 deg): the feet need their lowest points.
+Probed last, not shipped yet (a lead): matched along the rays only while tracking, from the
+axes at a (re)initialisation (the depth check's restarts included), where the pose can be far
+off. Tuning, one seed, treadmill, gate 2 / 3 / 4 / 6 / 10 cm: 1.05 / 4.30 / 99.87, 0.97 / 3.85
+/ 99.92, 0.93 / 3.68 / 99.92, 0.92 / 3.64 / 99.90, 0.92 / 3.63 / 99.90 (against 1.05 / 4.29 /
+99.87 shipped; a patch to `PoseEstimator.estimate` at 4 cm reproduced the probe). But three
+of the depth check's tests then fail: the pose tracked turned round is no longer restarted (no
+restart kept), the arms labelled wrong side-on restarted to 70 mm against 107 (not 2x), the
+legs exchanged 39 mm against 65 with and without the fourth restart (25 / 49 shipped): the
+restarts, initialisations matched from the axes, lose against a tracked pose matched along the
+rays. The other scenes, the restarts' own matching and the tests were not worked through. (The tuning run of the shipped
 code reproduced the one before the match's speed-ups to the digit.) A match costs about 1.8x (960 points,
 0.24 against 0.135 ms: `_camera_in_primitives` works out the camera in each primitive's frame
 once, and the radial search is skipped where the ray finds an entry).
