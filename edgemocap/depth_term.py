@@ -350,16 +350,23 @@ def _primitive_table(p0, p1, radii):
 
 
 @jit
-def _from_axis(points, j, p0, axes, table, i):
-    """Point j in primitive i's (u, v, w) frame, relative to the nearest point of its axis
-    (t along w): (du, dv, dw, t, rho2), rho2 the squared scaled distance from the axis (1 on
-    the surface, the scaled capsule of `edgemocap.body.model`)."""
+def _in_frame(points, j, p0, axes, i):
+    """Point j in primitive i's (u, v, w) frame from its p0: (y0, y1, y2)."""
     y0 = y1 = y2 = 0.0
     for k in range(3):
         x = points[j, k] - p0[i, k]
         y0 += axes[i, 0, k] * x
         y1 += axes[i, 1, k] * x
         y2 += axes[i, 2, k] * x
+    return y0, y1, y2
+
+
+@jit
+def _from_axis(points, j, p0, axes, table, i):
+    """Point j in primitive i's (u, v, w) frame, relative to the nearest point of its axis
+    (t along w): (du, dv, dw, t, rho2), rho2 the squared scaled distance from the axis (1 on
+    the surface, the scaled capsule of `edgemocap.body.model`)."""
+    y0, y1, y2 = _in_frame(points, j, p0, axes, i)
     t = min(max(y2, 0.0), table[_LENGTH, i])
     du, dv, dw = y0, y1, y2 - t
     rho2 = du * du * table[_INV_U2, i] + dv * dv * table[_INV_V2, i] + dw * dw * table[_INV_W2, i]
@@ -445,11 +452,7 @@ def _first_entry(points, j, camera, camera_uvw, p0, axes, table, d2, ray_gate):
     for k in range(p0.shape[0]):
         if d2[k] > (table[_BOUND, k] + ray_gate) ** 2:
             continue
-        y0 = y1 = y2 = 0.0
-        for a in range(3):
-            y0 += axes[k, 0, a] * (points[j, a] - p0[k, a])
-            y1 += axes[k, 1, a] * (points[j, a] - p0[k, a])
-            y2 += axes[k, 2, a] * (points[j, a] - p0[k, a])
+        y0, y1, y2 = _in_frame(points, j, p0, axes, k)
         along = y2 - min(max(y2, 0.0), table[_LENGTH, k])
         reach = table[_BOUND, k] - 0.5 * table[_LENGTH, k] + ray_gate  # larger radius + gate
         if y0 * y0 + y1 * y1 + along * along > reach * reach:

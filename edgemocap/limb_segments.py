@@ -36,7 +36,7 @@ import numpy as np
 
 from edgemocap._numba import jit
 from edgemocap.frames import PART_INDEX
-from edgemocap.limb_sides import _segment_distance, back_project, give_to_nearer, too_weak
+from edgemocap.limb_sides import back_project, give_to_nearer, segment_distance, too_weak
 
 CHAINS = ("leg", "arm")
 # per chain, per side (left, right): the upper and the lower part
@@ -69,9 +69,9 @@ def _assign(rows, cols, probs, depth, fx, fy, cx, cy, joints, margin, reach, min
                 if z < 0.0:
                     px, py, z = back_project(depth, rows[i], cols[i], fx, fy, cx, cy)
                 j = joints[c, s]
-                d_upper = _segment_distance(px, py, z, j[0], j[1])
-                d_lower = min(_segment_distance(px, py, z, j[1], j[2]),
-                              _segment_distance(px, py, z, j[2], j[3]))
+                d_upper = segment_distance(px, py, z, j[0], j[1])
+                d_lower = min(segment_distance(px, py, z, j[1], j[2]),
+                              segment_distance(px, py, z, j[2], j[3]))
                 moved += give_to_nearer(probs, i, u, lo, d_upper, d_lower, margin, reach)
     return moved
 

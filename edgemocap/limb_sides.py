@@ -89,7 +89,9 @@ class LimbSideParams:
 
 
 @jit
-def _segment_distance(px, py, pz, a, b):
+def segment_distance(px, py, pz, a, b):
+    """The point (px, py, pz)'s distance from the segment a -> b (3-vectors). Also
+    `limb_segments`'s."""
     abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     length2 = abx * abx + aby * aby + abz * abz
     t = 0.0
@@ -145,10 +147,10 @@ def _assign(rows, cols, probs, depth, fx, fy, cx, cy, limbs, n_limbs, margins, r
                 continue
             if z < 0.0:
                 px, py, z = back_project(depth, rows[i], cols[i], fx, fy, cx, cy)
-            d_left = min(_segment_distance(px, py, z, limbs[k, 0, 0], limbs[k, 0, 1]),
-                         _segment_distance(px, py, z, limbs[k, 0, 1], limbs[k, 0, 2]))
-            d_right = min(_segment_distance(px, py, z, limbs[k, 1, 0], limbs[k, 1, 1]),
-                          _segment_distance(px, py, z, limbs[k, 1, 1], limbs[k, 1, 2]))
+            d_left = min(segment_distance(px, py, z, limbs[k, 0, 0], limbs[k, 0, 1]),
+                         segment_distance(px, py, z, limbs[k, 0, 1], limbs[k, 0, 2]))
+            d_right = min(segment_distance(px, py, z, limbs[k, 1, 0], limbs[k, 1, 1]),
+                          segment_distance(px, py, z, limbs[k, 1, 1], limbs[k, 1, 2]))
             moved += give_to_nearer(probs, i, lk, rk, d_left, d_right, margins[k], reach)
     return moved
 
